@@ -1,0 +1,183 @@
+"""Every number of the system, as one dataclass per part, plus named presets.
+
+Units are metres and degrees unless a name says otherwise. World frame: Y up, the agent moves in
+the XZ plane (see docs/conventions.md). A run folder always gets the full resolved config as JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from nbp.errors import NbpError
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole depth camera. Exactly one of ``vfov_deg`` / ``hfov_deg`` is set."""
+
+    width: int = 456
+    height: int = 256
+    vfov_deg: float | None = 60.0
+    hfov_deg: float | None = None
+    max_range: float = 100.0  # hits beyond this count as "no depth" (NaN)
+
+    def __post_init__(self):
+        if (self.vfov_deg is None) == (self.hfov_deg is None):
+            raise NbpError("camera: set exactly one of vfov_deg and hfov_deg")
+        if self.width <= 0 or self.height <= 0:
+            raise NbpError(f"camera: image size must be positive, got {self.width}x{self.height}")
+        fov = self.vfov_deg if self.vfov_deg is not None else self.hfov_deg
+        if not 1.0 <= fov < 179.0:
+            raise NbpError(f"camera: field of view must be in [1, 179) degrees, got {fov}")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """The agent's body and its motion on the pose lattice.
+
+    The camera flies at ``camera_height`` above the floor under the start pose, at a constant Y
+    (the "moving plane"). Its body is a vertical cylinder of ``body_radius`` spanning
+    ``[y - body_below, y + body_above]``; a cell of the free-space grid is free when that
+    cylinder centred there meets no geometry.
+    """
+
+    camera_height: float = 1.65
+    move_step: float = 1.5  # lattice spacing; a move goes to one of the 4 neighbouring cells
+    n_headings: int = 8  # headings 360/n degrees apart
+    interp_frames: int = 3  # frames rendered between two consecutive poses
+    body_radius: float = 0.3
+    body_below: float = 0.6
+    body_above: float = 0.3
+    grid_cell: float = 0.05  # resolution of the free-space grid
+
+    def __post_init__(self):
+        for name in ("camera_height", "move_step", "body_radius", "grid_cell"):
+            if getattr(self, name) <= 0:
+                raise NbpError(f"agent: {name} must be positive, got {getattr(self, name)}")
+        if self.n_headings < 1 or self.interp_frames < 0:
+            raise NbpError("agent: n_headings must be >= 1 and interp_frames >= 0")
+
+
+@dataclass(frozen=True)
+class CoverageConfig:
+    """Surface coverage: a ground-truth point is covered when a reconstructed point lies within
+    ``epsilon``. Ground truth is sampled area-weighted at one point per ``gt_spacing``^2."""
+
+    epsilon: float = 0.5
+    gt_spacing: float = 0.05
+    gt_max_points: int | None = None  # cap (uniform subsample), None = no cap
+    gt_seed: int = 0
+    recon_voxel: float = 0.05  # reconstruction keeps one point per voxel of this size
+    pixel_stride: int = 1  # use every n-th pixel of each frame (1 = all)
+
+    def __post_init__(self):
+        if self.epsilon <= 0 or self.gt_spacing <= 0 or self.recon_voxel <= 0:
+            raise NbpError("coverage: epsilon, gt_spacing and recon_voxel must be positive")
+        if self.pixel_stride < 1:
+            raise NbpError("coverage: pixel_stride must be >= 1")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything the simulator needs: camera, agent, coverage, episode length, ray backend."""
+
+    name: str = "aimdoom"
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    coverage: CoverageConfig = field(default_factory=CoverageConfig)
+    max_steps: int = 100
+    backend: str = "auto"  # "auto", "mitsuba" or "embree"
+
+    def __post_init__(self):
+        if self.max_steps <= 0:
+            raise NbpError(f"max_steps must be positive, got {self.max_steps}")
+        if self.backend not in ("auto", "mitsuba", "embree"):
+            raise NbpError(f"unknown ray-casting backend {self.backend!r} (auto, mitsuba, embree)")
+
+    def replace(self, **changes: Any) -> "SimConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SimConfig":
+        d = dict(d)
+        return cls(
+            name=d.get("name", "custom"),
+            camera=CameraConfig(**d.get("camera", {})),
+            agent=AgentConfig(**d.get("agent", {})),
+            coverage=CoverageConfig(**d.get("coverage", {})),
+            max_steps=d.get("max_steps", 100),
+            backend=d.get("backend", "auto"),
+        )
+
+
+#: Step budgets of the paper per AiMDoom level.
+STEP_BUDGETS = {"simple": 100, "normal": 200, "hard": 400, "insane": 500}
+
+
+def _aimdoom() -> SimConfig:
+    return SimConfig(name="aimdoom")
+
+
+def _mp3d() -> SimConfig:
+    # MP3D protocol: 256x256, hFOV 90, camera at 1.25 m, 5 cm completeness threshold.
+    return SimConfig(
+        name="mp3d",
+        camera=CameraConfig(width=256, height=256, vfov_deg=None, hfov_deg=90.0),
+        agent=AgentConfig(camera_height=1.25),
+        coverage=CoverageConfig(epsilon=0.05, gt_spacing=0.05),
+        max_steps=1000,
+    )
+
+
+def _tiny() -> SimConfig:
+    # For tests: a small image so that end-to-end runs take seconds.
+    return SimConfig(
+        name="tiny",
+        camera=CameraConfig(width=64, height=36, vfov_deg=60.0),
+        agent=AgentConfig(grid_cell=0.1),
+        coverage=CoverageConfig(gt_spacing=0.2),
+        max_steps=20,
+    )
+
+
+SIM_PRESETS = {"aimdoom": _aimdoom, "mp3d": _mp3d, "tiny": _tiny}
+
+
+def sim_preset(name: str, **overrides: Any) -> SimConfig:
+    """A named simulator preset (``aimdoom``, ``mp3d``, ``tiny``), with top-level overrides."""
+    if name not in SIM_PRESETS:
+        raise NbpError(f"unknown simulator preset {name!r} (choose from {', '.join(SIM_PRESETS)})")
+    cfg = SIM_PRESETS[name]()
+    return cfg.replace(**overrides) if overrides else cfg
+
+
+def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
+    """Apply ``section.key=value`` strings (e.g. ``camera.width=128``, ``max_steps=50``)."""
+    d = cfg.to_dict()
+    for item in items:
+        if "=" not in item:
+            raise NbpError(f"override {item!r} is not of the form key=value")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        target = d
+        for p in parts[:-1]:
+            if not isinstance(target.get(p), dict):
+                raise NbpError(f"unknown setting {key!r}")
+            target = target[p]
+        if parts[-1] not in target:
+            raise NbpError(f"unknown setting {key!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        target[parts[-1]] = value
+    try:
+        return SimConfig.from_dict(d)
+    except TypeError as exc:
+        raise NbpError(f"bad override: {exc}") from None

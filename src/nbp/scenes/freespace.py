@@ -1,0 +1,194 @@
+"""The 2D free-space grid of the agent's moving plane.
+
+A cell is *free* when the agent's body (a vertical cylinder of radius ``body_radius`` spanning
+``[plane_y - body_below, plane_y + body_above]``) centred on it meets no geometry. Grids are
+indexed ``[iz, ix]``: rows follow world Z, columns world X (see docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+from nbp.errors import NbpError
+
+
+@dataclass
+class GridFrame:
+    """Placement of a 2D grid in the XZ plane: cell ``[iz, ix]`` has its centre at
+    ``(x0 + (ix + 0.5) * cell, z0 + (iz + 0.5) * cell)``."""
+
+    x0: float
+    z0: float
+    cell: float
+    shape: tuple[int, int]  # (nz, nx)
+
+    def to_index(self, xz: np.ndarray) -> np.ndarray:
+        """``(..., 2)`` world (x, z) -> ``(..., 2)`` int (iz, ix); may fall outside the grid."""
+        xz = np.asarray(xz, dtype=np.float64)
+        ix = np.floor((xz[..., 0] - self.x0) / self.cell).astype(np.int64)
+        iz = np.floor((xz[..., 1] - self.z0) / self.cell).astype(np.int64)
+        return np.stack([iz, ix], axis=-1)
+
+    def to_world(self, idx: np.ndarray) -> np.ndarray:
+        """``(..., 2)`` int (iz, ix) -> ``(..., 2)`` world (x, z) of the cell centres."""
+        idx = np.asarray(idx)
+        x = self.x0 + (idx[..., 1] + 0.5) * self.cell
+        z = self.z0 + (idx[..., 0] + 0.5) * self.cell
+        return np.stack([x, z], axis=-1)
+
+    def inside(self, idx: np.ndarray) -> np.ndarray:
+        idx = np.asarray(idx)
+        return (idx[..., 0] >= 0) & (idx[..., 0] < self.shape[0]) & (idx[..., 1] >= 0) & (idx[..., 1] < self.shape[1])
+
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, z_min, z_max), for plotting."""
+        return (self.x0, self.x0 + self.shape[1] * self.cell, self.z0, self.z0 + self.shape[0] * self.cell)
+
+
+@dataclass
+class FreeSpace:
+    """Free cells of the moving plane at height ``plane_y``.
+
+    ``geometry_free``: ``(nz, nx)`` bool, the body fits there. ``reachable``: ``(nz, nx)`` bool,
+    the connected component (4-connected) of ``geometry_free`` that the agent can reach.
+    ``obstacles``: ``(nz, nx)`` bool, cells where the mesh cuts the body's slab (undilated).
+    """
+
+    frame: GridFrame
+    plane_y: float
+    geometry_free: np.ndarray
+    reachable: np.ndarray
+    obstacles: np.ndarray
+
+    def is_free(self, xz: np.ndarray) -> np.ndarray:
+        """Whether world points ``(..., 2)`` lie on reachable cells."""
+        idx = self.frame.to_index(xz)
+        ok = self.frame.inside(idx)
+        out = np.zeros(ok.shape, dtype=bool)
+        out[ok] = self.reachable[idx[ok][:, 0], idx[ok][:, 1]]
+        return out
+
+    def segment_free(self, a_xz: np.ndarray, b_xz: np.ndarray) -> bool:
+        """Whether the body can sweep in a straight line from ``a`` to ``b`` (world x, z)."""
+        a = np.asarray(a_xz, dtype=np.float64)
+        b = np.asarray(b_xz, dtype=np.float64)
+        n = int(np.ceil(np.linalg.norm(b - a) / (0.5 * self.frame.cell))) + 1
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        return bool(np.all(self.is_free(a + t * (b - a))))
+
+    @property
+    def area(self) -> float:
+        """Reachable floor space in m^2."""
+        return float(self.reachable.sum()) * self.frame.cell**2
+
+
+def slab_obstacles(mesh: trimesh.Trimesh, y_lo: float, y_hi: float, frame: GridFrame) -> np.ndarray:
+    """Cells whose column meets the mesh between heights ``y_lo`` and ``y_hi``.
+
+    Cross-sections of the mesh are taken every half cell in height (walls, pillars, slopes) and
+    triangles lying wholly inside the slab (props, platform tops) are filled by sampling.
+    Returns ``(nz, nx)`` bool.
+    """
+    occ = np.zeros(frame.shape, dtype=bool)
+    step = 0.5 * frame.cell
+    heights = np.arange(y_lo, y_hi + 1e-9, step)
+    if len(heights) == 0 or heights[-1] < y_hi - 1e-9:
+        heights = np.append(heights, y_hi)
+    tri = mesh.triangles  # (F, 3, 3)
+    ty = tri[:, :, 1]
+    near = (ty.max(axis=1) >= y_lo) & (ty.min(axis=1) <= y_hi)
+    if not np.any(near):
+        return occ
+    sub = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces[near], process=False)
+    points = []
+    for h in heights:
+        # Nudge off exact vertex heights: sections through vertices of horizontal faces are ill-posed.
+        lines = trimesh.intersections.mesh_plane(sub, plane_normal=[0, 1, 0], plane_origin=[0, h + 1e-7, 0])
+        if len(lines):
+            points.append(_sample_segments(lines[:, :, [0, 2]], step))
+    inside = (ty[near].min(axis=1) >= y_lo) & (ty[near].max(axis=1) <= y_hi)
+    if np.any(inside):
+        points.append(_sample_triangles(tri[near][inside][:, :, [0, 2]], step))
+    if points:
+        idx = frame.to_index(np.concatenate(points))
+        idx = idx[frame.inside(idx)]
+        occ[idx[:, 0], idx[:, 1]] = True
+    return occ
+
+
+def _sample_segments(seg: np.ndarray, step: float) -> np.ndarray:
+    """Points every ``step`` along ``(N, 2, 2)`` segments, endpoints included."""
+    length = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)
+    n = np.ceil(length / step).astype(np.int64) + 1
+    which = np.repeat(np.arange(len(seg)), n)
+    start = np.repeat(np.cumsum(n) - n, n)
+    t = (np.arange(n.sum()) - start) / np.maximum(np.repeat(n - 1, n), 1)
+    a, b = seg[which, 0], seg[which, 1]
+    return a + t[:, None] * (b - a)
+
+
+def _sample_triangles(tri: np.ndarray, step: float) -> np.ndarray:
+    """Points covering ``(N, 3, 2)`` triangles with spacing at most ``step``."""
+    out = [tri.reshape(-1, 2)]
+    edge = max(float(np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2))), step)
+    k = int(np.ceil(edge / step))
+    u, v = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+    keep = (u + v) <= k
+    bary = np.stack([u[keep], v[keep]], axis=1) / k  # (M, 2)
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    pts = a[:, None] + bary[None, :, 0:1] * (b - a)[:, None] + bary[None, :, 1:2] * (c - a)[:, None]
+    out.append(pts.reshape(-1, 2))
+    return np.concatenate(out)
+
+
+def grid_frame_for(mesh: trimesh.Trimesh, cell: float, margin: float = 1.0) -> GridFrame:
+    """A grid covering the mesh's XZ bounds plus ``margin`` on every side."""
+    lo = mesh.bounds[0]
+    hi = mesh.bounds[1]
+    x0 = np.floor((lo[0] - margin) / cell) * cell
+    z0 = np.floor((lo[2] - margin) / cell) * cell
+    nx = int(np.ceil((hi[0] + margin - x0) / cell))
+    nz = int(np.ceil((hi[2] + margin - z0) / cell))
+    if nx * nz > 400_000_000:
+        raise NbpError(f"free-space grid of {nz}x{nx} cells is too large; raise agent.grid_cell")
+    return GridFrame(float(x0), float(z0), float(cell), (nz, nx))
+
+
+def compute_free_space(mesh: trimesh.Trimesh, plane_y: float, body_radius: float, body_below: float,
+                       body_above: float, cell: float, start_xz: np.ndarray | None = None) -> FreeSpace:
+    """Free space of the moving plane at ``plane_y`` (world metres).
+
+    With ``start_xz`` the reachable set is the component holding that point (an error if it is not
+    free). Without, it is the largest component that does not touch the grid's border (the
+    inside of the building); if every component touches the border, the largest one.
+    """
+    frame = grid_frame_for(mesh, cell, margin=max(1.0, 2 * body_radius + 2 * cell))
+    obstacles = slab_obstacles(mesh, plane_y - body_below, plane_y + body_above, frame)
+    if np.any(obstacles):
+        clearance = ndimage.distance_transform_edt(~obstacles) * cell
+        geometry_free = clearance > body_radius
+    else:
+        geometry_free = np.ones(frame.shape, dtype=bool)
+    labels, n = ndimage.label(geometry_free)
+    if n == 0:
+        raise NbpError(f"the scene has no free space at the agent's height (y = {plane_y:.2f} m)")
+    if start_xz is not None:
+        iz, ix = frame.to_index(np.asarray(start_xz, dtype=np.float64))
+        if not frame.inside(np.array([iz, ix])) or labels[iz, ix] == 0:
+            raise NbpError(f"the start position ({start_xz[0]:.2f}, {start_xz[1]:.2f}) is inside geometry "
+                           f"or outside the scene at the agent's height")
+        keep = labels[iz, ix]
+    else:
+        sizes = np.bincount(labels.ravel())
+        sizes[0] = 0
+        border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+        inner = sizes.copy()
+        inner[border] = 0
+        keep = int(np.argmax(inner)) if inner.max() > 0 else int(np.argmax(sizes))
+    reachable = labels == keep
+    return FreeSpace(frame=frame, plane_y=float(plane_y), geometry_free=geometry_free, reachable=reachable,
+                     obstacles=obstacles)

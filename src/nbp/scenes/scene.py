@@ -1,0 +1,184 @@
+"""A scene: the mesh plus what is derived from it once and cached (ground-truth surface points,
+bounds, free space of the moving plane), and its start poses.
+
+A scene on disk is a mesh file, optionally with ``meta.json`` beside it. Keys of ``meta.json``
+that are read here: ``start`` (``[x, floor_y, z]`` in metres: the reference start; the moving plane
+is ``camera_height`` above ``floor_y``), ``start_poses`` (a list of ``[x, z, heading]``), ``up`` and
+``scale``. Everything else in it is kept in :attr:`Scene.meta`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from nbp.config import AgentConfig, CoverageConfig
+from nbp.errors import NbpError
+from nbp.pose import Pose
+from nbp.scenes.freespace import FreeSpace, GridFrame, compute_free_space
+from nbp.scenes.mesh import MESH_SUFFIXES, load_mesh, mesh_digest
+
+CACHE_VERSION = 1
+
+
+@dataclass
+class Scene:
+    """A loaded scene. Arrays: ``gt_points`` ``(N, 3)`` float32 metres; ``bounds`` ``(2, 3)``."""
+
+    name: str
+    mesh: trimesh.Trimesh
+    gt_points: np.ndarray
+    free: FreeSpace
+    floor_y: float
+    camera_y: float
+    recorded_starts: list[tuple[float, float, int]] = field(default_factory=list)
+    reference_start: tuple[float, float] | None = None
+    meta: dict = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def bounds(self) -> np.ndarray:
+        return np.asarray(self.mesh.bounds, dtype=np.float64)
+
+    def start_poses(self, n: int, seed: int, n_headings: int = 8, move_step: float = 1.5) -> list[Pose]:
+        """``n`` start poses: the recorded ones first, then ones sampled on reachable cells with
+        ``seed``. Every sampled start has at least one allowed move. Same seed, same poses."""
+        poses = [Pose(x, self.camera_y, z, int(h) % n_headings, n_headings) for x, z, h in self.recorded_starts[:n]]
+        rng = np.random.default_rng(seed)
+        cells = np.argwhere(self.free.reachable)
+        if len(cells) == 0:
+            raise NbpError(f"scene {self.name} has no reachable free space")
+        order = rng.permutation(len(cells))
+        steps = np.array([[move_step, 0], [-move_step, 0], [0, move_step], [0, -move_step]])
+        for i in order:
+            if len(poses) >= n:
+                break
+            xz = self.free.frame.to_world(cells[i])
+            if any(self.free.segment_free(xz, xz + d) for d in steps):
+                poses.append(Pose(float(xz[0]), self.camera_y, float(xz[1]), int(rng.integers(n_headings)), n_headings))
+        if len(poses) < n:
+            raise NbpError(f"scene {self.name}: no start pose with room to move found")
+        return poses
+
+
+def find_mesh(path: Path) -> Path:
+    """A scene path may be the mesh itself or a folder holding one mesh (``mesh.*`` first)."""
+    if path.is_dir():
+        for suffix in MESH_SUFFIXES:
+            if (path / f"mesh{suffix}").exists():
+                return path / f"mesh{suffix}"
+        found = sorted(p for p in path.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+        if not found:
+            raise NbpError(f"no mesh file ({', '.join(MESH_SUFFIXES)}) in folder {path}")
+        return found[0]
+    if not path.exists():
+        raise NbpError(f"scene not found: {path}")
+    return path
+
+
+def read_meta(mesh_path: Path) -> dict:
+    meta_path = mesh_path.parent / "meta.json"
+    if not meta_path.exists():
+        return {}
+    try:
+        return json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise NbpError(f"cannot read {meta_path}: {exc}") from None
+
+
+def load_scene(path: str | Path, agent: AgentConfig | None = None, coverage: CoverageConfig | None = None,
+               up: str | None = None, scale: float | None = None, use_cache: bool = True) -> Scene:
+    """Load a scene from a mesh file or scene folder; derived data is cached next to the mesh."""
+    agent = agent or AgentConfig()
+    coverage = coverage or CoverageConfig()
+    mesh_path = find_mesh(Path(path))
+    meta = read_meta(mesh_path)
+    mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"), scale=scale or float(meta.get("scale", 1.0)))
+    return build_scene(mesh, agent, coverage, meta=meta, name=mesh_path.parent.name if mesh_path.stem == "mesh"
+                       else mesh_path.stem, cache_dir=_cache_dir(mesh_path) if use_cache else None, path=mesh_path)
+
+
+def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageConfig, meta: dict | None = None,
+                name: str = "scene", cache_dir: Path | None = None, path: Path | None = None) -> Scene:
+    """Derive ground truth and free space for an in-memory mesh (cached in ``cache_dir`` if given)."""
+    meta = dict(meta or {})
+    start = meta.get("start")
+    if start is not None:
+        if len(start) != 3 or not all(np.isfinite(start)):
+            raise NbpError(f"scene {name}: meta 'start' must be [x, floor_y, z]")
+        floor_y = float(start[1])
+        start_xz = np.array([start[0], start[2]], dtype=np.float64)
+    else:
+        floor_y = float(mesh.bounds[0][1])
+        start_xz = None
+    camera_y = floor_y + agent.camera_height
+    settings = {
+        "v": CACHE_VERSION, "mesh": mesh_digest(mesh), "gt_spacing": coverage.gt_spacing,
+        "gt_max_points": coverage.gt_max_points, "gt_seed": coverage.gt_seed, "camera_y": camera_y,
+        "start": None if start_xz is None else start_xz.tolist(), "radius": agent.body_radius,
+        "below": agent.body_below, "above": agent.body_above, "cell": agent.grid_cell,
+    }
+    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:24]
+    cached = _read_cache(cache_dir, key) if cache_dir else None
+    if cached is None:
+        gt_points = sample_surface_points(mesh, coverage.gt_spacing, coverage.gt_max_points, coverage.gt_seed)
+        free = compute_free_space(mesh, camera_y, agent.body_radius, agent.body_below, agent.body_above,
+                                  agent.grid_cell, start_xz)
+        if cache_dir:
+            _write_cache(cache_dir, key, gt_points, free)
+    else:
+        gt_points, free = cached
+    recorded = [(float(s[0]), float(s[1]), int(s[2])) for s in meta.get("start_poses", [])]
+    return Scene(name=name, mesh=mesh, gt_points=gt_points, free=free, floor_y=floor_y, camera_y=camera_y,
+                 recorded_starts=recorded, reference_start=None if start_xz is None else tuple(start_xz),
+                 meta=meta, path=path)
+
+
+def sample_surface_points(mesh: trimesh.Trimesh, spacing: float, max_points: int | None, seed: int) -> np.ndarray:
+    """Area-weighted surface samples, one per ``spacing``^2 of area: ``(N, 3)`` float32."""
+    count = max(1, int(round(mesh.area / spacing**2)))
+    if max_points is not None:
+        count = min(count, int(max_points))
+    points, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.ascontiguousarray(points, dtype=np.float32)
+
+
+def _cache_dir(mesh_path: Path) -> Path:
+    here = mesh_path.parent / ".nbpcache"
+    try:
+        here.mkdir(exist_ok=True)
+        if os.access(here, os.W_OK):
+            return here
+    except OSError:
+        pass
+    home = Path(os.environ.get("NBP_CACHE", Path.home() / ".cache" / "nbp"))
+    home.mkdir(parents=True, exist_ok=True)
+    return home
+
+
+def _read_cache(cache_dir: Path, key: str):
+    f = cache_dir / f"{key}.npz"
+    if not f.exists():
+        return None
+    try:
+        with np.load(f) as d:
+            frame = GridFrame(float(d["x0"]), float(d["z0"]), float(d["cell"]), tuple(int(s) for s in d["reachable"].shape))
+            free = FreeSpace(frame=frame, plane_y=float(d["plane_y"]), geometry_free=d["geometry_free"],
+                             reachable=d["reachable"], obstacles=d["obstacles"])
+            return d["gt_points"], free
+    except Exception:  # a damaged cache is simply rebuilt
+        return None
+
+
+def _write_cache(cache_dir: Path, key: str, gt_points: np.ndarray, free: FreeSpace) -> None:
+    tmp = cache_dir / f"{key}.{os.getpid()}.tmp.npz"
+    np.savez_compressed(tmp, gt_points=gt_points, x0=free.frame.x0, z0=free.frame.z0, cell=free.frame.cell,
+                        plane_y=free.plane_y, geometry_free=free.geometry_free, reachable=free.reachable,
+                        obstacles=free.obstacles)
+    os.replace(tmp, cache_dir / f"{key}.npz")

@@ -1,0 +1,1 @@
+"""Simulator: camera, ray casting, agent motion, the exploration environment."""
