@@ -1,0 +1,44 @@
+"""The policy interface: given what the agent observed, choose the next action.
+
+A policy sees the observations and ``info`` of :class:`nbp.sim.env.ExplorationEnv` (depth frames
+with their poses and world points, the allowed moves around the agent as a local bump sensor,
+and the reconstruction built from its own observations). It never sees the mesh, the ground
+truth or the free-space grid unless it declares ``oracle = True``; then the context carries the
+scene.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from nbp.config import SimConfig
+from nbp.pose import Pose
+
+
+@dataclass
+class EpisodeContext:
+    """What a policy is told when an episode starts."""
+
+    config: SimConfig
+    start: Pose
+    seed: int
+    reconstruction: object = None  # the env's VoxelReconstruction (observations only; read-only)
+    scene: object = None  # the Scene, for oracle policies only
+
+
+class Policy:
+    """Base class. Subclasses set ``name`` and implement :meth:`act`."""
+
+    name = "base"
+    oracle = False
+
+    def reset(self, context: EpisodeContext) -> None:
+        self.context = context
+
+    def act(self, obs: dict, info: dict) -> tuple[int, int]:
+        """Return ``(move, heading)``: move in 0..4 (stay, +X, -X, +Z, -Z), heading in 0..n-1."""
+        raise NotImplementedError
+
+    def planned_path(self) -> list:
+        """Lattice points (world x, z) the policy currently intends to visit (for pictures)."""
+        return []

@@ -1,0 +1,31 @@
+"""Policy names used on the command line -> factories."""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+from nbp.errors import NbpError
+
+#: name -> "module:Class". Imported lazily so that `nbp --help` does not load PyTorch.
+POLICIES = {
+    "random": "nbp.policies.random_walk:RandomPolicy",
+    "fbe": "nbp.policies.fbe:FrontierPolicy",
+    "nbp": "nbp.policies.nbp:NBPPolicy",
+    "nbp-oracle-obstacles": "nbp.policies.nbp:NBPOracleObstaclesPolicy",
+}
+
+
+def policy_names() -> list[str]:
+    return list(POLICIES)
+
+
+def make_policy(name: str, **kwargs):
+    """Instantiate policy ``name``; keyword arguments go to its constructor (e.g. ``checkpoint``)."""
+    if name not in POLICIES:
+        raise NbpError(f"unknown policy {name!r} (choose from {', '.join(POLICIES)})")
+    module, cls = POLICIES[name].split(":")
+    try:
+        factory = getattr(import_module(module), cls)
+    except (ImportError, AttributeError) as exc:
+        raise NbpError(f"policy {name!r} is not available: {exc}") from None
+    return factory(**kwargs)

@@ -1,0 +1,143 @@
+"""The exploration environment: a depth camera agent on a pose lattice in a static mesh.
+
+Gymnasium-shaped: ``obs, info = env.reset(seed)``, ``obs, reward, terminated, truncated, info =
+env.step((move, heading))``. The reward is the coverage gained by the step. A step renders the
+``interp_frames`` in-between frames and the frame at the new pose; the reset renders one frame.
+
+A move that the body cannot sweep (see :func:`nbp.sim.motion.allowed_moves`) is refused: the agent
+stays where it is, still turns to the asked heading (so the step renders frames and counts
+against the budget, like a robot that bumps), and ``info["blocked"]`` is True.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from nbp.config import SimConfig
+from nbp.errors import NbpError
+from nbp.mapping.coverage import CoverageTracker
+from nbp.mapping.reconstruction import VoxelReconstruction
+from nbp.pose import Pose, camera_to_world, interpolate
+from nbp.scenes.scene import Scene
+from nbp.sim.camera import pixel_rays
+from nbp.sim.motion import MOVES, allowed_moves, moved
+from nbp.sim.raycast import RayCaster
+
+
+@dataclass
+class Frame:
+    """One rendered frame. ``depth`` ``(H, W)`` float32 z-depth metres, NaN = no depth;
+    ``cam_to_world`` ``(4, 4)`` float64; ``points`` ``(M, 3)`` float32 world points of the valid
+    pixels (every ``coverage.pixel_stride``-th pixel)."""
+
+    depth: np.ndarray
+    cam_to_world: np.ndarray
+    points: np.ndarray
+
+
+class ExplorationEnv:
+    """Explore ``scene`` with the camera, agent and coverage settings of ``config``."""
+
+    def __init__(self, scene: Scene, config: SimConfig | None = None, raycaster: RayCaster | None = None):
+        self.scene = scene
+        self.config = config or SimConfig()
+        self.raycaster = raycaster or RayCaster(scene.mesh.vertices, scene.mesh.faces, backend=self.config.backend)
+        self.coverage = CoverageTracker(scene.gt_points, self.config.coverage.epsilon)
+        self.reconstruction = VoxelReconstruction(self.config.coverage.recon_voxel)
+        stride = self.config.coverage.pixel_stride
+        self._rays = np.ascontiguousarray(pixel_rays(self.config.camera)[::stride], dtype=np.float32)
+        self.timings = {"render": 0.0, "backproject": 0.0, "coverage": 0.0, "reconstruction": 0.0}
+        self.n_frames = 0
+        self.pose: Pose | None = None
+        self.trajectory: list[Pose] = []
+        self.coverage_curve: list[float] = []
+        self.step_count = 0
+
+    # -- Gymnasium verbs -------------------------------------------------------------------
+    def reset(self, seed: int | None = None, start: Pose | None = None) -> tuple[dict, dict]:
+        """Start an episode at ``start`` or at the scene's first start pose for ``seed``."""
+        agent = self.config.agent
+        if start is None:
+            start = self.scene.start_poses(1, 0 if seed is None else seed, agent.n_headings, agent.move_step)[0]
+        if not self.scene.free.is_free(start.xz[None])[0]:
+            raise NbpError(f"start pose ({start.x:.2f}, {start.z:.2f}) is inside geometry or not reachable")
+        start = Pose(start.x, self.scene.camera_y, start.z, start.heading % agent.n_headings, agent.n_headings)
+        self.coverage.reset()
+        self.reconstruction.reset()
+        self.pose = start
+        self.trajectory = [start]
+        self.step_count = 0
+        frame, new_ids = self._observe(start.position, start.yaw)
+        self.coverage_curve = [self.coverage.fraction]
+        return {"frames": [frame], "pose": start}, self._info(False, [new_ids])
+
+    def step(self, action) -> tuple[dict, float, bool, bool, dict]:
+        """Apply ``(move, heading)`` (or a flat int ``move * n_headings + heading``)."""
+        if self.pose is None:
+            raise RuntimeError("call reset() before step()")
+        if self.step_count >= self.config.max_steps:
+            raise RuntimeError("episode is over (max_steps reached): call reset()")
+        move, heading = self.decode_action(action)
+        step = self.config.agent.move_step
+        blocked = not allowed_moves(self.scene.free, self.pose, step)[move]
+        target = moved(self.pose, 0 if blocked else move, heading, step)
+        before = self.coverage.fraction
+        frames, new_ids = [], []
+        for position, yaw in interpolate(self.pose, target, self.config.agent.interp_frames):
+            frame, ids = self._observe(position, yaw)
+            frames.append(frame)
+            new_ids.append(ids)
+        self.pose = target
+        self.trajectory.append(target)
+        self.step_count += 1
+        self.coverage_curve.append(self.coverage.fraction)
+        reward = self.coverage.fraction - before
+        truncated = self.step_count >= self.config.max_steps
+        return {"frames": frames, "pose": target}, reward, False, truncated, self._info(blocked, new_ids)
+
+    # -- helpers ---------------------------------------------------------------------------
+    def decode_action(self, action) -> tuple[int, int]:
+        n = self.config.agent.n_headings
+        if isinstance(action, (int, np.integer)):
+            move, heading = divmod(int(action), n)
+        else:
+            move, heading = (int(a) for a in action)
+        if not 0 <= move < len(MOVES) or not 0 <= heading < n:
+            raise ValueError(f"action {action!r} out of range: move in 0..{len(MOVES) - 1}, heading in 0..{n - 1}")
+        return move, heading
+
+    def allowed_moves(self, pose: Pose | None = None) -> np.ndarray:
+        """``(5,)`` bool for ``pose`` (default: the current one)."""
+        return allowed_moves(self.scene.free, pose or self.pose, self.config.agent.move_step)
+
+    def _observe(self, position: np.ndarray, yaw: float) -> tuple[Frame, np.ndarray]:
+        t0 = time.perf_counter()
+        m = camera_to_world(position, yaw)
+        depth = self.raycaster.render(m, self.config.camera)
+        t1 = time.perf_counter()
+        d = depth.reshape(-1)[:: self.config.coverage.pixel_stride]
+        ok = np.isfinite(d)
+        points = self._rays[ok] * d[ok, None]
+        points = points @ m[:3, :3].T.astype(np.float32) + m[:3, 3].astype(np.float32)
+        t2 = time.perf_counter()
+        new_ids = self.coverage.update(points)
+        t3 = time.perf_counter()
+        self.reconstruction.add(points)
+        t4 = time.perf_counter()
+        for key, dt in zip(self.timings, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            self.timings[key] += dt
+        self.n_frames += 1
+        return Frame(depth, m, points), new_ids
+
+    def _info(self, blocked: bool, new_ids: list[np.ndarray]) -> dict:
+        return {
+            "coverage": self.coverage.fraction,
+            "step": self.step_count,
+            "blocked": blocked,
+            "allowed_moves": self.allowed_moves(),
+            "newly_covered": np.concatenate(new_ids) if new_ids else np.zeros(0, np.int64),
+            "frame_newly_covered": new_ids,
+        }
