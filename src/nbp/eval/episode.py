@@ -1,0 +1,81 @@
+"""Running one episode of a policy in a scene, and what it returns."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from nbp.eval.metrics import coverage_auc, final_coverage
+from nbp.mapping.coverage import completeness
+from nbp.policies.base import EpisodeContext, Policy
+from nbp.pose import Pose
+from nbp.sim.env import ExplorationEnv
+
+
+@dataclass
+class EpisodeResult:
+    """One row of a benchmark. Coverage values are fractions of ground-truth points."""
+
+    scene: str
+    policy: str
+    trajectory_index: int
+    seed: int
+    epsilon: float
+    steps: int
+    final_coverage: float
+    auc: float
+    comp_ratio: float | None  # share of GT points within 5 cm of the reconstruction (MP3D Comp.%)
+    comp_distance_m: float | None  # mean GT -> reconstruction distance (MP3D Comp.cm, in metres)
+    blocked_moves: int
+    seconds: float
+    start: dict
+    coverage_curve: list = field(default_factory=list)
+    trajectory: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def row(self) -> dict:
+        """The flat columns of the per-episode table (no curve, no trajectory)."""
+        d = self.to_dict()
+        d.pop("coverage_curve")
+        d.pop("trajectory")
+        d.pop("start")
+        return d
+
+
+def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, trajectory_index: int = 0,
+                progress: bool = False, completeness_metrics: bool = True) -> EpisodeResult:
+    """Run ``policy`` from ``start`` for ``env.config.max_steps`` steps."""
+    t0 = time.perf_counter()
+    obs, info = env.reset(start=start)
+    policy.reset(EpisodeContext(config=env.config, start=env.pose, seed=seed, reconstruction=env.reconstruction,
+                                scene=env.scene if policy.oracle else None))
+    blocked = 0
+    bar = tqdm(total=env.config.max_steps, desc=f"{policy.name} {env.scene.name}", disable=not progress,
+               unit="step", leave=False)
+    truncated = False
+    while not truncated:
+        action = policy.act(obs, info)
+        obs, _, _, truncated, info = env.step(action)
+        blocked += int(info["blocked"])
+        bar.update(1)
+        bar.set_postfix(coverage=f"{info['coverage']:.3f}")
+    bar.close()
+    budget = env.config.max_steps
+    comp_ratio = comp_dist = None
+    if completeness_metrics:
+        comp_ratio, comp_dist = completeness(env.scene.gt_points, env.reconstruction.points, 0.05)
+        comp_ratio, comp_dist = float(comp_ratio), float(comp_dist)
+    return EpisodeResult(
+        scene=env.scene.name, policy=policy.name, trajectory_index=trajectory_index, seed=seed,
+        epsilon=env.config.coverage.epsilon, steps=env.step_count,
+        final_coverage=final_coverage(env.coverage_curve, budget), auc=coverage_auc(env.coverage_curve, budget),
+        comp_ratio=comp_ratio, comp_distance_m=comp_dist, blocked_moves=blocked,
+        seconds=time.perf_counter() - t0, start=start.to_dict(),
+        coverage_curve=[float(c) for c in env.coverage_curve],
+        trajectory=[[p.x, p.z, p.heading] for p in env.trajectory],
+    )

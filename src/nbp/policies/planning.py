@@ -1,0 +1,84 @@
+"""Shortest paths on the agent's pose lattice over a 2D traversability grid (scipy's Dijkstra)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from nbp.scenes.freespace import GridFrame
+
+
+class Lattice:
+    """A square lattice of ``(2 * half + 1)^2`` points spaced ``step`` around ``origin_xz``.
+
+    Node ``(a, b)`` (flat id ``a * side + b``) sits at world ``origin + ((b - half), (a - half)) * step``,
+    so rows follow Z and columns X as everywhere in nbp.
+    """
+
+    def __init__(self, origin_xz: np.ndarray, step: float, half: int):
+        self.origin = np.asarray(origin_xz, dtype=np.float64)
+        self.step = float(step)
+        self.half = int(half)
+        self.side = 2 * self.half + 1
+        a, b = np.meshgrid(np.arange(self.side), np.arange(self.side), indexing="ij")
+        self.xz = np.stack([self.origin[0] + (b.ravel() - self.half) * step,
+                            self.origin[1] + (a.ravel() - self.half) * step], axis=1)
+
+    def node_of(self, xz: np.ndarray) -> int:
+        """Flat id of the lattice node nearest to world ``xz`` (clipped to the lattice)."""
+        b = int(np.clip(np.round((xz[0] - self.origin[0]) / self.step) + self.half, 0, self.side - 1))
+        a = int(np.clip(np.round((xz[1] - self.origin[1]) / self.step) + self.half, 0, self.side - 1))
+        return a * self.side + b
+
+    def graph(self, clear: np.ndarray, frame: GridFrame, blocked_edges: set | None = None) -> csr_matrix:
+        """4-connected graph whose edges are the moves whose straight segment crosses only
+        ``clear`` cells (``(nz, nx)`` bool on ``frame``). Edge weights are metres."""
+        side = self.side
+        ids = np.arange(side * side).reshape(side, side)
+        n_samples = max(2, int(np.ceil(self.step / (0.5 * frame.cell))) + 1)
+        t = np.linspace(0.0, 1.0, n_samples)
+        rows, cols = [], []
+        x_min, x_max, z_min, z_max = frame.extent()
+        node_in = ((self.xz[:, 0] >= x_min) & (self.xz[:, 0] < x_max) & (self.xz[:, 1] >= z_min)
+                   & (self.xz[:, 1] < z_max))
+        for a_ids, b_ids in ((ids[:, :-1], ids[:, 1:]), (ids[:-1, :], ids[1:, :])):
+            a_ids, b_ids = a_ids.ravel(), b_ids.ravel()
+            both = node_in[a_ids] & node_in[b_ids]
+            a_ids, b_ids = a_ids[both], b_ids[both]
+            pa, pb = self.xz[a_ids], self.xz[b_ids]
+            pts = pa[:, None, :] + t[None, :, None] * (pb - pa)[:, None, :]
+            idx = frame.to_index(pts)
+            inside = frame.inside(idx)
+            ok_cell = np.zeros(inside.shape, dtype=bool)
+            ok_cell[inside] = clear[idx[inside][:, 0], idx[inside][:, 1]]
+            ok = ok_cell.all(axis=1)
+            rows.append(a_ids[ok])
+            cols.append(b_ids[ok])
+        r = np.concatenate(rows)
+        c = np.concatenate(cols)
+        if blocked_edges:
+            keep = np.array([(int(i), int(j)) not in blocked_edges and (int(j), int(i)) not in blocked_edges
+                             for i, j in zip(r, c)], dtype=bool)
+            r, c = r[keep], c[keep]
+        w = np.full(len(r), self.step)
+        n = side * side
+        return csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
+
+
+def shortest_paths(graph: csr_matrix, source: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distances ``(n,)`` (inf where unreachable) and predecessors from ``source``."""
+    dist, pred = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+    return dist, pred
+
+
+def path_to(pred: np.ndarray, source: int, target: int) -> list[int]:
+    """Node ids from ``source`` to ``target`` (both included); empty if unreachable."""
+    if target == source:
+        return [source]
+    if pred[target] < 0:
+        return []
+    path = [target]
+    while path[-1] != source:
+        path.append(int(pred[path[-1]]))
+    return path[::-1]
