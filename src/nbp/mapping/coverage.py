@@ -1,0 +1,714 @@
+"""Exact, incremental surface coverage: which ground-truth points have a reconstructed point within
+``epsilon``.
+
+A ground-truth (GT) point ``g`` is covered by a reconstructed point ``p`` when
+
+    (g.x - p.x)**2 + (g.y - p.y)**2 + (g.z - p.z)**2 <= epsilon**2
+
+computed in float64 from the float32 coordinates, in that order. This one test is used everywhere
+(tracker, tests, brute-force references), so borderline points never differ between methods.
+
+Design (see docs/coverage.md): GT points are binned into cubic cells of side ``epsilon * (1 + 1e-6)``
+(a hair larger than epsilon, so a covering pair is always in the same or a neighbouring cell despite
+rounding). Cells are grouped into 4x4x4 bricks; each occupied brick has a 64-bit mask of occupied
+cells and a 64-bit mask of cells that still hold uncovered points, and is found through an
+open-addressing hash of brick keys. GT points are stored sorted by (brick, cell). Per frame, the
+frame's points are grouped by brick and cell (counting sort); for each frame brick the cell mask is
+dilated by one cell into the 27 neighbouring bricks with bit operations and ANDed with their
+"still uncovered" masks, so fully covered cells cost nothing. Only the uncovered GT points of the
+surviving cells are tested, against the frame points of the adjacent frame cells (box reject per
+frame cell, stop at the first hit). The cost of a frame therefore depends on the frame, not on the
+size of the reconstruction or of the map.
+
+Only finite points may be passed; non-finite frame points are ignored (dropped), non-finite GT points
+are rejected with :class:`nbp.errors.NbpError`.
+
+Threads: the per-frame kernel uses numba ``prange`` over chunks of frame bricks; set the thread
+count with ``numba.set_num_threads`` (or ``NUMBA_NUM_THREADS``). The first call in a fresh process
+compiles or loads the cached kernels (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from nbp.errors import NbpError
+
+__all__ = ["CoverageTracker", "completeness", "brute_force_covered"]
+
+# uint64 constants: numba keeps module-level numpy scalars typed, which avoids uint64/int64 mixing
+# (that silently promotes to float64).
+_U0 = np.uint64(0)
+_U1 = np.uint64(1)
+_S1 = np.uint64(1)
+_S2 = np.uint64(2)
+_S3 = np.uint64(3)
+_S4 = np.uint64(4)
+_S12 = np.uint64(12)
+_S16 = np.uint64(16)
+_S48 = np.uint64(48)
+_S56 = np.uint64(56)
+# Cell bit = lx + 4 * ly + 16 * lz inside a brick.
+_XLO = np.uint64(0x1111111111111111)  # lx == 0
+_XHI = np.uint64(0x8888888888888888)  # lx == 3
+_YLO = np.uint64(0x000F000F000F000F)  # ly == 0
+_YHI = np.uint64(0xF000F000F000F000)  # ly == 3
+_M1 = np.uint64(0x5555555555555555)
+_M2 = np.uint64(0x3333333333333333)
+_M4 = np.uint64(0x0F0F0F0F0F0F0F0F)
+_H01 = np.uint64(0x0101010101010101)
+_HASH_MUL = np.int64(-7046029254386353131)  # 0x9E3779B97F4A7C15 as int64 (wrapping multiply)
+_REL_PAD = 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# bit helpers
+
+
+@njit(cache=True, inline="always")
+def _popcount(x):
+    x = x - ((x >> _S1) & _M1)
+    x = (x & _M2) + ((x >> _S2) & _M2)
+    x = (x + (x >> _S4)) & _M4
+    return np.int64((x * _H01) >> _S56)
+
+
+@njit(cache=True, inline="always")
+def _spill_x(m, d):
+    if d == 0:
+        return m | ((m & ~_XHI) << _S1) | ((m & ~_XLO) >> _S1)
+    if d > 0:
+        return (m & _XHI) >> _S3
+    return (m & _XLO) << _S3
+
+
+@njit(cache=True, inline="always")
+def _spill_y(m, d):
+    if d == 0:
+        return m | ((m & ~_YHI) << _S4) | ((m & ~_YLO) >> _S4)
+    if d > 0:
+        return (m & _YHI) >> _S12
+    return (m & _YLO) << _S12
+
+
+@njit(cache=True, inline="always")
+def _spill_z(m, d):
+    if d == 0:
+        return m | (m << _S16) | (m >> _S16)
+    if d > 0:
+        return m >> _S48
+    return m << _S48
+
+
+@njit(cache=True, inline="always")
+def _hash_slot(key, mask):
+    h = key * _HASH_MUL
+    h = h ^ (h >> 29)
+    return h & mask
+
+
+@njit(cache=True, inline="always")
+def _lookup(tkey, tval, tmask, key):
+    s = _hash_slot(key, tmask)
+    while True:
+        k = tkey[s]
+        if k == key:
+            return tval[s]
+        if k == -1:
+            return -1
+        s = (s + 1) & tmask
+
+
+# --------------------------------------------------------------------------------------------
+# build
+
+
+@njit(cache=True, parallel=True)
+def _gt_keys(pts, ox, oy, oz, c, nbx, nby, out):
+    """Sort key brick * 64 + bit of every GT point (pts: flat float32 xyz)."""
+    n = pts.shape[0] // 3
+    for i in prange(n):
+        ix = np.int64(np.floor((np.float64(pts[3 * i]) - ox) / c))
+        iy = np.int64(np.floor((np.float64(pts[3 * i + 1]) - oy) / c))
+        iz = np.int64(np.floor((np.float64(pts[3 * i + 2]) - oz) / c))
+        bk = (ix >> 2) + nbx * ((iy >> 2) + nby * (iz >> 2))
+        bit = (ix & 3) + 4 * (iy & 3) + 16 * (iz & 3)
+        out[i] = bk * 64 + bit
+
+
+@njit(cache=True)
+def _build_cells(skeys):
+    n = skeys.shape[0]
+    ncell = 0
+    nbrick = 0
+    prev_c = np.int64(-1)
+    prev_b = np.int64(-1)
+    for i in range(n):
+        k = skeys[i]
+        if k != prev_c:
+            ncell += 1
+            prev_c = k
+            b = k >> 6
+            if b != prev_b:
+                nbrick += 1
+                prev_b = b
+    cell_start = np.empty(ncell + 1, np.int32)
+    cell_brick = np.empty(ncell, np.int32)
+    cell_bit = np.empty(ncell, np.uint8)
+    brick_key = np.empty(nbrick, np.int64)
+    brick_occ = np.zeros(nbrick, np.uint64)
+    brick_base = np.empty(nbrick, np.int32)
+    ci = -1
+    bi = -1
+    prev_c = np.int64(-1)
+    prev_b = np.int64(-1)
+    for i in range(n):
+        k = skeys[i]
+        if k != prev_c:
+            ci += 1
+            prev_c = k
+            b = k >> 6
+            if b != prev_b:
+                bi += 1
+                prev_b = b
+                brick_key[bi] = b
+                brick_base[bi] = ci
+            bit = k & 63
+            cell_start[ci] = i
+            cell_brick[ci] = bi
+            cell_bit[ci] = bit
+            brick_occ[bi] |= _U1 << np.uint64(bit)
+    cell_start[ncell] = n
+    return cell_start, cell_brick, cell_bit, brick_key, brick_occ, brick_base
+
+
+@njit(cache=True)
+def _hash_build(keys, tsize):
+    tkey = np.full(tsize, -1, np.int64)
+    tval = np.empty(tsize, np.int32)
+    tmask = np.int64(tsize - 1)
+    for i in range(keys.shape[0]):
+        s = _hash_slot(keys[i], tmask)
+        while tkey[s] != -1:
+            s = (s + 1) & tmask
+        tkey[s] = keys[i]
+        tval[s] = i
+    return tkey, tval
+
+
+# --------------------------------------------------------------------------------------------
+# per frame
+
+
+@njit(cache=True)
+def _frame_group(pts, ox, oy, oz, c, nx, ny, nz, nbx, nby, ftkey, ftval, lb_key, lb_mask, lb_slot,
+                 pt_lb, pt_bit):
+    """Group frame points by brick: local brick id per point (-1: dropped), brick keys and cell
+    masks. Returns the number of local bricks. The frame hash (ftkey) is left with the bricks in it;
+    _frame_sort clears it."""
+    m = pts.shape[0] // 3
+    tmask = np.int64(ftkey.shape[0] - 1)
+    nlb = 0
+    prev = np.int64(-1)
+    cur = -1
+    for i in range(m):
+        x = np.float64(pts[3 * i])
+        y = np.float64(pts[3 * i + 1])
+        z = np.float64(pts[3 * i + 2])
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            pt_lb[i] = -1
+            continue
+        fx = np.floor((x - ox) / c)
+        fy = np.floor((y - oy) / c)
+        fz = np.floor((z - oz) / c)
+        # Outside the padded grid no GT cell is a neighbour.
+        if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx >= nx or fy >= ny or fz >= nz:
+            pt_lb[i] = -1
+            continue
+        ix = np.int64(fx)
+        iy = np.int64(fy)
+        iz = np.int64(fz)
+        bk = (ix >> 2) + nbx * ((iy >> 2) + nby * (iz >> 2))
+        bit = (ix & 3) + 4 * (iy & 3) + 16 * (iz & 3)
+        if bk != prev:
+            prev = bk
+            s = _hash_slot(bk, tmask)
+            while True:
+                k = ftkey[s]
+                if k == bk:
+                    cur = ftval[s]
+                    break
+                if k == -1:
+                    cur = nlb
+                    ftkey[s] = bk
+                    ftval[s] = cur
+                    lb_key[cur] = bk
+                    lb_mask[cur] = _U0
+                    lb_slot[cur] = s
+                    nlb += 1
+                    break
+                s = (s + 1) & tmask
+        pt_lb[i] = cur
+        pt_bit[i] = bit
+        lb_mask[cur] |= _U1 << np.uint64(bit)
+    return nlb
+
+
+@njit(cache=True)
+def _frame_sort(pts, nlb, pt_lb, pt_bit, ftkey, lb_slot, fstart, fcur, fpts, fbox):
+    """Counting sort of the frame points by (local brick, cell); per frame cell the points' box."""
+    m = pts.shape[0] // 3
+    for lb in range(nlb):
+        ftkey[lb_slot[lb]] = -1
+    ns = nlb * 64
+    for j in range(ns + 1):
+        fstart[j] = 0
+    for i in range(m):
+        lb = pt_lb[i]
+        if lb >= 0:
+            fstart[lb * 64 + pt_bit[i] + 1] += 1
+    for j in range(ns):
+        fstart[j + 1] += fstart[j]
+    for j in range(ns):
+        fcur[j] = fstart[j]
+    for i in range(m):
+        lb = pt_lb[i]
+        if lb < 0:
+            continue
+        slot = lb * 64 + pt_bit[i]
+        q = fcur[slot]
+        fcur[slot] = q + 1
+        x = pts[3 * i]
+        y = pts[3 * i + 1]
+        z = pts[3 * i + 2]
+        fpts[3 * q] = x
+        fpts[3 * q + 1] = y
+        fpts[3 * q + 2] = z
+        if q == fstart[slot]:
+            fbox[6 * slot] = x
+            fbox[6 * slot + 1] = y
+            fbox[6 * slot + 2] = z
+            fbox[6 * slot + 3] = x
+            fbox[6 * slot + 4] = y
+            fbox[6 * slot + 5] = z
+        else:
+            fbox[6 * slot] = min(fbox[6 * slot], x)
+            fbox[6 * slot + 1] = min(fbox[6 * slot + 1], y)
+            fbox[6 * slot + 2] = min(fbox[6 * slot + 2], z)
+            fbox[6 * slot + 3] = max(fbox[6 * slot + 3], x)
+            fbox[6 * slot + 4] = max(fbox[6 * slot + 4], y)
+            fbox[6 * slot + 5] = max(fbox[6 * slot + 5], z)
+
+
+@njit(cache=True, inline="always")
+def _box_d2(gx, gy, gz, fbox, o):
+    """Squared distance (float64) from a point to a frame cell's box: a lower bound of the exact
+    test for every point in the box (monotone rounding)."""
+    d2 = 0.0
+    lo = np.float64(fbox[o])
+    hi = np.float64(fbox[o + 3])
+    if gx < lo:
+        t = lo - gx
+        d2 += t * t
+    elif gx > hi:
+        t = gx - hi
+        d2 += t * t
+    lo = np.float64(fbox[o + 1])
+    hi = np.float64(fbox[o + 4])
+    if gy < lo:
+        t = lo - gy
+        d2 += t * t
+    elif gy > hi:
+        t = gy - hi
+        d2 += t * t
+    lo = np.float64(fbox[o + 2])
+    hi = np.float64(fbox[o + 5])
+    if gz < lo:
+        t = lo - gz
+        d2 += t * t
+    elif gz > hi:
+        t = gz - hi
+        d2 += t * t
+    return d2
+
+
+@njit(cache=True)
+def _do_brick(b, lb_key, lb_mask, fstart, fpts, fbox, gpts, cell_start, cell_unc, tkey, tval, tmask,
+              brick_occ, brick_unc, brick_base, claim, nbx, nby, nbz, eps2, buf, base, n, cap):
+    """Test the uncovered GT points near frame brick b. Appends (sorted GT id, cell id) pairs to
+    buf from position n; returns the new n, or -(n + 1) when the buffer could overflow (the brick
+    must then be redone: what was appended so far stays valid)."""
+    bkey = lb_key[b]
+    nbxy = nbx * nby
+    bz = bkey // nbxy
+    r = bkey - bz * nbxy
+    by = r // nbx
+    bx = r - by * nbx
+    m = lb_mask[b]
+    fb0 = b * 64
+    for dx in range(-1, 2):
+        mx = _spill_x(m, dx)
+        if mx == _U0:
+            continue
+        qx = bx + dx
+        if qx < 0 or qx >= nbx:
+            continue
+        for dy in range(-1, 2):
+            mxy = _spill_y(mx, dy)
+            if mxy == _U0:
+                continue
+            qy = by + dy
+            if qy < 0 or qy >= nby:
+                continue
+            for dz in range(-1, 2):
+                dm = _spill_z(mxy, dz)
+                if dm == _U0:
+                    continue
+                qz = bz + dz
+                if qz < 0 or qz >= nbz:
+                    continue
+                gb = _lookup(tkey, tval, tmask, qx + nbx * (qy + nby * qz))
+                if gb < 0:
+                    continue
+                cand = dm & brick_unc[gb]
+                occ = brick_occ[gb]
+                while cand != _U0:
+                    low = cand & (~cand + _U1)
+                    cand ^= low
+                    bit = _popcount(low - _U1)
+                    gc = np.int64(brick_base[gb]) + _popcount(occ & (low - _U1))
+                    u = cell_unc[gc]
+                    if u == 0:
+                        continue
+                    if cap - n < u:
+                        return -(n + 1)
+                    # GT cell in the frame brick's local cell coordinates (-4..7).
+                    gx = (bit & 3) + 4 * dx
+                    gy = ((bit >> 2) & 3) + 4 * dy
+                    gz = (bit >> 4) + 4 * dz
+                    x0 = max(gx - 1, 0)
+                    x1 = min(gx + 1, 3)
+                    y0 = max(gy - 1, 0)
+                    y1 = min(gy + 1, 3)
+                    z0 = max(gz - 1, 0)
+                    z1 = min(gz + 1, 3)
+                    for s in range(cell_start[gc], cell_start[gc + 1]):
+                        if claim[s] != 0:
+                            continue
+                        px = np.float64(gpts[3 * s])
+                        py = np.float64(gpts[3 * s + 1])
+                        pz = np.float64(gpts[3 * s + 2])
+                        hit = False
+                        for fz in range(z0, z1 + 1):
+                            for fy in range(y0, y1 + 1):
+                                for fx in range(x0, x1 + 1):
+                                    fb = fx + 4 * fy + 16 * fz
+                                    if (m >> np.uint64(fb)) & _U1 == _U0:
+                                        continue
+                                    slot = fb0 + fb
+                                    if _box_d2(px, py, pz, fbox, 6 * slot) > eps2:
+                                        continue
+                                    for q in range(fstart[slot], fstart[slot + 1]):
+                                        ex = px - np.float64(fpts[3 * q])
+                                        ey = py - np.float64(fpts[3 * q + 1])
+                                        ez = pz - np.float64(fpts[3 * q + 2])
+                                        if ex * ex + ey * ey + ez * ez <= eps2:
+                                            hit = True
+                                            break
+                                    if hit:
+                                        break
+                                if hit:
+                                    break
+                            if hit:
+                                break
+                        if hit:
+                            claim[s] = 1
+                            buf[2 * (base + n)] = s
+                            buf[2 * (base + n) + 1] = gc
+                            n += 1
+    return n
+
+
+@njit(cache=True, parallel=True)
+def _cover(chunk_hi, resume, fill, buf, cap, lb_key, lb_mask, fstart, fpts, fbox, gpts, cell_start,
+           cell_unc, tkey, tval, tmask, brick_occ, brick_unc, brick_base, claim, nbx, nby, nbz, eps2):
+    nch = chunk_hi.shape[0]
+    for ch in prange(nch):
+        n = fill[ch]
+        b = resume[ch]
+        hi = chunk_hi[ch]
+        while b < hi:
+            r = _do_brick(b, lb_key, lb_mask, fstart, fpts, fbox, gpts, cell_start, cell_unc, tkey,
+                          tval, tmask, brick_occ, brick_unc, brick_base, claim, nbx, nby, nbz, eps2,
+                          buf, ch * cap, n, cap)
+            if r < 0:
+                n = -r - 1
+                break
+            n = r
+            b += 1
+        resume[ch] = b
+        fill[ch] = n
+
+
+@njit(cache=True)
+def _merge(fill, buf, cap, claim, perm, covered, cell_unc, cell_brick, cell_bit, brick_unc, out, o):
+    """Commit the claimed ids chunk by chunk (serial: de-duplicates and keeps counts exact)."""
+    for ch in range(fill.shape[0]):
+        base = ch * cap
+        for i in range(fill[ch]):
+            s = buf[2 * (base + i)]
+            if claim[s] != 1:
+                continue
+            claim[s] = 2
+            g = perm[s]
+            covered[g] = True
+            out[o] = g
+            o += 1
+            gc = buf[2 * (base + i) + 1]
+            u = cell_unc[gc] - 1
+            cell_unc[gc] = u
+            if u == 0:
+                brick_unc[cell_brick[gc]] &= ~(_U1 << np.uint64(cell_bit[gc]))
+        fill[ch] = 0
+    return o
+
+
+@njit(cache=True)
+def _diff_i32(a, out):
+    for i in range(out.shape[0]):
+        out[i] = a[i + 1] - a[i]
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _pow2_at_least(n: int) -> int:
+    return 1 << max(10, int(n - 1).bit_length())
+
+
+def _as_points(points, what: str) -> np.ndarray:
+    a = np.asarray(points)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise NbpError(f"{what}: expected an (N, 3) array of points, got shape {a.shape}")
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+class CoverageTracker:
+    """Incremental exact coverage of ground-truth surface points.
+
+    ``gt_points``: ``(N, 3)`` float32 metres, finite. ``epsilon``: coverage radius in metres.
+    :meth:`update` takes a frame's reconstructed points ``(M, 3)`` float32 metres (finite; non-finite
+    rows are ignored) and returns the int64 ids (indices into ``gt_points``) that this frame covered
+    for the first time, each id reported once over the episode (order unspecified).
+    """
+
+    def __init__(self, gt_points: np.ndarray, epsilon: float):
+        gt = _as_points(gt_points, "CoverageTracker gt_points")
+        if not np.isfinite(epsilon) or epsilon <= 0:
+            raise NbpError(f"CoverageTracker: epsilon must be positive, got {epsilon}")
+        if not np.all(np.isfinite(gt)):
+            raise NbpError("CoverageTracker: gt_points contain non-finite values")
+        if gt.shape[0] >= 2**31 - 1:
+            raise NbpError("CoverageTracker: at most 2**31 - 2 ground-truth points")
+        self.epsilon = float(epsilon)
+        self._eps2 = float(epsilon) * float(epsilon)
+        self._c = float(epsilon) * (1.0 + _REL_PAD)
+        n = gt.shape[0]
+        self._n = n
+        c = self._c
+        if n:
+            lo = gt.min(axis=0).astype(np.float64)
+            hi = gt.max(axis=0).astype(np.float64)
+        else:
+            lo = hi = np.zeros(3)
+        # One empty cell of margin below the GT, at least one above: frame points outside
+        # [0, dims) have no GT cell among their neighbours.
+        self._origin = lo - c
+        dims = np.floor((hi - self._origin) / c).astype(np.int64) + 2
+        self._dims = dims
+        nb = (dims + 3) // 4
+        self._nb = nb
+        if int(nb[0]) * int(nb[1]) * int(nb[2]) * 64 >= 2**62:
+            raise NbpError("CoverageTracker: map too large for this epsilon")
+        ox, oy, oz = (float(v) for v in self._origin)
+        keys = np.empty(n, np.int64)
+        _gt_keys(gt.reshape(-1), ox, oy, oz, c, int(nb[0]), int(nb[1]), keys)
+        perm = np.argsort(keys, kind="stable")
+        skeys = keys[perm]
+        del keys
+        self._perm = perm.astype(np.int32)
+        del perm
+        self._gpts = np.ascontiguousarray(gt[self._perm]).reshape(-1)
+        (self._cell_start, self._cell_brick, self._cell_bit, self._brick_key, self._brick_occ,
+         self._brick_base) = _build_cells(skeys)
+        del skeys
+        tsize = _pow2_at_least(2 * len(self._brick_key))
+        self._tkey, self._tval = _hash_build(self._brick_key, tsize)
+        self._tmask = tsize - 1
+        self._cell_unc = np.empty(len(self._cell_bit), np.int32)
+        max_cell = int(np.max(np.diff(self._cell_start))) if n else 0
+        self._cap = max(4096, 2 * max_cell)
+        self._claim = np.zeros(n, np.uint8)
+        self._covered = np.zeros(n, bool)
+        self._brick_unc = np.empty_like(self._brick_occ)
+        self._frame_cap = 0
+        self.reset()
+
+    # -- state ---------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget all coverage (start of an episode)."""
+        self._claim[:] = 0
+        self._covered[:] = False
+        _diff_i32(self._cell_start, self._cell_unc)
+        self._brick_unc[:] = self._brick_occ
+        self._n_covered = 0
+
+    @property
+    def covered(self) -> np.ndarray:
+        """``(N,)`` bool: GT points covered so far (a read-only view)."""
+        v = self._covered.view()
+        v.flags.writeable = False
+        return v
+
+    @property
+    def n_covered(self) -> int:
+        return self._n_covered
+
+    @property
+    def n_points(self) -> int:
+        return self._n
+
+    @property
+    def fraction(self) -> float:
+        """Share of GT points covered, in [0, 1] (0 for an empty GT set)."""
+        return self._n_covered / self._n if self._n else 0.0
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the tracker's arrays (GT copy, index, state, frame scratch)."""
+        return int(sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray)))
+
+    # -- frames --------------------------------------------------------------------------------
+    def _ensure_frame(self, m: int) -> None:
+        if m <= self._frame_cap:
+            return
+        cap = max(m, 2 * self._frame_cap, 1024)
+        self._frame_cap = cap
+        self._ftkey = np.full(_pow2_at_least(2 * cap), -1, np.int64)
+        self._ftval = np.empty(len(self._ftkey), np.int32)
+        self._lb_key = np.empty(cap, np.int64)
+        self._lb_mask = np.empty(cap, np.uint64)
+        self._lb_slot = np.empty(cap, np.int64)
+        self._pt_lb = np.empty(cap, np.int32)
+        self._pt_bit = np.empty(cap, np.int32)
+        self._fpts = np.empty(3 * cap, np.float32)
+        self._fslots = 0
+
+    def _ensure_slots(self, nlb: int) -> None:
+        ns = nlb * 64
+        if ns <= self._fslots:
+            return
+        ns = max(ns, 2 * self._fslots, 64 * 256)
+        self._fslots = ns
+        self._fstart = np.empty(ns + 1, np.int32)
+        self._fcur = np.empty(ns, np.int32)
+        self._fbox = np.empty(6 * ns, np.float32)
+
+    def update(self, points: np.ndarray) -> np.ndarray:
+        """Cover with one frame's points ``(M, 3)`` float32 metres; returns the newly covered GT ids
+        (int64, each reported once per episode)."""
+        pts = _as_points(points, "CoverageTracker.update points")
+        m = pts.shape[0]
+        if m == 0 or self._n == 0 or self._n_covered == self._n:
+            return np.empty(0, np.int64)
+        self._ensure_frame(m)
+        flat = pts.reshape(-1)
+        ox, oy, oz = (float(v) for v in self._origin)
+        nx, ny, nz = (float(v) for v in self._dims)
+        nbx, nby, nbz = (int(v) for v in self._nb)
+        nlb = _frame_group(flat, ox, oy, oz, self._c, nx, ny, nz, nbx, nby, self._ftkey, self._ftval,
+                           self._lb_key, self._lb_mask, self._lb_slot, self._pt_lb, self._pt_bit)
+        if nlb == 0:
+            return np.empty(0, np.int64)
+        self._ensure_slots(nlb)
+        _frame_sort(flat, nlb, self._pt_lb, self._pt_bit, self._ftkey, self._lb_slot, self._fstart,
+                    self._fcur, self._fpts, self._fbox)
+        nch = min(nlb, 8 * numba.get_num_threads())
+        chunk_hi = ((np.arange(1, nch + 1, dtype=np.int64) * nlb) // nch).astype(np.int64)
+        resume = np.zeros(nch, np.int64)
+        resume[1:] = chunk_hi[:-1]
+        fill = np.zeros(nch, np.int64)
+        cap = self._cap
+        if not hasattr(self, "_buf") or len(self._buf) < 2 * nch * cap:
+            self._buf = np.empty(2 * nch * cap, np.int32)
+        outs = []
+        while True:
+            _cover(chunk_hi, resume, fill, self._buf, cap, self._lb_key, self._lb_mask, self._fstart,
+                   self._fpts, self._fbox, self._gpts, self._cell_start, self._cell_unc, self._tkey,
+                   self._tval, self._tmask, self._brick_occ, self._brick_unc, self._brick_base,
+                   self._claim, nbx, nby, nbz, self._eps2)
+            out = np.empty(int(fill.sum()), np.int64)
+            k = _merge(fill, self._buf, cap, self._claim, self._perm, self._covered, self._cell_unc,
+                       self._cell_brick, self._cell_bit, self._brick_unc, out, 0)
+            outs.append(out[:k])
+            if np.all(resume >= chunk_hi):
+                break
+            # A chunk stopped for lack of buffer space: buffers are empty again, carry on
+            # (grow them so that the rest needs fewer rounds).
+            cap *= 2
+            self._cap = cap
+            self._buf = np.empty(2 * nch * cap, np.int32)
+        res = outs[0] if len(outs) == 1 else np.concatenate(outs)
+        self._n_covered += len(res)
+        return res
+
+
+# --------------------------------------------------------------------------------------------
+# references and metrics
+
+
+def brute_force_covered(gt_points: np.ndarray, recon_points: np.ndarray, epsilon: float) -> np.ndarray:
+    """``(N,)`` bool: reference for tests. Candidates from a cKDTree with a padded radius, then the
+    exact float64 test of this module (slow; small inputs)."""
+    from scipy.spatial import cKDTree
+
+    gt = np.asarray(gt_points, np.float32)
+    rc = np.asarray(recon_points, np.float32)
+    rc = rc[np.all(np.isfinite(rc), axis=1)]
+    out = np.zeros(len(gt), bool)
+    if len(gt) == 0 or len(rc) == 0:
+        return out
+    eps2 = float(epsilon) * float(epsilon)
+    tree = cKDTree(rc.astype(np.float64))
+    cands = tree.query_ball_point(gt.astype(np.float64), r=float(epsilon) * (1 + 1e-5) + 1e-9)
+    g64 = gt.astype(np.float64)
+    r64 = rc.astype(np.float64)
+    for i, c in enumerate(cands):
+        if c:
+            d = g64[i] - r64[c]
+            d2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+            out[i] = bool(np.any(d2 <= eps2))
+    return out
+
+
+def completeness(gt_points: np.ndarray, recon_points: np.ndarray, threshold: float = 0.05
+                 ) -> tuple[float, float]:
+    """MP3D completeness metrics.
+
+    Returns ``(comp_ratio, mean_distance_m)``: the share of GT points with a reconstructed point
+    within ``threshold`` metres (Comp. %, as a fraction in [0, 1]) and the mean distance in metres
+    from each GT point to its nearest reconstructed point (Comp. cm, in metres here). An empty
+    reconstruction gives ``(0.0, inf)``. Both inputs ``(N, 3)`` metres, finite.
+    """
+    from scipy.spatial import cKDTree
+
+    gt = _as_points(gt_points, "completeness gt_points")
+    rc = _as_points(recon_points, "completeness recon_points")
+    if len(gt) == 0:
+        raise NbpError("completeness: no ground-truth points")
+    if len(rc) == 0:
+        return 0.0, float("inf")
+    d, _ = cKDTree(rc.astype(np.float64)).query(gt.astype(np.float64), k=1, workers=-1)
+    return float(np.mean(d <= threshold)), float(np.mean(d))
