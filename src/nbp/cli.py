@@ -1,0 +1,241 @@
+"""The ``nbp`` command line. Thin: parses arguments into configs and calls the library."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from pathlib import Path
+
+from nbp import __version__
+from nbp.errors import NbpError
+
+
+def _sim_config(args):
+    from nbp.config import STEP_BUDGETS, parse_overrides, sim_preset
+
+    cfg = sim_preset(args.preset)
+    if getattr(args, "set", None):
+        cfg = parse_overrides(cfg, args.set)
+    if getattr(args, "backend", None):
+        cfg = cfg.replace(backend=args.backend)
+    level = getattr(args, "level", None)
+    if level:
+        if level not in STEP_BUDGETS:
+            raise NbpError(f"unknown level {level!r} (choose from {', '.join(STEP_BUDGETS)})")
+        cfg = cfg.replace(max_steps=STEP_BUDGETS[level])
+    if getattr(args, "steps", None) is not None:
+        if args.steps <= 0:
+            raise NbpError(f"--steps must be positive, got {args.steps}")
+        cfg = cfg.replace(max_steps=args.steps)
+    if getattr(args, "epsilon", None) is not None:
+        if args.epsilon <= 0:
+            raise NbpError(f"--epsilon must be positive, got {args.epsilon}")
+        cfg = cfg.replace(coverage=dataclasses.replace(cfg.coverage, epsilon=args.epsilon))
+    return cfg
+
+
+def _policy_kwargs(args, policies: list[str]) -> dict:
+    kwargs = {}
+    for name in policies:
+        if name.startswith("nbp"):
+            if getattr(args, "checkpoint", None):
+                kwargs[name] = {"checkpoint": args.checkpoint}
+    return kwargs
+
+
+def _add_sim_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="aimdoom", help="simulator preset: aimdoom (456x256, vFOV 60), mp3d "
+                   "(256x256, hFOV 90), tiny (tests) [default: aimdoom]")
+    p.add_argument("--steps", type=int, default=None, help="step budget (default: the level's, else 100)")
+    p.add_argument("--level", default=None, help="take the paper's step budget of this level "
+                   "(simple 100, normal 200, hard 400, insane 500)")
+    p.add_argument("--epsilon", type=float, default=None, help="coverage threshold in metres "
+                   "(aimdoom preset: 0.5, mp3d: 0.05)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any simulator setting, e.g. camera.width=128 or agent.move_step=1.0")
+    p.add_argument("--backend", choices=["auto", "mitsuba", "embree"], default=None, help="ray-casting backend")
+    p.add_argument("--checkpoint", default=None, help="model checkpoint for the nbp policies "
+                   "(default: the shipped one)")
+
+
+# -- commands --------------------------------------------------------------------------------
+def cmd_explore(args) -> int:
+    from nbp.config import STEP_BUDGETS
+    from nbp.eval.episode import run_episode
+    from nbp.io import atomic_write_text, write_json
+    from nbp.policies.registry import make_policy
+    from nbp.scenes.scene import load_scene
+    from nbp.sim.env import ExplorationEnv
+    from nbp.viz.topdown import episode_picture
+
+    sim = _sim_config(args)
+    policy = make_policy(args.policy, **_policy_kwargs(args, [args.policy]).get(args.policy, {}))
+    if args.seed < 0:
+        raise NbpError("--seed must be non-negative")
+    scene = load_scene(args.scene, sim.agent, sim.coverage, up=args.up, scale=args.scale)
+    if args.steps is None and args.level is None and scene.meta.get("level") in STEP_BUDGETS:
+        sim = sim.replace(max_steps=STEP_BUDGETS[scene.meta["level"]])
+    env = ExplorationEnv(scene, sim)
+    start = scene.start_poses(args.start_index + 1, args.seed, sim.agent.n_headings, sim.agent.move_step)[args.start_index]
+    result = run_episode(env, policy, start, seed=args.seed, progress=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", {"sim": sim.to_dict(), "scene": str(args.scene), "policy": args.policy,
+                                     "seed": args.seed, "start_index": args.start_index})
+    write_json(out / "trajectory.json", {"scene": scene.name, "policy": args.policy, "start": result.start,
+                                         "poses": result.trajectory, "final_coverage": result.final_coverage,
+                                         "auc": result.auc, "epsilon": sim.coverage.epsilon})
+    atomic_write_text(out / "coverage.csv", "step,coverage\n" + "".join(
+        f"{i},{c:.6f}\n" for i, c in enumerate(result.coverage_curve)))
+    _write_ply(out / "reconstruction.ply", env.reconstruction.points)
+    episode_picture(scene, result.trajectory, env.coverage.covered.copy(), out / "topdown.png",
+                    title=f"{args.policy} on {scene.name}: coverage {result.final_coverage:.3f}",
+                    n_headings=sim.agent.n_headings)
+    print(f"{args.policy} on {scene.name}: final coverage {result.final_coverage:.3f}, AUC {result.auc:.3f} "
+          f"(epsilon {sim.coverage.epsilon:g} m, {result.steps} steps, {result.seconds:.1f} s); "
+          f"{len(env.reconstruction.points)} points")
+    print(f"results in {out}/ (trajectory.json, coverage.csv, reconstruction.ply, topdown.png)")
+    return 0
+
+
+def _write_ply(path: Path, points) -> None:
+    import numpy as np
+
+    from nbp.io import atomic_write_bytes
+
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"
+              "property float x\nproperty float y\nproperty float z\nend_header\n").encode()
+    atomic_write_bytes(path, header + pts.astype("<f4").tobytes())
+
+
+def cmd_evaluate(args) -> int:
+    from nbp.eval.benchmark import discover_scenes, evaluate
+    from nbp.eval.report import write_reports
+    from nbp.io import write_json
+    from nbp.config import STEP_BUDGETS
+    from nbp.eval.metrics import padded_curve
+    from nbp.scenes.scene import find_mesh, read_meta
+    from nbp.viz.topdown import coverage_plot
+
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
+    if not policies:
+        raise NbpError("--policies is empty")
+    if args.seed < 0:
+        raise NbpError("--seed must be non-negative")
+    root = Path(args.scenes)
+    scenes = discover_scenes(root, args.split)
+    sim = _sim_config(args)
+    if args.steps is None and args.level is None:
+        levels = {read_meta(find_mesh(p)).get("level") for p in scenes}
+        if len(levels) == 1 and next(iter(levels)) in STEP_BUDGETS:
+            sim = sim.replace(max_steps=STEP_BUDGETS[next(iter(levels))])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": args.split, "policies": policies,
+                  "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint}
+    previous = out / "config.json"
+    if previous.exists():
+        old = json.loads(previous.read_text())
+        if {k: v for k, v in old.items() if k != "policies"} != {k: v for k, v in run_config.items() if k != "policies"}:
+            raise NbpError(f"{out} holds results of a different configuration; choose another --out")
+    write_json(previous, run_config)
+    print(f"{len(scenes)} scene(s) x {args.trajectories} start pose(s) x {len(policies)} polic(ies), "
+          f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
+    results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
+                       policy_kwargs=_policy_kwargs(args, policies))
+    table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps)
+    curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
+              for p in policies}
+    coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png",
+                  title=f"{len(scenes)} scene(s), epsilon {sim.coverage.epsilon:g} m")
+    print(table)
+    print(f"results in {out}/ (summary.md/csv/json, episodes.csv/json, coverage.png)")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from nbp.demo import run_demo
+
+    return run_demo(Path(args.out), workers=args.workers)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="nbp", description="Active 3D mapping: explore unseen indoor scenes with a depth camera, "
+        "measure surface coverage, benchmark and train exploration policies.")
+    parser.add_argument("--version", action="version", version=f"nbp {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("explore", help="run one episode of a policy in a scene",
+                       description="Run one episode and write trajectory.json, coverage.csv, "
+                       "reconstruction.ply and topdown.png into --out.")
+    p.add_argument("--scene", required=True, help="mesh file (OBJ/PLY/GLB/STL/OFF) or scene folder")
+    p.add_argument("--policy", default="fbe", help="random, fbe, nbp, nbp-oracle-obstacles [default: fbe]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start pose and the policy [default: 0]")
+    p.add_argument("--start-index", type=int, default=0, help="which of the seed's start poses [default: 0]")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--up", choices=["y", "z"], default=None, help="gravity axis of the mesh file [default: y]")
+    p.add_argument("--scale", type=float, default=None, help="multiply mesh coordinates into metres [default: 1]")
+    _add_sim_options(p)
+    p.set_defaults(handler=cmd_explore)
+
+    p = sub.add_parser("evaluate", help="benchmark policies on a folder of scenes",
+                       description="Every policy from the same start poses on every scene; per-episode "
+                       "rows and a summary table (mean ± std). Resumable: finished episodes are kept.")
+    p.add_argument("--scenes", required=True, help="a scene, or a folder of scenes / a generated dataset")
+    p.add_argument("--split", default=None, help="only scenes of this split (train/test) of a dataset")
+    p.add_argument("--policies", default="random,fbe", help="comma-separated names [default: random,fbe]")
+    p.add_argument("--trajectories", type=int, default=5, help="start poses per scene [default: 5]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start poses [default: 0]")
+    p.add_argument("--out", required=True, help="results folder")
+    p.add_argument("--workers", type=int, default=None, help="worker processes [default: all cores]")
+    _add_sim_options(p)
+    p.set_defaults(handler=cmd_evaluate)
+
+    p = sub.add_parser("dataset", help="generate, import, inspect scene datasets")
+    dsub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")
+    for module in ("nbp.scenes.generator.cli", "nbp.scenes.wad.cli"):
+        try:
+            __import__(module, fromlist=["register"]).register(dsub)
+        except ImportError:
+            pass
+    p.set_defaults(handler=lambda a: (p.print_help(), 2)[1])
+
+    try:
+        from nbp.train.cli import register as register_train
+
+        register_train(sub)
+    except ImportError:
+        pass
+
+    p = sub.add_parser("demo", help="the main job on a built-in default: baselines (and NBP) on a few "
+                       "generated Simple maps, with tables and pictures")
+    p.add_argument("--out", default="results/demo", help="results folder [default: results/demo]")
+    p.add_argument("--workers", type=int, default=None, help="worker processes [default: all cores]")
+    p.set_defaults(handler=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "handler", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.handler(args) or 0)
+    except NbpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished work is kept; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

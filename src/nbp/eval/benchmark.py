@@ -1,0 +1,180 @@
+"""The benchmark: scenes x start poses x policies, in worker processes, resumable.
+
+Layout of a results folder::
+
+    config.json              the resolved simulator config and the command's arguments
+    episodes/<scene>/<policy>__<k>.json   one finished episode (EpisodeResult), written atomically
+    episodes.csv / episodes.json          every finished episode, one row each
+    summary.md / summary.csv / summary.json   mean +- std per policy (and per scene in the JSON)
+    coverage.png             mean coverage over steps per policy
+
+A killed run started again with the same arguments keeps the finished episodes and runs the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from nbp.config import SimConfig
+from nbp.errors import NbpError
+from nbp.io import atomic_write_text
+from nbp.scenes.scene import find_mesh
+
+
+@dataclass(frozen=True)
+class Task:
+    scene_path: str
+    scene_name: str
+    policy: str
+    trajectory_index: int
+    seed: int
+
+
+def discover_scenes(root: str | Path, split: str | None = None) -> list[Path]:
+    """Scene paths under ``root``: a mesh file, a scene folder, or a folder of scene folders
+    (a dataset: ``<level>/<split>/<map>/mesh.obj``; ``split`` keeps only that split)."""
+    root = Path(root)
+    if not root.exists():
+        raise NbpError(f"scenes not found: {root}")
+    if root.is_file():
+        return [root]
+    if any((root / f"mesh{s}").exists() for s in (".obj", ".ply", ".glb", ".stl", ".off")):
+        return [root]
+    found = sorted({p.parent for p in root.rglob("mesh.*") if p.suffix.lower() in
+                    (".obj", ".ply", ".glb", ".gltf", ".stl", ".off") and ".nbpcache" not in p.parts})
+    if split is not None:
+        found = [p for p in found if split in p.relative_to(root).parts]
+    if not found:
+        loose = sorted(p for p in root.iterdir() if p.suffix.lower() in (".obj", ".ply", ".glb", ".stl", ".off"))
+        if loose:
+            return loose
+        raise NbpError(f"no scenes under {root}" + (f" for split {split!r}" if split else ""))
+    return found
+
+
+def scene_key(path: Path, root: Path) -> str:
+    """A readable unique name for a scene below ``root``."""
+    try:
+        rel = path.relative_to(root)
+    except ValueError:
+        rel = Path(path.name)
+    name = "__".join(rel.with_suffix("").parts) if rel.parts else path.stem
+    return name or path.stem
+
+
+def episode_file(out: Path, task: Task) -> Path:
+    return out / "episodes" / task.scene_name / f"{task.policy}__{task.trajectory_index}.json"
+
+
+# -- worker side ------------------------------------------------------------------------------
+_worker_state: dict = {}
+
+
+def _init_worker(sim_dict: dict, policy_kwargs: dict) -> None:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    _worker_state.clear()
+    _worker_state["sim"] = SimConfig.from_dict(sim_dict)
+    _worker_state["policy_kwargs"] = policy_kwargs
+
+
+def _env_for(scene_path: str):
+    from nbp.scenes.scene import load_scene
+    from nbp.sim.env import ExplorationEnv
+
+    cache = _worker_state.setdefault("envs", {})
+    if scene_path not in cache:
+        cache.clear()  # one scene at a time per worker keeps memory flat
+        sim = _worker_state["sim"]
+        scene = load_scene(scene_path, sim.agent, sim.coverage)
+        cache[scene_path] = ExplorationEnv(scene, sim)
+    return cache[scene_path]
+
+
+def run_task(task: Task, out: str) -> dict:
+    """Run one episode and write its JSON; returns the result as a dict."""
+    from nbp.eval.episode import run_episode
+    from nbp.policies.registry import make_policy
+
+    env = _env_for(task.scene_path)
+    sim = _worker_state["sim"]
+    starts = env.scene.start_poses(task.trajectory_index + 1, task.seed, sim.agent.n_headings, sim.agent.move_step)
+    kwargs = _worker_state["policy_kwargs"].get(task.policy, {})
+    policy = make_policy(task.policy, **kwargs)
+    result = run_episode(env, policy, starts[task.trajectory_index], seed=task.seed * 1000 + task.trajectory_index,
+                         trajectory_index=task.trajectory_index)
+    result.scene = task.scene_name
+    d = result.to_dict()
+    atomic_write_text(episode_file(Path(out), task), json.dumps(d))
+    return d
+
+
+def _run_task_safe(args):
+    task, out = args
+    try:
+        return run_task(task, out), None
+    except NbpError as exc:
+        return None, f"{task.scene_name} / {task.policy} #{task.trajectory_index}: {exc}"
+
+
+# -- driver ----------------------------------------------------------------------------------
+def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: int, seed: int, out: Path,
+             sim: SimConfig, workers: int | None = None, policy_kwargs: dict | None = None,
+             progress: bool = True) -> list[dict]:
+    """Run every (scene, start pose, policy) episode not already in ``out``; return all results."""
+    if trajectories <= 0:
+        raise NbpError("--trajectories must be positive")
+    out.mkdir(parents=True, exist_ok=True)
+    policy_kwargs = policy_kwargs or {}
+    for name in policies:  # fail fast on a bad policy name or checkpoint, before any worker starts
+        from nbp.policies.registry import make_policy
+
+        make_policy(name, **policy_kwargs.get(name, {}))
+    tasks = [Task(str(p), scene_key(p, root), pol, k, seed) for p in scenes for k in range(trajectories)
+             for pol in policies]
+    names = [t.scene_name for t in tasks]
+    if len(set(names)) * trajectories * len(policies) != len(tasks):
+        raise NbpError("two scenes map to the same name; give distinct folders")
+    results, todo = [], []
+    for t in tasks:
+        f = episode_file(out, t)
+        if f.exists():
+            try:
+                results.append(json.loads(f.read_text()))
+                continue
+            except json.JSONDecodeError:
+                pass  # a damaged file (should not happen: writes are atomic) is simply redone
+        todo.append(t)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    errors = []
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="episodes", unit="ep", disable=not progress)
+    if todo:
+        if workers == 1:
+            _init_worker(sim.to_dict(), policy_kwargs)
+            iterator = map(_run_task_safe, [(t, str(out)) for t in todo])
+            pool = None
+        else:
+            ctx = mp.get_context("spawn")
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(sim.to_dict(), policy_kwargs))
+            # Group by scene so that each worker loads a scene once.
+            iterator = pool.imap(_run_task_safe, [(t, str(out)) for t in todo], chunksize=1)
+        try:
+            for res, err in iterator:
+                if err:
+                    errors.append(err)
+                else:
+                    results.append(res)
+                    bar.set_postfix(last=f"{res['policy']} {res['final_coverage']:.3f}")
+                bar.update(1)
+        finally:
+            if pool is not None:
+                pool.terminate()
+    bar.close()
+    if errors:
+        raise NbpError(f"{len(errors)} episode(s) failed; first: {errors[0]}")
+    return results
