@@ -1,0 +1,90 @@
+"""Saving and loading model checkpoints.
+
+A checkpoint is one ``torch.save`` file holding only plain types and tensors, so that it loads
+with ``torch.load(..., weights_only=True)``::
+
+    {"format": "nbp-checkpoint", "version": 1, "preset": str, "model_config": dict,
+     "state_dict": {name: tensor}, "loss_state": {name: tensor} (may be empty), "meta": dict}
+
+Every failure (missing file, unreadable or foreign file, another preset than asked, a config
+that does not match the weights) raises :class:`nbp.errors.NbpError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from nbp.errors import NbpError
+from nbp.model.config import ModelConfig
+from nbp.model.network import NbpNet
+
+FORMAT = "nbp-checkpoint"
+VERSION = 1
+
+
+def default_device() -> torch.device:
+    """CUDA when present, else CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def save_checkpoint(path: str | Path, model: NbpNet, loss: torch.nn.Module | None = None,
+                    meta: dict | None = None) -> None:
+    """Write ``model`` (and the loss's learnable weights) atomically to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT, "version": VERSION, "preset": model.cfg.preset, "model_config": model.cfg.to_dict(),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "loss_state": {} if loss is None else {k: v.detach().cpu() for k, v in loss.state_dict().items()},
+        "meta": dict(meta or {}),
+    }
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The raw checkpoint dictionary (validated format), loaded on the CPU with ``weights_only=True``."""
+    path = Path(path)
+    if not path.is_file():
+        raise NbpError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, not a torch file, unsafe pickle...
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise NbpError(f"checkpoint {path} is corrupt or not an nbp checkpoint ({msg[:120]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise NbpError(f"{path} is not an nbp checkpoint")
+    if payload.get("version") != VERSION:
+        raise NbpError(f"checkpoint {path} has format version {payload.get('version')}, expected {VERSION}")
+    for key in ("preset", "model_config", "state_dict"):
+        if key not in payload:
+            raise NbpError(f"checkpoint {path} lacks {key!r}")
+    return payload
+
+
+def load_checkpoint(path: str | Path, preset: str | None = None, config: ModelConfig | None = None,
+                    device: torch.device | str | None = None) -> tuple[NbpNet, dict]:
+    """Load a model in eval mode on ``device`` (default: CUDA when present).
+
+    ``preset``: refuse a checkpoint of another preset. ``config``: build this config instead of
+    the stored one (an error if the weights do not fit it). Returns ``(model, payload)``.
+    """
+    payload = read_checkpoint(path)
+    if preset is not None and payload["preset"] != preset:
+        raise NbpError(f"checkpoint {path} is of preset {payload['preset']!r}, not {preset!r}")
+    try:
+        cfg = config or ModelConfig.from_dict(payload["model_config"])
+    except (TypeError, ValueError) as exc:
+        raise NbpError(f"checkpoint {path} has a bad model config: {exc}") from None
+    model = NbpNet(cfg)
+    try:
+        model.load_state_dict(payload["state_dict"], strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise NbpError(f"checkpoint {path} does not fit the model config ({first[:160]})") from None
+    model.to(device or default_device()).eval()
+    return model, payload

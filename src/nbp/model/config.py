@@ -1,0 +1,204 @@
+"""Sizes and settings of the next-best-path model and of its training, with named presets.
+
+Every resolution in :mod:`nbp.model`, :mod:`nbp.mapping.projection`, :mod:`nbp.policies.nbp` and
+:mod:`nbp.train` comes from these two dataclasses; nothing there is hard-coded.
+
+Presets:
+
+- ``paper``: the sizes of the paper (section 5.1): input 256 x 256 over 40 m, channels
+  64-128-256-512-1024 (bottleneck 16 x 16 x 1024), value map 64 x 64 x 8, obstacle map 256 x 256.
+- ``cpu``: sized so that the Simple training split trains on 2 CPU cores in about 2 hours and a
+  decision takes well under 100 ms on one CPU core (see docs/nbp.md for the measured figures).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from nbp.errors import NbpError
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The network and its input/output geometry.
+
+    ``input_size``: H = W of the encoder input images (pixels). ``extent``: side of the square
+    window centred on the agent that every map covers (metres). ``channels``: output channels of
+    the input block followed by those of the 4 (in general ``len(channels) - 1``) down-sampling
+    blocks. ``value_size`` / ``obstacle_size``: side of the value map / obstacle map (cells);
+    each must be the bottleneck size times a power of two not above the encoder's depth (the
+    decoders up-sample by 2 per block).
+    """
+
+    preset: str = "cpu"
+    input_size: int = 128
+    extent: float = 40.0
+    n_slices: int = 4  # K height slices of point density; + 1 visit-count image
+    slice_margin: float = 0.25  # slices span [y_min + margin, y_max - margin] of the scene bounds (metres)
+    channels: tuple[int, ...] = (8, 16, 32, 64, 128)
+    value_size: int = 32
+    obstacle_size: int = 128
+    n_headings: int = 8
+    norm: str = "batch"  # "batch" or "group" normalisation in the convolution blocks
+    input_transform: str = "log1p"  # applied to point counts / visit counts before the encoder
+    value_scale: float = 100.0  # value-map labels are coverage gain (fraction) x this
+    obstacle_threshold: float = 0.13  # predicted obstacle probability above which a cell blocks
+    observed_penalty: float = 0.0  # goal score -= this x (cell holds observed points near the camera height)
+
+    def __post_init__(self):
+        if self.input_size <= 0 or self.extent <= 0:
+            raise NbpError("model: input_size and extent must be positive")
+        if len(self.channels) < 2 or any(c <= 0 for c in self.channels):
+            raise NbpError(f"model: channels must list at least 2 positive sizes, got {self.channels}")
+        depth = len(self.channels) - 1
+        if self.input_size % (2**depth):
+            raise NbpError(f"model: input_size {self.input_size} is not divisible by 2^{depth} (the encoder depth)")
+        for name in ("value_size", "obstacle_size"):
+            k = self._ups(getattr(self, name))
+            if k is None:
+                raise NbpError(f"model: {name} {getattr(self, name)} must be {self.bottleneck_size} x 2^k "
+                               f"with 0 <= k <= {depth} (bottleneck {self.bottleneck_size} for input {self.input_size})")
+        if self.n_slices < 1 or self.n_headings < 1:
+            raise NbpError("model: n_slices and n_headings must be >= 1")
+        if self.norm not in ("batch", "group"):
+            raise NbpError(f"model: norm must be 'batch' or 'group', got {self.norm!r}")
+        if self.input_transform not in ("log1p", "none"):
+            raise NbpError(f"model: input_transform must be 'log1p' or 'none', got {self.input_transform!r}")
+
+    @property
+    def in_channels(self) -> int:
+        return self.n_slices + 1
+
+    @property
+    def bottleneck_size(self) -> int:
+        return self.input_size // 2 ** (len(self.channels) - 1)
+
+    def _ups(self, size: int) -> int | None:
+        b = self.bottleneck_size
+        for k in range(len(self.channels)):
+            if b * 2**k == size:
+                return k
+        return None
+
+    @property
+    def value_ups(self) -> int:
+        """Number of up-sampling blocks of the coverage-gain decoder."""
+        return self._ups(self.value_size)
+
+    @property
+    def obstacle_ups(self) -> int:
+        """Number of up-sampling blocks of the obstacle decoder."""
+        return self._ups(self.obstacle_size)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["channels"] = list(self.channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        if "channels" in d:
+            d["channels"] = tuple(d["channels"])
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise NbpError(f"model config: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Online training (Algorithm 1 of the paper) and the collection policy (section 4.3).
+
+    Batches: ``batch_size`` samples per forward pass, ``accum_steps`` passes per optimiser step
+    (effective batch ``batch_size * accum_steps``; paper 56 x 8 = 448).
+    """
+
+    iterations: int = 15  # N
+    easy_iterations: int = 1  # N_e: these drop samples from the first ``easy_skip_steps`` steps
+    easy_skip_steps: int = 10
+    trajectories_first: int = 2  # S_n during the first N_e iterations
+    trajectories: int = 1  # S_n afterwards
+    episode_steps: int = 100
+    stop_coverage: float = 0.95  # a training trajectory stops early above this coverage
+    epochs: int = 1  # E
+    batch_size: int = 56
+    accum_steps: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    lr_factor: float = 0.1
+    lr_patience: int = 2
+    early_stop_patience: int = 3  # iterations without validation improvement before stopping
+    min_lr: float = 1e-6
+    val_samples: int = 1000
+    replay_ratio: float = 1.0  # old samples per new sample in an iteration's training set
+    max_train_samples: int | None = None  # cap on new samples per iteration (None = all)
+    beta: float = 0.5  # Boltzmann temperature over the value map (label units)
+    heading_random: float = 0.6  # share of path headings drawn uniformly instead of from the value map
+    workers: int = 2  # collection processes (0 = in the main process)
+    save_every: int = 20  # optimiser steps between resumable training checkpoints
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.iterations < 1 or self.batch_size < 1 or self.accum_steps < 1 or self.epochs < 1:
+            raise NbpError("train: iterations, batch_size, accum_steps and epochs must be >= 1")
+        if not 0 <= self.heading_random <= 1:
+            raise NbpError("train: heading_random must be in [0, 1]")
+        if self.beta <= 0:
+            raise NbpError("train: beta must be positive")
+
+    @property
+    def effective_batch(self) -> int:
+        return self.batch_size * self.accum_steps
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise NbpError(f"train config: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+def _paper() -> tuple[ModelConfig, TrainConfig]:
+    return (ModelConfig(preset="paper", input_size=256, channels=(64, 128, 256, 512, 1024), value_size=64,
+                        obstacle_size=256),
+            TrainConfig())
+
+
+def _cpu() -> tuple[ModelConfig, TrainConfig]:
+    return (ModelConfig(preset="cpu"),
+            TrainConfig(iterations=6, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
+                        val_samples=600, max_train_samples=2500, early_stop_patience=2))
+
+
+def _tiny() -> tuple[ModelConfig, TrainConfig]:
+    # For tests: seconds per iteration on two small scenes.
+    return (ModelConfig(preset="tiny", input_size=32, extent=20.0, channels=(4, 8, 16), value_size=16,
+                        obstacle_size=32),
+            TrainConfig(iterations=2, easy_iterations=1, trajectories_first=1, trajectories=1, episode_steps=12,
+                        batch_size=8, accum_steps=2, val_samples=6, workers=0, save_every=1, lr=3e-3,
+                        weight_decay=0.0))
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+
+
+def preset(name: str) -> tuple[ModelConfig, TrainConfig]:
+    """``(ModelConfig, TrainConfig)`` of a named preset (``paper``, ``cpu``, ``tiny``)."""
+    if name not in PRESETS:
+        raise NbpError(f"unknown model preset {name!r} (choose from {', '.join(PRESETS)})")
+    return PRESETS[name]()
+
+
+def replace(cfg: Any, **changes: Any) -> Any:
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except TypeError as exc:
+        raise NbpError(f"bad setting: {exc}") from None
