@@ -126,13 +126,14 @@ def _lookup(tkey, tval, tmask, key):
 
 
 @njit(cache=True, parallel=True)
-def _gt_keys(pts, ox, oy, oz, c, nbx, nby, out):
-    """Sort key brick * 64 + bit of every GT point (pts: flat float32 xyz)."""
+def _gt_keys(pts, ox, oy, oz, inv, nbx, nby, out):
+    """Sort key brick * 64 + bit of every GT point (pts: flat float32 xyz). The cell formula
+    floor((x - origin) * inv) is the same one the frame kernel uses."""
     n = pts.shape[0] // 3
     for i in prange(n):
-        ix = np.int64(np.floor((np.float64(pts[3 * i]) - ox) / c))
-        iy = np.int64(np.floor((np.float64(pts[3 * i + 1]) - oy) / c))
-        iz = np.int64(np.floor((np.float64(pts[3 * i + 2]) - oz) / c))
+        ix = np.int64(np.floor((np.float64(pts[3 * i]) - ox) * inv))
+        iy = np.int64(np.floor((np.float64(pts[3 * i + 1]) - oy) * inv))
+        iz = np.int64(np.floor((np.float64(pts[3 * i + 2]) - oz) * inv))
         bk = (ix >> 2) + nbx * ((iy >> 2) + nby * (iz >> 2))
         bit = (ix & 3) + 4 * (iy & 3) + 16 * (iz & 3)
         out[i] = bk * 64 + bit
@@ -182,6 +183,21 @@ def _build_cells(skeys):
             brick_occ[bi] |= _U1 << np.uint64(bit)
     cell_start[ncell] = n
     return cell_start, cell_brick, cell_bit, brick_key, brick_occ, brick_base
+
+
+@njit(cache=True, parallel=True)
+def _cell_boxes(gpts, cell_start, out):
+    for c in prange(cell_start.shape[0] - 1):
+        s0 = cell_start[c]
+        for a in range(3):
+            lo = gpts[3 * s0 + a]
+            hi = lo
+            for s in range(s0 + 1, cell_start[c + 1]):
+                v = gpts[3 * s + a]
+                lo = min(lo, v)
+                hi = max(hi, v)
+            out[6 * c + a] = lo
+            out[6 * c + 3 + a] = hi
 
 
 @njit(cache=True)
@@ -452,13 +468,184 @@ def _cover(chunk_hi, resume, fill, buf, cap, lb_key, lb_mask, fstart, fpts, fbox
         fill[ch] = n
 
 
+
+def _neighbour_tables():
+    """For a cell bit b and a neighbouring brick k = (dx+1) + 3 (dy+1) + 9 (dz+1): the mask of cells of
+    brick k that touch cell b (Chebyshev distance <= 1), and per b the list of k with a non-empty mask."""
+    mask = np.zeros(64 * 27, np.uint64)
+    ks = np.zeros(64 * 8, np.int64)
+    cnt = np.zeros(64, np.int64)
+    for b in range(64):
+        lx, ly, lz = b & 3, (b >> 2) & 3, b >> 4
+        for k in range(27):
+            dx, dy, dz = k % 3 - 1, (k // 3) % 3 - 1, k // 9 - 1
+            m = 0
+            for c in range(64):
+                cx, cy, cz = (c & 3) + 4 * dx, ((c >> 2) & 3) + 4 * dy, (c >> 4) + 4 * dz
+                if abs(cx - lx) <= 1 and abs(cy - ly) <= 1 and abs(cz - lz) <= 1:
+                    m |= 1 << c
+            mask[b * 27 + k] = np.uint64(m)
+            if m:
+                ks[b * 8 + cnt[b]] = k
+                cnt[b] += 1
+    return mask, ks, cnt
+
+
+_NBR_MASK, _NBR_K, _NBR_CNT = _neighbour_tables()
+
+
+@njit(cache=True, parallel=True)
+def _cover_points(pts, chunk_hi, resume, fill, buf, cap, ox, oy, oz, inv, nx, ny, nz, nbx, nby, nbz,
+                  nbr_mask, nbr_k, nbr_cnt, gpts, cell_start, cell_unc, cell_box, use_box, tkey, tval,
+                  tmask, brick_occ, brick_unc, brick_base, claim, hint, eps2):
+    """Point by point, in pixel order, over contiguous chunks of the frame (one per prange step).
+
+    For each frame point, the GT cells touching its cell that still hold uncovered points (brick
+    masks) and are not known to be fully claimed this frame (``hint``) have their unclaimed points
+    tested; hits are claimed and appended as (sorted id, cell) pairs to the chunk's buffer. A point
+    whose cell had nothing left to test lets the following points of the same cell be skipped.
+    A chunk that could overflow its buffer stops and records where to resume."""
+    nch = chunk_hi.shape[0]
+    for ch in prange(nch):
+        n = fill[ch]
+        base = ch * cap
+        hi = chunk_hi[ch]
+        cache = np.empty(27, np.int64)
+        prev_brick = np.int64(-1)
+        prev_cell = np.int64(-1)
+        prev_empty = False
+        bx = np.int64(0)
+        by = np.int64(0)
+        bz = np.int64(0)
+        i = resume[ch]
+        stop = False
+        while i < hi:
+            x = np.float64(pts[3 * i])
+            y = np.float64(pts[3 * i + 1])
+            z = np.float64(pts[3 * i + 2])
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                i += 1
+                continue
+            fx = np.floor((x - ox) * inv)
+            fy = np.floor((y - oy) * inv)
+            fz = np.floor((z - oz) * inv)
+            if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx >= nx or fy >= ny or fz >= nz:
+                i += 1
+                continue
+            ix = np.int64(fx)
+            iy = np.int64(fy)
+            iz = np.int64(fz)
+            bit = (ix & 3) + 4 * (iy & 3) + 16 * (iz & 3)
+            bk = (ix >> 2) + nbx * ((iy >> 2) + nby * (iz >> 2))
+            cell = bk * 64 + bit
+            if cell == prev_cell and prev_empty:
+                i += 1
+                continue
+            if bk != prev_brick:
+                prev_brick = bk
+                bx = ix >> 2
+                by = iy >> 2
+                bz = iz >> 2
+                for k in range(27):
+                    cache[k] = -2
+            prev_cell = cell
+            left = False
+            for j in range(nbr_cnt[bit]):
+                k = nbr_k[bit * 8 + j]
+                gb = cache[k]
+                if gb == -2:
+                    qx = bx + (k % 3) - 1
+                    qy = by + ((k // 3) % 3) - 1
+                    qz = bz + (k // 9) - 1
+                    if qx < 0 or qy < 0 or qz < 0 or qx >= nbx or qy >= nby or qz >= nbz:
+                        gb = -1
+                    else:
+                        gb = _lookup(tkey, tval, tmask, qx + nbx * (qy + nby * qz))
+                    cache[k] = gb
+                if gb < 0:
+                    continue
+                cand = nbr_mask[bit * 27 + k] & brick_unc[gb]
+                if cand == _U0:
+                    continue
+                occ = brick_occ[gb]
+                cb = np.int64(brick_base[gb])
+                while cand != _U0:
+                    low = cand & (~cand + _U1)
+                    cand ^= low
+                    gc = cb + _popcount(occ & (low - _U1))
+                    if hint[gc] != 0:
+                        continue
+                    u = cell_unc[gc]
+                    if cap - n < u:
+                        stop = True
+                        break
+                    s0 = cell_start[gc]
+                    s1 = cell_start[gc + 1]
+                    if use_box:
+                        # Box reject / box accept on the cell's tight box: exact, as the rounding
+                        # of the float64 test is monotone.
+                        o = 6 * gc
+                        lo_d = 0.0
+                        far = 0.0
+                        for a in range(3):
+                            q = x if a == 0 else (y if a == 1 else z)
+                            lo_a = np.float64(cell_box[o + a])
+                            hi_a = np.float64(cell_box[o + 3 + a])
+                            t1 = lo_a - q
+                            t2 = q - hi_a
+                            if t1 > 0.0:
+                                lo_d += t1 * t1
+                            elif t2 > 0.0:
+                                lo_d += t2 * t2
+                            far += max(t1 * t1, t2 * t2)
+                        if lo_d > eps2:
+                            left = True
+                            continue
+                        if far <= eps2:
+                            for s in range(s0, s1):
+                                if claim[s] == 0:
+                                    claim[s] = 1
+                                    buf[2 * (base + n)] = s
+                                    buf[2 * (base + n) + 1] = gc
+                                    n += 1
+                            hint[gc] = 1
+                            continue
+                    full = True
+                    for s in range(s0, s1):
+                        if claim[s] != 0:
+                            continue
+                        ex = x - np.float64(gpts[3 * s])
+                        ey = y - np.float64(gpts[3 * s + 1])
+                        ez = z - np.float64(gpts[3 * s + 2])
+                        if ex * ex + ey * ey + ez * ez <= eps2:
+                            claim[s] = 1
+                            buf[2 * (base + n)] = s
+                            buf[2 * (base + n) + 1] = gc
+                            n += 1
+                        else:
+                            full = False
+                    if full:
+                        hint[gc] = 1
+                    else:
+                        left = True
+                if stop:
+                    break
+            if stop:
+                break
+            prev_empty = not left
+            i += 1
+        resume[ch] = i
+        fill[ch] = n
+
+
 @njit(cache=True)
-def _merge(fill, buf, cap, claim, perm, covered, cell_unc, cell_brick, cell_bit, brick_unc, out, o):
+def _merge(fill, buf, cap, claim, hint, perm, covered, cell_unc, cell_brick, cell_bit, brick_unc, out, o):
     """Commit the claimed ids chunk by chunk (serial: de-duplicates and keeps counts exact)."""
     for ch in range(fill.shape[0]):
         base = ch * cap
         for i in range(fill[ch]):
             s = buf[2 * (base + i)]
+            hint[buf[2 * (base + i) + 1]] = 0
             if claim[s] != 1:
                 continue
             claim[s] = 2
@@ -534,7 +721,8 @@ class CoverageTracker:
             raise NbpError("CoverageTracker: map too large for this epsilon")
         ox, oy, oz = (float(v) for v in self._origin)
         keys = np.empty(n, np.int64)
-        _gt_keys(gt.reshape(-1), ox, oy, oz, c, int(nb[0]), int(nb[1]), keys)
+        self._inv = 1.0 / c
+        _gt_keys(gt.reshape(-1), ox, oy, oz, self._inv, int(nb[0]), int(nb[1]), keys)
         perm = np.argsort(keys, kind="stable")
         skeys = keys[perm]
         del keys
@@ -550,16 +738,26 @@ class CoverageTracker:
         self._cell_unc = np.empty(len(self._cell_bit), np.int32)
         max_cell = int(np.max(np.diff(self._cell_start))) if n else 0
         self._cap = max(4096, 2 * max_cell)
+        ncell = len(self._cell_bit)
+        # Tight boxes of the cells pay off when cells hold many points (large epsilon).
+        self._use_box = ncell > 0 and n >= 4 * ncell
+        if self._use_box:
+            self._cell_box = np.empty(6 * ncell, np.float32)
+            _cell_boxes(self._gpts, self._cell_start, self._cell_box)
+        else:
+            self._cell_box = np.zeros(6, np.float32)
+        self._hint = np.zeros(ncell, np.uint8)
         self._claim = np.zeros(n, np.uint8)
         self._covered = np.zeros(n, bool)
         self._brick_unc = np.empty_like(self._brick_occ)
-        self._frame_cap = 0
+        self._buf = None
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget all coverage (start of an episode)."""
         self._claim[:] = 0
+        self._hint[:] = 0
         self._covered[:] = False
         _diff_i32(self._cell_start, self._cell_unc)
         self._brick_unc[:] = self._brick_occ
@@ -623,40 +821,33 @@ class CoverageTracker:
         m = pts.shape[0]
         if m == 0 or self._n == 0 or self._n_covered == self._n:
             return np.empty(0, np.int64)
-        self._ensure_frame(m)
         flat = pts.reshape(-1)
         ox, oy, oz = (float(v) for v in self._origin)
         nx, ny, nz = (float(v) for v in self._dims)
         nbx, nby, nbz = (int(v) for v in self._nb)
-        nlb = _frame_group(flat, ox, oy, oz, self._c, nx, ny, nz, nbx, nby, self._ftkey, self._ftval,
-                           self._lb_key, self._lb_mask, self._lb_slot, self._pt_lb, self._pt_bit)
-        if nlb == 0:
-            return np.empty(0, np.int64)
-        self._ensure_slots(nlb)
-        _frame_sort(flat, nlb, self._pt_lb, self._pt_bit, self._ftkey, self._lb_slot, self._fstart,
-                    self._fcur, self._fpts, self._fbox)
-        nch = min(nlb, 8 * numba.get_num_threads())
-        chunk_hi = ((np.arange(1, nch + 1, dtype=np.int64) * nlb) // nch).astype(np.int64)
+        nch = max(1, min(m // 256, 8 * numba.get_num_threads()))
+        chunk_hi = (np.arange(1, nch + 1, dtype=np.int64) * m) // nch
         resume = np.zeros(nch, np.int64)
         resume[1:] = chunk_hi[:-1]
         fill = np.zeros(nch, np.int64)
         cap = self._cap
-        if not hasattr(self, "_buf") or len(self._buf) < 2 * nch * cap:
+        if self._buf is None or len(self._buf) < 2 * nch * cap:
             self._buf = np.empty(2 * nch * cap, np.int32)
         outs = []
         while True:
-            _cover(chunk_hi, resume, fill, self._buf, cap, self._lb_key, self._lb_mask, self._fstart,
-                   self._fpts, self._fbox, self._gpts, self._cell_start, self._cell_unc, self._tkey,
-                   self._tval, self._tmask, self._brick_occ, self._brick_unc, self._brick_base,
-                   self._claim, nbx, nby, nbz, self._eps2)
+            _cover_points(flat, chunk_hi, resume, fill, self._buf, cap, ox, oy, oz, self._inv, nx, ny,
+                          nz, nbx, nby, nbz, _NBR_MASK, _NBR_K, _NBR_CNT, self._gpts, self._cell_start,
+                          self._cell_unc, self._cell_box, self._use_box, self._tkey, self._tval,
+                          self._tmask, self._brick_occ, self._brick_unc, self._brick_base, self._claim,
+                          self._hint, self._eps2)
             out = np.empty(int(fill.sum()), np.int64)
-            k = _merge(fill, self._buf, cap, self._claim, self._perm, self._covered, self._cell_unc,
-                       self._cell_brick, self._cell_bit, self._brick_unc, out, 0)
+            k = _merge(fill, self._buf, cap, self._claim, self._hint, self._perm, self._covered,
+                       self._cell_unc, self._cell_brick, self._cell_bit, self._brick_unc, out, 0)
             outs.append(out[:k])
             if np.all(resume >= chunk_hi):
                 break
-            # A chunk stopped for lack of buffer space: buffers are empty again, carry on
-            # (grow them so that the rest needs fewer rounds).
+            # A chunk stopped for lack of buffer space; the buffers are empty again: carry on with
+            # larger ones.
             cap *= 2
             self._cap = cap
             self._buf = np.empty(2 * nch * cap, np.int32)
