@@ -23,8 +23,9 @@ sample of pairs. Our sampling rule:
 4. *Geodesic distances* are shortest paths through reachable cells on an 8-connected grid
    (diagonal steps cost sqrt 2 cells), computed by Dijkstra (``scipy.sparse.csgraph.dijkstra``)
    on the reachable grid coarsened to ``geo_cell`` (a coarse cell is passable when any fine cell
-   in it is reachable; coarsening never closes a corridor, and cannot bridge a wall because
-   reachable cells on the two sides of a wall are at least two body radii apart).
+   in it is reachable). Coarsening never closes a corridor, and cannot bridge a wall: reachable
+   points on the two sides of a wall are at least two body radii (0.6 m) apart, while points in
+   8-neighbouring coarse cells are less than 2 sqrt 2 ``geo_cell`` (0.57 m at 0.2 m) apart.
 
 The result is the maximum ratio over those pairs, a lower bound of the true maximum like the
 paper's. Same free space and arguments, same number.
@@ -112,7 +113,7 @@ def _grid_graph(mask: np.ndarray, cell: float):
 
 
 def navigation_complexity(free: FreeSpace, lattice: float = 1.5, min_euclidean: float = 2.0, seed: int = 0,
-                          max_sources: int = 400, geo_cell: float = 0.2,
+                          max_sources: int = 160, geo_cell: float = 0.2,
                           origin: tuple[float, float] | None = None) -> float:
     """Maximum geodesic / euclidean distance ratio over sampled pairs of lattice locations.
 
