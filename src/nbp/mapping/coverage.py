@@ -185,21 +185,6 @@ def _build_cells(skeys):
     return cell_start, cell_brick, cell_bit, brick_key, brick_occ, brick_base
 
 
-@njit(cache=True, parallel=True)
-def _cell_boxes(gpts, cell_start, out):
-    for c in prange(cell_start.shape[0] - 1):
-        s0 = cell_start[c]
-        for a in range(3):
-            lo = gpts[3 * s0 + a]
-            hi = lo
-            for s in range(s0 + 1, cell_start[c + 1]):
-                v = gpts[3 * s + a]
-                lo = min(lo, v)
-                hi = max(hi, v)
-            out[6 * c + a] = lo
-            out[6 * c + 3 + a] = hi
-
-
 @njit(cache=True)
 def _hash_build(keys, tsize):
     tkey = np.full(tsize, -1, np.int64)
@@ -219,16 +204,19 @@ def _hash_build(keys, tsize):
 
 
 @njit(cache=True)
-def _frame_group(pts, ox, oy, oz, c, nx, ny, nz, nbx, nby, ftkey, ftval, lb_key, lb_mask, lb_slot,
-                 pt_lb, pt_bit):
-    """Group frame points by brick: local brick id per point (-1: dropped), brick keys and cell
-    masks. Returns the number of local bricks. The frame hash (ftkey) is left with the bricks in it;
-    _frame_sort clears it."""
+def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, lb_key, lb_mask,
+                 lb_slot, pt_lb, pt_key):
+    """Group frame points by brick: local brick id per point (-1: dropped: non-finite or outside
+    the padded grid, where no GT cell is a neighbour), brick keys, occupied-cell masks, and per
+    point its cell bit * sub**3 + sub-voxel. Returns the number of local bricks. The frame hash is
+    left filled; _frame_sort clears it."""
     m = pts.shape[0] // 3
     tmask = np.int64(ftkey.shape[0] - 1)
     nlb = 0
     prev = np.int64(-1)
     cur = -1
+    s3 = sub * sub * sub
+    fsub = np.float64(sub)
     for i in range(m):
         x = np.float64(pts[3 * i])
         y = np.float64(pts[3 * i + 1])
@@ -236,10 +224,12 @@ def _frame_group(pts, ox, oy, oz, c, nx, ny, nz, nbx, nby, ftkey, ftval, lb_key,
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
             pt_lb[i] = -1
             continue
-        fx = np.floor((x - ox) / c)
-        fy = np.floor((y - oy) / c)
-        fz = np.floor((z - oz) / c)
-        # Outside the padded grid no GT cell is a neighbour.
+        ux = (x - ox) * inv
+        uy = (y - oy) * inv
+        uz = (z - oz) * inv
+        fx = np.floor(ux)
+        fy = np.floor(uy)
+        fz = np.floor(uz)
         if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx >= nx or fy >= ny or fz >= nz:
             pt_lb[i] = -1
             continue
@@ -267,375 +257,258 @@ def _frame_group(pts, ox, oy, oz, c, nx, ny, nz, nbx, nby, ftkey, ftval, lb_key,
                     break
                 s = (s + 1) & tmask
         pt_lb[i] = cur
-        pt_bit[i] = bit
+        if sub > 1:
+            # Sub-voxel: only groups points, any rounding here is harmless.
+            sx = min(np.int64((ux - fx) * fsub), sub - 1)
+            sy = min(np.int64((uy - fy) * fsub), sub - 1)
+            sz = min(np.int64((uz - fz) * fsub), sub - 1)
+            pt_key[i] = bit * s3 + sx + sub * (sy + sub * sz)
+        else:
+            pt_key[i] = bit
         lb_mask[cur] |= _U1 << np.uint64(bit)
     return nlb
 
 
+@njit(cache=True, parallel=True)
+def _frame_active(nlb, lb_key, lb_mask, nbx, nby, nbz, tkey, tval, tmask, brick_unc, nbr_gb, act):
+    """Per frame brick: the GT bricks among its 27 neighbours that its dilated cell mask reaches
+    (-1 where none), and whether any of them still has uncovered points there."""
+    nbxy = nbx * nby
+    for b in prange(nlb):
+        bkey = lb_key[b]
+        bz = bkey // nbxy
+        r = bkey - bz * nbxy
+        by = r // nbx
+        bx = r - by * nbx
+        m = lb_mask[b]
+        a = 0
+        for k in range(27):
+            dx = (k % 3) - 1
+            dy = ((k // 3) % 3) - 1
+            dz = (k // 9) - 1
+            gb = -1
+            dm = _spill_z(_spill_y(_spill_x(m, dx), dy), dz)
+            qx = bx + dx
+            qy = by + dy
+            qz = bz + dz
+            if dm != _U0 and qx >= 0 and qy >= 0 and qz >= 0 and qx < nbx and qy < nby and qz < nbz:
+                gb = _lookup(tkey, tval, tmask, qx + nbx * (qy + nby * qz))
+                if gb >= 0 and (dm & brick_unc[gb]) == _U0:
+                    gb = -1
+            nbr_gb[27 * b + k] = gb
+            if gb >= 0:
+                a = 1
+        act[b] = a
+
+
 @njit(cache=True)
-def _frame_sort(pts, nlb, pt_lb, pt_bit, ftkey, lb_slot, fstart, fcur, fpts, fbox):
-    """Counting sort of the frame points by (local brick, cell); per frame cell the points' box."""
+def _frame_sort(pts, nlb, pt_lb, pt_key, ftkey, lb_slot, act, s3, fcnt, fpts, cell_sv, sv_start,
+                sv_box, cell_box):
+    """Counting sort of the points of active frame bricks by (active brick, cell, sub-voxel); the
+    non-empty sub-voxels of each frame cell (contiguous, ``cell_sv``), each with its point range
+    ``sv_start`` and box ``sv_box``; and the box of each frame cell. Returns the number of sorted
+    points. ``act`` holds the active index of each local brick (-1: inactive)."""
     m = pts.shape[0] // 3
     for lb in range(nlb):
         ftkey[lb_slot[lb]] = -1
-    ns = nlb * 64
-    for j in range(ns + 1):
-        fstart[j] = 0
+    na = 0
+    for lb in range(nlb):
+        if act[lb] >= 0:
+            na = max(na, act[lb] + 1)
+    nslot = na * 64 * s3
+    for j in range(nslot + 1):
+        fcnt[j] = 0
     for i in range(m):
         lb = pt_lb[i]
         if lb >= 0:
-            fstart[lb * 64 + pt_bit[i] + 1] += 1
-    for j in range(ns):
-        fstart[j + 1] += fstart[j]
-    for j in range(ns):
-        fcur[j] = fstart[j]
+            a = act[lb]
+            if a >= 0:
+                fcnt[a * 64 * s3 + pt_key[i] + 1] += 1
+    for j in range(nslot):
+        fcnt[j + 1] += fcnt[j]
+    total = fcnt[nslot]
+    # Sub-voxel list: slots in order, so each frame cell's sub-voxels are contiguous.
+    nsv = 0
+    for c in range(na * 64):
+        cell_sv[c] = nsv
+        for j in range(c * s3, (c + 1) * s3):
+            if fcnt[j + 1] > fcnt[j]:
+                sv_start[nsv] = fcnt[j]
+                nsv += 1
+    cell_sv[na * 64] = nsv
+    sv_start[nsv] = total
     for i in range(m):
         lb = pt_lb[i]
         if lb < 0:
             continue
-        slot = lb * 64 + pt_bit[i]
-        q = fcur[slot]
-        fcur[slot] = q + 1
-        x = pts[3 * i]
-        y = pts[3 * i + 1]
-        z = pts[3 * i + 2]
-        fpts[3 * q] = x
-        fpts[3 * q + 1] = y
-        fpts[3 * q + 2] = z
-        if q == fstart[slot]:
-            fbox[6 * slot] = x
-            fbox[6 * slot + 1] = y
-            fbox[6 * slot + 2] = z
-            fbox[6 * slot + 3] = x
-            fbox[6 * slot + 4] = y
-            fbox[6 * slot + 5] = z
-        else:
-            fbox[6 * slot] = min(fbox[6 * slot], x)
-            fbox[6 * slot + 1] = min(fbox[6 * slot + 1], y)
-            fbox[6 * slot + 2] = min(fbox[6 * slot + 2], z)
-            fbox[6 * slot + 3] = max(fbox[6 * slot + 3], x)
-            fbox[6 * slot + 4] = max(fbox[6 * slot + 4], y)
-            fbox[6 * slot + 5] = max(fbox[6 * slot + 5], z)
+        a = act[lb]
+        if a < 0:
+            continue
+        slot = a * 64 * s3 + pt_key[i]
+        q = fcnt[slot]
+        fcnt[slot] = q + 1
+        fpts[3 * q] = pts[3 * i]
+        fpts[3 * q + 1] = pts[3 * i + 1]
+        fpts[3 * q + 2] = pts[3 * i + 2]
+    for v in range(nsv):
+        q0 = sv_start[v]
+        for d in range(3):
+            lo = fpts[3 * q0 + d]
+            hi = lo
+            for q in range(q0 + 1, sv_start[v + 1]):
+                t = fpts[3 * q + d]
+                lo = min(lo, t)
+                hi = max(hi, t)
+            sv_box[6 * v + d] = lo
+            sv_box[6 * v + 3 + d] = hi
+    for c in range(na * 64):
+        v0 = cell_sv[c]
+        v1 = cell_sv[c + 1]
+        if v1 == v0:
+            continue
+        for d in range(3):
+            lo = sv_box[6 * v0 + d]
+            hi = sv_box[6 * v0 + 3 + d]
+            for v in range(v0 + 1, v1):
+                lo = min(lo, sv_box[6 * v + d])
+                hi = max(hi, sv_box[6 * v + 3 + d])
+            cell_box[6 * c + d] = lo
+            cell_box[6 * c + 3 + d] = hi
+    return total
 
 
 @njit(cache=True, inline="always")
-def _box_d2(gx, gy, gz, fbox, o):
-    """Squared distance (float64) from a point to a frame cell's box: a lower bound of the exact
-    test for every point in the box (monotone rounding)."""
-    d2 = 0.0
-    lo = np.float64(fbox[o])
-    hi = np.float64(fbox[o + 3])
-    if gx < lo:
-        t = lo - gx
-        d2 += t * t
-    elif gx > hi:
-        t = gx - hi
-        d2 += t * t
-    lo = np.float64(fbox[o + 1])
-    hi = np.float64(fbox[o + 4])
-    if gy < lo:
-        t = lo - gy
-        d2 += t * t
-    elif gy > hi:
-        t = gy - hi
-        d2 += t * t
-    lo = np.float64(fbox[o + 2])
-    hi = np.float64(fbox[o + 5])
-    if gz < lo:
-        t = lo - gz
-        d2 += t * t
-    elif gz > hi:
-        t = gz - hi
-        d2 += t * t
-    return d2
+def _box_test(gx, gy, gz, box, o, eps2):
+    """0: no point of the box is within eps of g; 2: every point is; 1: undecided. Exact with
+    respect to the float64 test, as its rounding is monotone in the coordinate differences."""
+    near = 0.0
+    far = 0.0
+    for a in range(3):
+        q = gx if a == 0 else (gy if a == 1 else gz)
+        t1 = np.float64(box[o + a]) - q
+        t2 = q - np.float64(box[o + 3 + a])
+        if t1 > 0.0:
+            near += t1 * t1
+        elif t2 > 0.0:
+            near += t2 * t2
+        far += max(t1 * t1, t2 * t2)
+    if near > eps2:
+        return 0
+    if far <= eps2:
+        return 2
+    return 1
 
 
 @njit(cache=True)
-def _do_brick(b, lb_key, lb_mask, fstart, fpts, fbox, gpts, cell_start, cell_unc, tkey, tval, tmask,
-              brick_occ, brick_unc, brick_base, claim, nbx, nby, nbz, eps2, buf, base, n, cap):
-    """Test the uncovered GT points near frame brick b. Appends (sorted GT id, cell id) pairs to
-    buf from position n; returns the new n, or -(n + 1) when the buffer could overflow (the brick
-    must then be redone: what was appended so far stays valid)."""
-    bkey = lb_key[b]
-    nbxy = nbx * nby
-    bz = bkey // nbxy
-    r = bkey - bz * nbxy
-    by = r // nbx
-    bx = r - by * nbx
+def _do_brick(b, a, lb_key, lb_mask, nbr_gb, cell_sv, sv_start, sv_box, cell_box, fpts, gpts,
+              cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim, hint, nbx, nby, eps2, buf,
+              base, n, cap):
+    """Test the uncovered GT points near active frame brick b (active index a). Appends
+    (sorted GT id, cell id) pairs to buf from position n; returns the new n, or -(n + 1) when the
+    buffer could overflow (the brick is then redone; what was appended stays valid)."""
     m = lb_mask[b]
-    fb0 = b * 64
-    for dx in range(-1, 2):
-        mx = _spill_x(m, dx)
-        if mx == _U0:
+    fc0 = a * 64
+    for k in range(27):
+        gb = nbr_gb[27 * b + k]
+        if gb < 0:
             continue
-        qx = bx + dx
-        if qx < 0 or qx >= nbx:
-            continue
-        for dy in range(-1, 2):
-            mxy = _spill_y(mx, dy)
-            if mxy == _U0:
+        dx = (k % 3) - 1
+        dy = ((k // 3) % 3) - 1
+        dz = (k // 9) - 1
+        cand = _spill_z(_spill_y(_spill_x(m, dx), dy), dz) & brick_unc[gb]
+        occ = brick_occ[gb]
+        cb = np.int64(brick_base[gb])
+        while cand != _U0:
+            low = cand & (~cand + _U1)
+            cand ^= low
+            bit = _popcount(low - _U1)
+            gc = cb + _popcount(occ & (low - _U1))
+            if hint[gc] != 0:
                 continue
-            qy = by + dy
-            if qy < 0 or qy >= nby:
-                continue
-            for dz in range(-1, 2):
-                dm = _spill_z(mxy, dz)
-                if dm == _U0:
+            u = cell_unc[gc]
+            if cap - n < u:
+                return -(n + 1)
+            # The GT cell in the frame brick's local cell coordinates (-4..7).
+            gx = (bit & 3) + 4 * dx
+            gy = ((bit >> 2) & 3) + 4 * dy
+            gz = (bit >> 4) + 4 * dz
+            x0 = max(gx - 1, 0)
+            x1 = min(gx + 1, 3)
+            y0 = max(gy - 1, 0)
+            y1 = min(gy + 1, 3)
+            z0 = max(gz - 1, 0)
+            z1 = min(gz + 1, 3)
+            full = True
+            for s in range(cell_start[gc], cell_start[gc + 1]):
+                if claim[s] != 0:
                     continue
-                qz = bz + dz
-                if qz < 0 or qz >= nbz:
-                    continue
-                gb = _lookup(tkey, tval, tmask, qx + nbx * (qy + nby * qz))
-                if gb < 0:
-                    continue
-                cand = dm & brick_unc[gb]
-                occ = brick_occ[gb]
-                while cand != _U0:
-                    low = cand & (~cand + _U1)
-                    cand ^= low
-                    bit = _popcount(low - _U1)
-                    gc = np.int64(brick_base[gb]) + _popcount(occ & (low - _U1))
-                    u = cell_unc[gc]
-                    if u == 0:
-                        continue
-                    if cap - n < u:
-                        return -(n + 1)
-                    # GT cell in the frame brick's local cell coordinates (-4..7).
-                    gx = (bit & 3) + 4 * dx
-                    gy = ((bit >> 2) & 3) + 4 * dy
-                    gz = (bit >> 4) + 4 * dz
-                    x0 = max(gx - 1, 0)
-                    x1 = min(gx + 1, 3)
-                    y0 = max(gy - 1, 0)
-                    y1 = min(gy + 1, 3)
-                    z0 = max(gz - 1, 0)
-                    z1 = min(gz + 1, 3)
-                    for s in range(cell_start[gc], cell_start[gc + 1]):
-                        if claim[s] != 0:
-                            continue
-                        px = np.float64(gpts[3 * s])
-                        py = np.float64(gpts[3 * s + 1])
-                        pz = np.float64(gpts[3 * s + 2])
-                        hit = False
-                        for fz in range(z0, z1 + 1):
-                            for fy in range(y0, y1 + 1):
-                                for fx in range(x0, x1 + 1):
-                                    fb = fx + 4 * fy + 16 * fz
-                                    if (m >> np.uint64(fb)) & _U1 == _U0:
-                                        continue
-                                    slot = fb0 + fb
-                                    if _box_d2(px, py, pz, fbox, 6 * slot) > eps2:
-                                        continue
-                                    for q in range(fstart[slot], fstart[slot + 1]):
-                                        ex = px - np.float64(fpts[3 * q])
-                                        ey = py - np.float64(fpts[3 * q + 1])
-                                        ez = pz - np.float64(fpts[3 * q + 2])
-                                        if ex * ex + ey * ey + ez * ez <= eps2:
-                                            hit = True
-                                            break
-                                    if hit:
+                px = np.float64(gpts[3 * s])
+                py = np.float64(gpts[3 * s + 1])
+                pz = np.float64(gpts[3 * s + 2])
+                hit = False
+                for fz in range(z0, z1 + 1):
+                    for fy in range(y0, y1 + 1):
+                        for fx in range(x0, x1 + 1):
+                            fb = fx + 4 * fy + 16 * fz
+                            if (m >> np.uint64(fb)) & _U1 == _U0:
+                                continue
+                            fc = fc0 + fb
+                            if _box_test(px, py, pz, cell_box, 6 * fc, eps2) == 0:
+                                continue
+                            for v in range(cell_sv[fc], cell_sv[fc + 1]):
+                                r = _box_test(px, py, pz, sv_box, 6 * v, eps2)
+                                if r == 0:
+                                    continue
+                                if r == 2:
+                                    hit = True
+                                    break
+                                for q in range(sv_start[v], sv_start[v + 1]):
+                                    ex = px - np.float64(fpts[3 * q])
+                                    ey = py - np.float64(fpts[3 * q + 1])
+                                    ez = pz - np.float64(fpts[3 * q + 2])
+                                    if ex * ex + ey * ey + ez * ez <= eps2:
+                                        hit = True
                                         break
                                 if hit:
                                     break
                             if hit:
                                 break
                         if hit:
-                            claim[s] = 1
-                            buf[2 * (base + n)] = s
-                            buf[2 * (base + n) + 1] = gc
-                            n += 1
+                            break
+                    if hit:
+                        break
+                if hit:
+                    claim[s] = 1
+                    buf[2 * (base + n)] = s
+                    buf[2 * (base + n) + 1] = gc
+                    n += 1
+                else:
+                    full = False
+            if full:
+                hint[gc] = 1
     return n
 
 
 @njit(cache=True, parallel=True)
-def _cover(chunk_hi, resume, fill, buf, cap, lb_key, lb_mask, fstart, fpts, fbox, gpts, cell_start,
-           cell_unc, tkey, tval, tmask, brick_occ, brick_unc, brick_base, claim, nbx, nby, nbz, eps2):
-    nch = chunk_hi.shape[0]
-    for ch in prange(nch):
+def _cover(chunk_hi, resume, fill, buf, cap, act_list, lb_key, lb_mask, nbr_gb, cell_sv, sv_start,
+           sv_box, cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim,
+           hint, nbx, nby, eps2):
+    for ch in prange(chunk_hi.shape[0]):
         n = fill[ch]
-        b = resume[ch]
+        a = resume[ch]
         hi = chunk_hi[ch]
-        while b < hi:
-            r = _do_brick(b, lb_key, lb_mask, fstart, fpts, fbox, gpts, cell_start, cell_unc, tkey,
-                          tval, tmask, brick_occ, brick_unc, brick_base, claim, nbx, nby, nbz, eps2,
-                          buf, ch * cap, n, cap)
+        while a < hi:
+            r = _do_brick(act_list[a], a, lb_key, lb_mask, nbr_gb, cell_sv, sv_start, sv_box,
+                          cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc,
+                          brick_base, claim, hint, nbx, nby, eps2, buf, ch * cap, n, cap)
             if r < 0:
                 n = -r - 1
                 break
             n = r
-            b += 1
-        resume[ch] = b
+            a += 1
+        resume[ch] = a
         fill[ch] = n
 
-
-
-def _neighbour_tables():
-    """For a cell bit b and a neighbouring brick k = (dx+1) + 3 (dy+1) + 9 (dz+1): the mask of cells of
-    brick k that touch cell b (Chebyshev distance <= 1), and per b the list of k with a non-empty mask."""
-    mask = np.zeros(64 * 27, np.uint64)
-    ks = np.zeros(64 * 8, np.int64)
-    cnt = np.zeros(64, np.int64)
-    for b in range(64):
-        lx, ly, lz = b & 3, (b >> 2) & 3, b >> 4
-        for k in range(27):
-            dx, dy, dz = k % 3 - 1, (k // 3) % 3 - 1, k // 9 - 1
-            m = 0
-            for c in range(64):
-                cx, cy, cz = (c & 3) + 4 * dx, ((c >> 2) & 3) + 4 * dy, (c >> 4) + 4 * dz
-                if abs(cx - lx) <= 1 and abs(cy - ly) <= 1 and abs(cz - lz) <= 1:
-                    m |= 1 << c
-            mask[b * 27 + k] = np.uint64(m)
-            if m:
-                ks[b * 8 + cnt[b]] = k
-                cnt[b] += 1
-    return mask, ks, cnt
-
-
-_NBR_MASK, _NBR_K, _NBR_CNT = _neighbour_tables()
-
-
-@njit(cache=True, parallel=True)
-def _cover_points(pts, chunk_hi, resume, fill, buf, cap, ox, oy, oz, inv, nx, ny, nz, nbx, nby, nbz,
-                  nbr_mask, nbr_k, nbr_cnt, gpts, cell_start, cell_unc, cell_box, use_box, tkey, tval,
-                  tmask, brick_occ, brick_unc, brick_base, claim, hint, eps2):
-    """Point by point, in pixel order, over contiguous chunks of the frame (one per prange step).
-
-    For each frame point, the GT cells touching its cell that still hold uncovered points (brick
-    masks) and are not known to be fully claimed this frame (``hint``) have their unclaimed points
-    tested; hits are claimed and appended as (sorted id, cell) pairs to the chunk's buffer. A point
-    whose cell had nothing left to test lets the following points of the same cell be skipped.
-    A chunk that could overflow its buffer stops and records where to resume."""
-    nch = chunk_hi.shape[0]
-    for ch in prange(nch):
-        n = fill[ch]
-        base = ch * cap
-        hi = chunk_hi[ch]
-        cache = np.empty(27, np.int64)
-        prev_brick = np.int64(-1)
-        prev_cell = np.int64(-1)
-        prev_empty = False
-        bx = np.int64(0)
-        by = np.int64(0)
-        bz = np.int64(0)
-        i = resume[ch]
-        stop = False
-        while i < hi:
-            x = np.float64(pts[3 * i])
-            y = np.float64(pts[3 * i + 1])
-            z = np.float64(pts[3 * i + 2])
-            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
-                i += 1
-                continue
-            fx = np.floor((x - ox) * inv)
-            fy = np.floor((y - oy) * inv)
-            fz = np.floor((z - oz) * inv)
-            if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx >= nx or fy >= ny or fz >= nz:
-                i += 1
-                continue
-            ix = np.int64(fx)
-            iy = np.int64(fy)
-            iz = np.int64(fz)
-            bit = (ix & 3) + 4 * (iy & 3) + 16 * (iz & 3)
-            bk = (ix >> 2) + nbx * ((iy >> 2) + nby * (iz >> 2))
-            cell = bk * 64 + bit
-            if cell == prev_cell and prev_empty:
-                i += 1
-                continue
-            if bk != prev_brick:
-                prev_brick = bk
-                bx = ix >> 2
-                by = iy >> 2
-                bz = iz >> 2
-                for k in range(27):
-                    cache[k] = -2
-            prev_cell = cell
-            left = False
-            for j in range(nbr_cnt[bit]):
-                k = nbr_k[bit * 8 + j]
-                gb = cache[k]
-                if gb == -2:
-                    qx = bx + (k % 3) - 1
-                    qy = by + ((k // 3) % 3) - 1
-                    qz = bz + (k // 9) - 1
-                    if qx < 0 or qy < 0 or qz < 0 or qx >= nbx or qy >= nby or qz >= nbz:
-                        gb = -1
-                    else:
-                        gb = _lookup(tkey, tval, tmask, qx + nbx * (qy + nby * qz))
-                    cache[k] = gb
-                if gb < 0:
-                    continue
-                cand = nbr_mask[bit * 27 + k] & brick_unc[gb]
-                if cand == _U0:
-                    continue
-                occ = brick_occ[gb]
-                cb = np.int64(brick_base[gb])
-                while cand != _U0:
-                    low = cand & (~cand + _U1)
-                    cand ^= low
-                    gc = cb + _popcount(occ & (low - _U1))
-                    if hint[gc] != 0:
-                        continue
-                    u = cell_unc[gc]
-                    if cap - n < u:
-                        stop = True
-                        break
-                    s0 = cell_start[gc]
-                    s1 = cell_start[gc + 1]
-                    if use_box:
-                        # Box reject / box accept on the cell's tight box: exact, as the rounding
-                        # of the float64 test is monotone.
-                        o = 6 * gc
-                        lo_d = 0.0
-                        far = 0.0
-                        for a in range(3):
-                            q = x if a == 0 else (y if a == 1 else z)
-                            lo_a = np.float64(cell_box[o + a])
-                            hi_a = np.float64(cell_box[o + 3 + a])
-                            t1 = lo_a - q
-                            t2 = q - hi_a
-                            if t1 > 0.0:
-                                lo_d += t1 * t1
-                            elif t2 > 0.0:
-                                lo_d += t2 * t2
-                            far += max(t1 * t1, t2 * t2)
-                        if lo_d > eps2:
-                            left = True
-                            continue
-                        if far <= eps2:
-                            for s in range(s0, s1):
-                                if claim[s] == 0:
-                                    claim[s] = 1
-                                    buf[2 * (base + n)] = s
-                                    buf[2 * (base + n) + 1] = gc
-                                    n += 1
-                            hint[gc] = 1
-                            continue
-                    full = True
-                    for s in range(s0, s1):
-                        if claim[s] != 0:
-                            continue
-                        ex = x - np.float64(gpts[3 * s])
-                        ey = y - np.float64(gpts[3 * s + 1])
-                        ez = z - np.float64(gpts[3 * s + 2])
-                        if ex * ex + ey * ey + ez * ez <= eps2:
-                            claim[s] = 1
-                            buf[2 * (base + n)] = s
-                            buf[2 * (base + n) + 1] = gc
-                            n += 1
-                        else:
-                            full = False
-                    if full:
-                        hint[gc] = 1
-                    else:
-                        left = True
-                if stop:
-                    break
-            if stop:
-                break
-            prev_empty = not left
-            i += 1
-        resume[ch] = i
-        fill[ch] = n
 
 
 @njit(cache=True)
@@ -691,7 +564,7 @@ class CoverageTracker:
     for the first time, each id reported once over the episode (order unspecified).
     """
 
-    def __init__(self, gt_points: np.ndarray, epsilon: float):
+    def __init__(self, gt_points: np.ndarray, epsilon: float, sub: int | None = None):
         gt = _as_points(gt_points, "CoverageTracker gt_points")
         if not np.isfinite(epsilon) or epsilon <= 0:
             raise NbpError(f"CoverageTracker: epsilon must be positive, got {epsilon}")
@@ -739,18 +612,16 @@ class CoverageTracker:
         max_cell = int(np.max(np.diff(self._cell_start))) if n else 0
         self._cap = max(4096, 2 * max_cell)
         ncell = len(self._cell_bit)
-        # Tight boxes of the cells pay off when cells hold many points (large epsilon).
-        self._use_box = ncell > 0 and n >= 4 * ncell
-        if self._use_box:
-            self._cell_box = np.empty(6 * ncell, np.float32)
-            _cell_boxes(self._gpts, self._cell_start, self._cell_box)
-        else:
-            self._cell_box = np.zeros(6, np.float32)
+        # Sub-voxels of the frame cells (sub**3 per cell) sharpen the box tests when a cell holds
+        # many frame points (large epsilon).
+        self._sub = int(sub) if sub else (1 if self.epsilon < 0.1 else 4)
+        self._s3 = self._sub ** 3
         self._hint = np.zeros(ncell, np.uint8)
         self._claim = np.zeros(n, np.uint8)
         self._covered = np.zeros(n, bool)
         self._brick_unc = np.empty_like(self._brick_occ)
         self._buf = None
+        self._frame_cap = 0
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
@@ -814,19 +685,66 @@ class CoverageTracker:
         self._fcur = np.empty(ns, np.int32)
         self._fbox = np.empty(6 * ns, np.float32)
 
+    def _ensure_frame(self, m: int) -> None:
+        if m <= self._frame_cap:
+            return
+        cap = max(m, 2 * self._frame_cap, 1024)
+        self._frame_cap = cap
+        self._ftkey = np.full(_pow2_at_least(2 * cap), -1, np.int64)
+        self._ftval = np.empty(len(self._ftkey), np.int32)
+        self._lb_key = np.empty(cap, np.int64)
+        self._lb_mask = np.empty(cap, np.uint64)
+        self._lb_slot = np.empty(cap, np.int64)
+        self._pt_lb = np.empty(cap, np.int32)
+        self._pt_key = np.empty(cap, np.int32)
+        self._fpts = np.empty(3 * cap, np.float32)
+        self._sv_start = np.empty(cap + 1, np.int32)
+        self._sv_box = np.empty(6 * cap, np.float32)
+        self._nbr_gb = np.empty(27 * cap, np.int64)
+        self._act = np.empty(cap, np.int64)
+        self._fcells = 0
+
+    def _ensure_cells(self, na: int) -> None:
+        if na <= self._fcells:
+            return
+        na = max(na, 2 * self._fcells, 256)
+        self._fcells = na
+        self._fcnt = np.empty(na * 64 * self._s3 + 1, np.int32)
+        self._cell_sv = np.empty(na * 64 + 1, np.int32)
+        self._fcell_box = np.empty(6 * 64 * na, np.float32)
+
     def update(self, points: np.ndarray) -> np.ndarray:
         """Cover with one frame's points ``(M, 3)`` float32 metres; returns the newly covered GT ids
-        (int64, each reported once per episode)."""
+        (int64, each reported once per episode; order unspecified)."""
         pts = _as_points(points, "CoverageTracker.update points")
         m = pts.shape[0]
         if m == 0 or self._n == 0 or self._n_covered == self._n:
             return np.empty(0, np.int64)
+        self._ensure_frame(m)
         flat = pts.reshape(-1)
         ox, oy, oz = (float(v) for v in self._origin)
         nx, ny, nz = (float(v) for v in self._dims)
         nbx, nby, nbz = (int(v) for v in self._nb)
-        nch = max(1, min(m // 256, 8 * numba.get_num_threads()))
-        chunk_hi = (np.arange(1, nch + 1, dtype=np.int64) * m) // nch
+        nlb = _frame_group(flat, ox, oy, oz, self._inv, nx, ny, nz, nbx, nby, self._sub, self._ftkey,
+                           self._ftval, self._lb_key, self._lb_mask, self._lb_slot, self._pt_lb,
+                           self._pt_key)
+        if nlb == 0:
+            return np.empty(0, np.int64)
+        act = self._act[:nlb]
+        _frame_active(nlb, self._lb_key, self._lb_mask, nbx, nby, nbz, self._tkey, self._tval,
+                      self._tmask, self._brick_unc, self._nbr_gb, act)
+        act_list = np.flatnonzero(act)
+        na = len(act_list)
+        act[:] = -1
+        act[act_list] = np.arange(na)
+        self._ensure_cells(na)
+        _frame_sort(flat, nlb, self._pt_lb, self._pt_key, self._ftkey, self._lb_slot, act, self._s3,
+                    self._fcnt, self._fpts, self._cell_sv, self._sv_start, self._sv_box,
+                    self._fcell_box)
+        if na == 0:
+            return np.empty(0, np.int64)
+        nch = min(na, 8 * numba.get_num_threads())
+        chunk_hi = (np.arange(1, nch + 1, dtype=np.int64) * na) // nch
         resume = np.zeros(nch, np.int64)
         resume[1:] = chunk_hi[:-1]
         fill = np.zeros(nch, np.int64)
@@ -835,11 +753,10 @@ class CoverageTracker:
             self._buf = np.empty(2 * nch * cap, np.int32)
         outs = []
         while True:
-            _cover_points(flat, chunk_hi, resume, fill, self._buf, cap, ox, oy, oz, self._inv, nx, ny,
-                          nz, nbx, nby, nbz, _NBR_MASK, _NBR_K, _NBR_CNT, self._gpts, self._cell_start,
-                          self._cell_unc, self._cell_box, self._use_box, self._tkey, self._tval,
-                          self._tmask, self._brick_occ, self._brick_unc, self._brick_base, self._claim,
-                          self._hint, self._eps2)
+            _cover(chunk_hi, resume, fill, self._buf, cap, act_list, self._lb_key, self._lb_mask,
+                   self._nbr_gb, self._cell_sv, self._sv_start, self._sv_box, self._fcell_box,
+                   self._fpts, self._gpts, self._cell_start, self._cell_unc, self._brick_occ,
+                   self._brick_unc, self._brick_base, self._claim, self._hint, nbx, nby, self._eps2)
             out = np.empty(int(fill.sum()), np.int64)
             k = _merge(fill, self._buf, cap, self._claim, self._hint, self._perm, self._covered,
                        self._cell_unc, self._cell_brick, self._cell_bit, self._brick_unc, out, 0)
