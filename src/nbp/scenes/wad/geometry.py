@@ -73,6 +73,12 @@ def _sector_shape(s: int, a: np.ndarray, b: np.ndarray) -> SectorShape:
     faces = [f for f in shapely.get_parts(faces) if f.area > 0]
     n_dangling = len(shapely.get_parts(dangles)) + len(shapely.get_parts(cuts))
     if not faces:
+        # A sliver sector (its lines drawn over each other, zero area) is harmless; lines that
+        # leave the outline open are an error.
+        und = np.sort(segs.reshape(-1, 2, 2).view(np.complex128).reshape(-1, 2), axis=1)
+        _, counts = np.unique(und, axis=0, return_counts=True)
+        if np.all(counts % 2 == 0):
+            return SectorShape(polygons=[], area=0.0, triangles=np.zeros((0, 3, 2)), dangling=0)
         raise NbpError(f"sector {s} is not closed: its {len(segs)} boundary lines form no polygon")
     shells = [Polygon(f.exterior) for f in faces]
     tree = shapely.STRtree(shells)
@@ -82,9 +88,19 @@ def _sector_shape(s: int, a: np.ndarray, b: np.ndarray) -> SectorShape:
         hits = tree.query(p, predicate="within")
         if len(hits) % 2 == 1:
             keep.append(f)
-    tris = [_earcut(f) for f in keep]
+    tris = [_triangulate(f) for f in keep]
     tri = np.concatenate(tris, axis=0) if tris else np.zeros((0, 3, 2))
     return SectorShape(polygons=keep, area=float(sum(f.area for f in keep)), triangles=tri, dangling=n_dangling)
+
+
+def _triangulate(poly: Polygon) -> np.ndarray:
+    """Earcut, or GEOS's constrained Delaunay triangulation where earcut's triangles do not add up
+    to the polygon's area (it can fail on polygons with many holes)."""
+    tri = _earcut(poly)
+    if abs(_tri_area(tri).sum() - poly.area) <= 1e-9 * max(poly.area, 1.0):
+        return tri
+    parts = shapely.get_parts(shapely.constrained_delaunay_triangles(poly))
+    return np.array([np.asarray(t.exterior.coords)[:3] for t in parts], dtype=np.float64).reshape(-1, 3, 2)
 
 
 def _earcut(poly: Polygon) -> np.ndarray:

@@ -35,6 +35,7 @@ class ImportedMap:
     meta: dict
     sector_area_error: float = 0.0  # max |triangle area - polygon area| / polygon area over sectors
     shapes: dict = field(default_factory=dict, repr=False)
+    mapdata: object = field(default=None, repr=False)  # the MapData, planes as opened
 
 
 @dataclass
@@ -95,7 +96,7 @@ def convert_map(wad: WadFile, entry: MapEntry, units_per_metre: float = DEFAULT_
         "dangling_edges": int(sum(sh.dangling for sh in shapes.values())),
         "warnings": list(md.warnings),
     }
-    return ImportedMap(entry.name, verts, faces, meta, err, shapes)
+    return ImportedMap(entry.name, verts, faces, meta, err, shapes, md)
 
 
 def analyse(imported: ImportedMap, grid_cell: float = 0.1) -> dict:
@@ -111,6 +112,10 @@ def analyse(imported: ImportedMap, grid_cell: float = 0.1) -> dict:
     # gt_max_points=1: ground truth is not needed here, only the free space.
     scene = build_scene(mesh, agent, CoverageConfig(gt_max_points=1), meta=imported.meta, name=imported.name)
     free = scene.free
+    r = free.reachable
+    if r[0].any() or r[-1].any() or r[:, 0].any() or r[:, -1].any():
+        # Free space running to the grid's edge means the mesh has a hole at the agent's height.
+        raise NbpError("the reachable free space leaks out of the map (a hole in the mesh)")
     upm = imported.meta["units_per_metre"]
     total = sum(sh.area for sh in imported.shapes.values()) / upm ** 2
     out = {
@@ -158,7 +163,7 @@ def import_wad(path: str | Path, out_dir: str | Path, maps: list[str] | None = N
                grid_cell: float = 0.1, extra_textures: list[str | Path] = (), progress=None) -> list[MapResult]:
     """Import maps of one WAD into ``out_dir/<MAP>/``. A problem with one map becomes that map's
     failed :class:`MapResult`; a problem with the file as a whole raises NbpError."""
-    wad = open_wad(path)
+    wad = path if isinstance(path, WadFile) else open_wad(path)
     if not wad.maps:
         raise NbpError(f"{wad.path.name} holds no maps")
     entries = select_maps(wad, maps)
