@@ -8,7 +8,7 @@ from nbp.errors import NbpError
 from nbp.mapping.projection import encode_inputs, window_centres, window_index
 from nbp.model import ModelConfig, NbpNet, UncertaintyLoss, load_checkpoint, preset, save_checkpoint
 from nbp.model.config import replace
-from nbp.model.planning import Lattice, edges_from_map, override_edges, plan_boltzmann, plan_greedy
+from nbp.model.planning import clear_segments, map_graph, plan_boltzmann, plan_greedy, window_lattice
 
 
 def _tiny():
@@ -169,46 +169,48 @@ def _corridor_map(size=40, extent=20.0):
 def test_planning_goes_around_an_obstacle():
     extent, step = 20.0, 1.5
     blocked = _corridor_map()
-    lat = Lattice.around(np.zeros(2), step, extent)
-    edges = edges_from_map(lat, blocked, extent)
+    lat = window_lattice(np.zeros(2), step, extent)
+    graph = map_graph(lat, ~blocked, extent)
     value = np.zeros((8, 10, 10), dtype=np.float32)
     goal_cell = window_index(np.array([6.0, 0.0]), np.zeros(2), extent, 10)
     value[5, goal_cell[0], goal_cell[1]] = 10.0  # the best goal lies behind the wall
-    plan = plan_greedy(lat, value, edges, extent)
+    plan = plan_greedy(lat, graph, value, extent)
     assert np.allclose(plan.positions[0], [0, 0]) and np.allclose(plan.positions[-1], [6.0, 0.0])
     assert plan.headings[-1] == 5
     steps = np.abs(np.diff(plan.positions, axis=0)).sum(axis=1)
     assert np.allclose(steps, step)  # 4-connected moves of one step
-    # Never crosses the wall: every segment stays in free cells.
-    for a, b in zip(plan.positions[:-1], plan.positions[1:]):
+    for a, b in zip(plan.positions[:-1], plan.positions[1:]):  # never crosses the wall
         for t in np.linspace(0, 1, 11):
             ij = window_index(a + t * (b - a), np.zeros(2), extent, 40)
             assert not blocked[ij[0], ij[1]]
     assert plan.positions[:, 1].max() >= 6.0  # went through the gap
     assert len(plan.positions) - 1 > 4  # longer than the straight line
-    # A known-blocked edge on the way is avoided after an override.
-    u, v, free = edges
-    first = (plan.positions[0], plan.positions[1])
-    free2 = override_edges(lat, u, v, free, [(first[0], first[1], False)])
-    plan2 = plan_greedy(lat, value, (u, v, free2), extent)
-    assert not np.allclose(plan2.positions[1], first[1])
+    # A move found blocked is avoided on the next plan.
+    first = (lat.node_of(plan.positions[0]), lat.node_of(plan.positions[1]))
+    plan2 = plan_greedy(lat, map_graph(lat, ~blocked, extent, {first}), value, extent)
+    assert not np.allclose(plan2.positions[1], plan.positions[1])
+    assert np.allclose(plan2.positions[-1], [6.0, 0.0])
+    # Clearing the wall cells on the straight line (e.g. the agent went there) opens the short way.
+    clear = ~blocked
+    clear_segments(clear, np.zeros(2), extent, np.array([[0.0, 0.0]]), np.array([[6.0, 0.0]]))
+    plan3 = plan_greedy(lat, map_graph(lat, clear, extent), value, extent)
+    assert len(plan3.positions) - 1 == 4
 
 
 def test_boltzmann_plan_is_valid_and_seeded():
     extent = 20.0
-    lat = Lattice.around(np.zeros(2), 1.5, extent)
-    edges = edges_from_map(lat, _corridor_map(), extent)
+    lat = window_lattice(np.zeros(2), 1.5, extent)
+    graph = map_graph(lat, ~_corridor_map(), extent)
     value = np.random.default_rng(0).normal(size=(8, 10, 10)).astype(np.float32)
-    a = plan_boltzmann(lat, value, edges, extent, beta=0.5, heading_random=0.6, rng=np.random.default_rng(1))
-    b = plan_boltzmann(lat, value, edges, extent, beta=0.5, heading_random=0.6, rng=np.random.default_rng(1))
+    a = plan_boltzmann(lat, graph, value, extent, beta=0.5, heading_random=0.6, rng=np.random.default_rng(1))
+    b = plan_boltzmann(lat, graph, value, extent, beta=0.5, heading_random=0.6, rng=np.random.default_rng(1))
     assert np.array_equal(a.positions, b.positions) and np.array_equal(a.headings, b.headings)
     assert np.allclose(np.abs(np.diff(a.positions, axis=0)).sum(axis=1), 1.5)
 
 
 def test_no_reachable_goal_turns_on_the_spot():
     extent = 20.0
-    lat = Lattice.around(np.zeros(2), 1.5, extent)
-    blocked = np.ones((40, 40), dtype=bool)
+    lat = window_lattice(np.zeros(2), 1.5, extent)
     value = np.zeros((8, 10, 10), dtype=np.float32)
-    plan = plan_greedy(lat, value, edges_from_map(lat, blocked, extent), extent)
+    plan = plan_greedy(lat, map_graph(lat, np.zeros((40, 40), dtype=bool), extent), value, extent)
     assert len(plan.positions) == 2 and np.allclose(plan.positions[0], plan.positions[1])

@@ -36,7 +36,10 @@ class ModelConfig:
     input_size: int = 128
     extent: float = 40.0
     n_slices: int = 4  # K height slices of point density; + 1 visit-count image
-    slice_margin: float = 0.25  # slices span [y_min + margin, y_max - margin] of the scene bounds (metres)
+    slice_lo: float = -1.0  # slices span [floor + slice_lo, floor + slice_hi) metres, floor = camera y - camera height
+    slice_hi: float = 4.0
+    density_sub: int = 2  # > 0: count occupied sub-voxels (sub x sub per cell, density_dy high), 0: raw point counts
+    density_dy: float = 0.25
     channels: tuple[int, ...] = (8, 16, 32, 64, 128)
     value_size: int = 32
     obstacle_size: int = 128
@@ -60,6 +63,8 @@ class ModelConfig:
             if k is None:
                 raise NbpError(f"model: {name} {getattr(self, name)} must be {self.bottleneck_size} x 2^k "
                                f"with 0 <= k <= {depth} (bottleneck {self.bottleneck_size} for input {self.input_size})")
+        if self.slice_hi <= self.slice_lo:
+            raise NbpError("model: slice_hi must be above slice_lo")
         if self.n_slices < 1 or self.n_headings < 1:
             raise NbpError("model: n_slices and n_headings must be >= 1")
         if self.norm not in ("batch", "group"):
@@ -139,6 +144,8 @@ class TrainConfig:
     beta: float = 0.5  # Boltzmann temperature over the value map (label units)
     heading_random: float = 0.6  # share of path headings drawn uniformly instead of from the value map
     workers: int = 2  # collection processes (0 = in the main process)
+    # Simulator settings for collection only ("section.key=value", see nbp.config.parse_overrides).
+    sim_overrides: tuple[str, ...] = ()
     save_every: int = 20  # optimiser steps between resumable training checkpoints
     seed: int = 0
 
@@ -155,10 +162,15 @@ class TrainConfig:
         return self.batch_size * self.accum_steps
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["sim_overrides"] = list(self.sim_overrides)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        if "sim_overrides" in d:
+            d["sim_overrides"] = tuple(d["sim_overrides"])
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
@@ -175,7 +187,11 @@ def _paper() -> tuple[ModelConfig, TrainConfig]:
 def _cpu() -> tuple[ModelConfig, TrainConfig]:
     return (ModelConfig(preset="cpu"),
             TrainConfig(iterations=6, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
-                        val_samples=600, max_train_samples=2500, early_stop_patience=2))
+                        val_samples=600, max_train_samples=2500, early_stop_patience=2,
+                        # The published code's 5% of pixels and 50k GT points; a quarter-size image
+                        # keeps the same points per frame at a quarter of the rays.
+                        sim_overrides=("camera.width=228", "camera.height=128", "coverage.pixel_stride=5",
+                                       "coverage.gt_max_points=50000")))
 
 
 def _tiny() -> tuple[ModelConfig, TrainConfig]:

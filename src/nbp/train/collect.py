@@ -1,0 +1,142 @@
+"""Online data collection (Algorithm 1, section 4.4): the current model explores a training scene
+in explore mode and every visited pose becomes a training sample.
+
+Explore mode (section 4.3, training phase): at each decision the goal is drawn by Boltzmann
+exploration over the predicted value map, the path to it is the shortest one on the ground-truth
+free space (scipy Dijkstra on the lattice), the headings along it are drawn from the value map.
+The path is followed to its end, then the next decision is taken. Labels: :mod:`nbp.train.labels`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import torch
+
+from nbp.mapping.projection import SubVoxels, encode_env
+from nbp.model.config import ModelConfig, TrainConfig
+from nbp.model.planning import freespace_graph, plan_boltzmann, window_lattice
+from nbp.sim.motion import move_between
+from nbp.train.labels import first_cover_counts, obstacle_label, pair_gains, value_labels
+from nbp.train.memory import pack_samples
+
+
+def predict_value(model, x: np.ndarray, device) -> np.ndarray:
+    """``(N_c, V, V)`` float32 value map for one ``(K+1, S, S)`` input."""
+    with torch.no_grad():
+        v, _ = model.predict(torch.from_numpy(x[None]).to(device))
+    return v[0].float().cpu().numpy()
+
+
+def _encoder(env, mcfg, voxels):
+    def encode(obs):
+        if voxels is not None:
+            for f in obs["frames"]:
+                voxels.add(f.points)
+        return encode_env(env, mcfg, voxels)
+    return encode
+
+
+def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, rng: np.random.Generator,
+                       device="cpu") -> tuple[dict, dict]:
+    """Run one explore-mode trajectory from ``start``; returns ``(samples, stats)`` where
+    ``samples`` has ``inputs`` (n, K+1, S, S) float32, ``obstacles`` (n, O, O) bool, ``labels``
+    (per-sample sparse value labels), ``steps`` (n,), and ``stats`` the coverage curve etc."""
+    scene, step = env.scene, env.config.agent.move_step
+    t0 = time.perf_counter()
+    obs, info = env.reset(start=start)
+    voxels = SubVoxels(mcfg) if mcfg.density_sub > 0 else None
+    encode = _encoder(env, mcfg, voxels)
+    news = [info["newly_covered"]]
+    inputs = [encode(obs)]
+    obstacles = [obstacle_label(scene.free, env.pose.xz, mcfg.extent, mcfg.obstacle_size)]
+    pos, head = [env.pose.xz], [env.pose.heading]
+    paths, decisions, blocked, t, done = [], 0, 0, 0, False
+    t_model = 0.0
+    while not done:
+        tm = time.perf_counter()
+        value = predict_value(model, inputs[-1], device)
+        t_model += time.perf_counter() - tm
+        lat = window_lattice(env.pose.xz, step, mcfg.extent)
+        plan = plan_boltzmann(lat, freespace_graph(lat, scene.free), value, mcfg.extent, tcfg.beta,
+                              tcfg.heading_random, rng, env.pose.heading)
+        decisions += 1
+        path = [t]
+        for k in range(1, len(plan.positions)):
+            move = move_between(env.pose.xz, plan.positions[k], step)
+            obs, _, _, truncated, info = env.step((move, int(plan.headings[k])))
+            t += 1
+            news.append(info["newly_covered"])
+            inputs.append(encode(obs))
+            obstacles.append(obstacle_label(scene.free, env.pose.xz, mcfg.extent, mcfg.obstacle_size))
+            pos.append(env.pose.xz)
+            head.append(env.pose.heading)
+            path.append(t)
+            done = truncated or t >= tcfg.episode_steps or info["coverage"] >= tcfg.stop_coverage
+            if info["blocked"]:  # ground truth and simulator disagree at a border: decide again
+                blocked += 1
+                break
+            if done:
+                break
+        paths.append(path)
+    counts = first_cover_counts(news)
+    pos_a, head_a = np.array(pos), np.array(head)
+    empty = (np.zeros(0, np.int32), np.zeros(0, np.float32))
+    labels = [empty] * len(pos)
+    for path in paths:  # a path's last pose is the next path's first: the later assignment wins
+        p = np.array(path)
+        lab = value_labels(pos_a[p], head_a[p], pair_gains(counts, p, len(scene.gt_points)), mcfg.extent,
+                           mcfg.value_size, mcfg.value_scale)
+        for i, tt in enumerate(path):
+            labels[tt] = lab[i]
+    stats = {"coverage": [float(c) for c in env.coverage_curve], "final_coverage": float(env.coverage.fraction),
+             "steps": t, "decisions": decisions, "blocked": blocked, "seconds": time.perf_counter() - t0,
+             "model_seconds": t_model}
+    samples = {"inputs": np.stack(inputs), "obstacles": np.stack(obstacles), "labels": labels,
+               "steps": np.arange(len(pos))}
+    return samples, stats
+
+
+# -- worker processes ---------------------------------------------------------------------------
+_state: dict = {}
+
+
+def worker_init(sim_dict: dict, threads: int = 1) -> None:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    torch.set_num_threads(threads)
+    _state.clear()
+    _state["sim"] = sim_dict
+
+
+def run_task(task: dict) -> dict:
+    """Collect one trajectory: ``task`` has ``name``, ``scene`` (path), ``checkpoint``, ``seed``,
+    ``iteration``, ``trajectory``, ``tcfg`` (dict). Returns shard arrays and stats."""
+    from nbp.config import SimConfig
+    from nbp.model.checkpoint import load_checkpoint
+    from nbp.scenes.scene import load_scene
+    from nbp.sim.env import ExplorationEnv
+
+    sim = SimConfig.from_dict(_state.get("sim") or task["sim"])
+    tcfg = TrainConfig.from_dict(task["tcfg"])
+    sim = sim.replace(max_steps=tcfg.episode_steps)
+    if _state.get("ckpt_path") != task["checkpoint"]:
+        _state["model"], _ = load_checkpoint(task["checkpoint"], device="cpu")
+        _state["ckpt_path"] = task["checkpoint"]
+    if _state.get("scene_path") != task["scene"]:
+        _state.pop("env", None)  # one scene at a time keeps a worker's memory flat
+        scene = load_scene(task["scene"], sim.agent, sim.coverage)
+        _state["env"] = ExplorationEnv(scene, sim)
+        _state["scene_path"] = task["scene"]
+    env, model = _state["env"], _state["model"]
+    rng = np.random.default_rng(task["seed"])
+    agent = sim.agent
+    start = env.scene.start_poses(len(env.scene.recorded_starts) + 1, int(rng.integers(2**31)),
+                                  agent.n_headings, agent.move_step)[-1]
+    samples, stats = collect_trajectory(env, model, model.cfg, tcfg, start, rng, "cpu")
+    meta = {"scene": task["scene"], "iteration": task["iteration"], "trajectory": task["trajectory"],
+            "seed": task["seed"], "start": start.to_dict(), "final_coverage": stats["final_coverage"]}
+    arrays = pack_samples(samples["inputs"], samples["obstacles"], samples["labels"], samples["steps"], meta)
+    return {"name": task["name"], "arrays": arrays, "stats": stats, "task": {k: v for k, v in task.items()
+                                                                            if k not in ("tcfg", "sim")}}

@@ -1,0 +1,342 @@
+"""Online training of the next-best-path model (Algorithm 1), readable top to bottom.
+
+Each iteration ``n = 1 .. N``:
+
+1. collect: every training scene, ``S_n`` trajectories with the model of the previous iteration
+   in explore mode (worker processes); each trajectory is committed to the replay memory as one
+   shard. The first ``N_e`` iterations keep only samples from step ``easy_skip_steps`` on.
+   After the first collection, ``val_samples`` random samples are held out for validation.
+2. train: the iteration's new samples plus as many old ones drawn from the memory (1:1), ``E``
+   epochs of AdamW with gradient accumulation to ``batch_size * accum_steps``.
+3. validate: the loss on the held-out samples; ReduceLROnPlateau (x ``lr_factor``) and early
+   stopping on it. The model is saved as ``model_iter<n>.pt`` (and ``best.pt``).
+
+Everything lives in the run folder; ``state.json`` says where the run stands. Killed at any
+point and started again with ``resume=True``, the run redoes only the unfinished trajectory
+shards and continues training from the last saved optimiser step: the memory's shards are
+committed once, the per-iteration training order is a pure function of the seed, so no sample
+is lost or seen twice.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from nbp.config import SimConfig
+from nbp.errors import NbpError
+from nbp.model.checkpoint import default_device, save_checkpoint
+from nbp.model.config import ModelConfig, TrainConfig
+from nbp.model.loss import UncertaintyLoss
+from nbp.model.network import NbpNet
+from nbp.train import collect
+from nbp.train.labels import dense_value_target
+from nbp.train.memory import ReplayMemory
+
+ITER_COLUMNS = ["iteration", "new_samples", "replay_samples", "opt_steps", "train_loss", "train_mse", "train_bce",
+                "val_loss", "val_mse", "val_bce", "val_obstacle_acc", "lr", "sigma1", "sigma2",
+                "collect_coverage_mean", "collect_coverage_std", "collect_seconds", "train_seconds", "memory_samples",
+                "memory_bytes"]
+STEP_COLUMNS = ["iteration", "epoch", "opt_step", "loss", "mse", "bce", "lr"]
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _append_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerows(rows)
+
+
+def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device) -> tuple[torch.Tensor, ...]:
+    """Tensors of samples ``idx`` of gathered memory ``data``: inputs ``(B, K+1, S, S)``, value
+    target and mask ``(B, N_c, V, V)``, obstacle target ``(B, O, O)``."""
+    x = torch.from_numpy(data["inputs"][idx].astype(np.float32))
+    tm = [dense_value_target(data["labels"][i], cfg.n_headings, cfg.value_size) for i in idx]
+    vt = torch.from_numpy(np.stack([t for t, _ in tm]))
+    vm = torch.from_numpy(np.stack([m for _, m in tm]))
+    ot = torch.from_numpy(data["obstacle"][idx].astype(np.float32))
+    return x.to(device), vt.to(device), vm.to(device), ot.to(device)
+
+
+def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConfig, batch: int, device) -> dict:
+    """Mean loss parts over a gathered set (eval mode); MSE averaged over labelled cells."""
+    model.eval()
+    n = len(data["step"])
+    tot = se = n_lab = bce = correct = cells = 0.0
+    with torch.no_grad():
+        for a in range(0, n, batch):
+            idx = np.arange(a, min(n, a + batch))
+            x, vt, vm, ot = to_batch(data, idx, cfg, device)
+            v, o = model(x)
+            total, parts = loss_fn(v, o, vt, vm, ot)
+            k = len(idx)
+            tot += float(total) * k
+            bce += parts["bce"] * k
+            se += parts["mse"] * parts["n_labels"]
+            n_lab += parts["n_labels"]
+            correct += float(((o[:, 0] > 0) == (ot > 0.5)).float().sum())
+            cells += ot.numel()
+    return {"loss": tot / max(n, 1), "mse": se / max(n_lab, 1), "bce": bce / max(n, 1),
+            "obstacle_acc": correct / max(cells, 1)}
+
+
+def training_rows(memory: ReplayMemory, iteration: int, tcfg: TrainConfig) -> tuple[list, list]:
+    """The iteration's training set: its new samples (capped) and as many old ones (x
+    ``replay_ratio``) drawn from the rest of the memory. Deterministic given the memory and seed."""
+    rng = np.random.default_rng([tcfg.seed, iteration, 1])
+    new = memory.rows({iteration})
+    if tcfg.max_train_samples is not None and len(new) > tcfg.max_train_samples:
+        keep = np.sort(rng.choice(len(new), tcfg.max_train_samples, replace=False))
+        new = [new[i] for i in keep]
+    old = memory.rows(set(range(1, iteration)))
+    k = min(len(old), int(round(tcfg.replay_ratio * len(new))))
+    replay = [old[i] for i in np.sort(rng.choice(len(old), k, replace=False))] if k else []
+    return new, replay
+
+
+def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConfig, sim: SimConfig,
+          resume: bool = False, device: str | None = None, progress: bool = True, max_iterations: int | None = None) -> dict:
+    """Run (or resume) online training in ``out``; returns the final state. ``max_iterations``
+    stops after that many iterations of this call (for tests and staged runs)."""
+    out = Path(out)
+    device = torch.device(device) if device else default_device()
+    config = {"model": mcfg.to_dict(), "train": tcfg.to_dict(), "sim": sim.to_dict(), "scenes": [str(s) for s in scenes]}
+    state_path = out / "state.json"
+    if state_path.exists() and not resume:
+        raise NbpError(f"{out} already holds a training run: pass --resume to continue it or choose another --out")
+    if resume and not state_path.exists():
+        raise NbpError(f"nothing to resume in {out} (no state.json)")
+    out.mkdir(parents=True, exist_ok=True)
+    if resume:
+        saved = json.loads((out / "config.json").read_text())
+        if saved["model"] != config["model"]:
+            raise NbpError(f"{out} was started with another model config (preset {saved['model'].get('preset')})")
+        config = saved
+        tcfg = TrainConfig.from_dict(saved["train"])
+        sim = SimConfig.from_dict(saved["sim"])
+        scenes = saved["scenes"]
+        state = json.loads(state_path.read_text())
+    else:
+        _write_json(out / "config.json", config)
+        state = {"iteration": 1, "phase": "collect", "epoch": 0, "opt_step": 0, "best_val": None,
+                 "bad_iterations": 0, "done": False}
+    torch.manual_seed(tcfg.seed)
+    memory = ReplayMemory(out / "memory", {"input_channels": mcfg.in_channels, "input_size": mcfg.input_size,
+                                           "value_size": mcfg.value_size, "n_headings": mcfg.n_headings,
+                                           "obstacle_size": mcfg.obstacle_size})
+
+    # Model, uncertainty weights, optimiser, scheduler; restored from the last save when resuming.
+    model = NbpNet(mcfg).to(device)
+    loss_fn = UncertaintyLoss().to(device)
+    opt = torch.optim.AdamW(list(model.parameters()) + list(loss_fn.parameters()), lr=tcfg.lr,
+                            weight_decay=tcfg.weight_decay)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=tcfg.lr_factor,
+                                                       patience=tcfg.lr_patience, min_lr=tcfg.min_lr)
+    ckpt_state = out / "train_state.pt"
+    if ckpt_state.exists():
+        saved = torch.load(ckpt_state, map_location=device, weights_only=True)
+        model.load_state_dict(saved["model"])
+        loss_fn.load_state_dict(saved["loss"])
+        opt.load_state_dict(saved["opt"])
+        sched.load_state_dict(saved["sched"])
+    if not (out / "model_iter0.pt").exists():
+        save_checkpoint(out / "model_iter0.pt", model, loss_fn, meta={"iteration": 0})
+
+    def save_state(pending_steps: list[dict]) -> None:
+        tmp = ckpt_state.with_name(".train_state.pt.tmp")
+        torch.save({"model": model.state_dict(), "loss": loss_fn.state_dict(), "opt": opt.state_dict(),
+                    "sched": sched.state_dict()}, tmp)
+        os.replace(tmp, ckpt_state)
+        _append_csv(out / "steps.csv", STEP_COLUMNS, pending_steps)  # rows after the last save are redone
+        pending_steps.clear()
+        _write_json(state_path, state)
+
+    done_now = 0
+    while not state["done"] and state["iteration"] <= tcfg.iterations:
+        n = state["iteration"]
+        if max_iterations is not None and done_now >= max_iterations:
+            break
+        easy = n <= tcfg.easy_iterations
+        timing = state.setdefault("timing", {})
+
+        # ---- 1. collect trajectories with the model of the previous iteration -----------------
+        if state["phase"] == "collect":
+            t0 = time.perf_counter()
+            s_n = tcfg.trajectories_first if easy else tcfg.trajectories
+            tasks = []
+            for si, scene in enumerate(scenes):
+                for s in range(s_n):
+                    name = f"it{n:03d}_sc{si:04d}_tr{s:02d}"
+                    if not memory.has(name):
+                        tasks.append({"name": name, "scene": str(scene), "checkpoint": str(out / f"model_iter{n - 1}.pt"),
+                                      "seed": int(np.random.SeedSequence([tcfg.seed, n, si, s]).generate_state(1)[0]),
+                                      "iteration": n, "trajectory": s, "tcfg": tcfg.to_dict(), "sim": sim.to_dict()})
+            min_step = tcfg.easy_skip_steps if easy else 0
+            bar = tqdm(total=len(tasks), desc=f"iter {n} collect", unit="traj", disable=not progress)
+            for result in _run_tasks(tasks, tcfg.workers, sim):
+                t = result["task"]
+                memory.commit(result["name"], result["arrays"], n, t["scene"], t["trajectory"], min_step)
+                bar.update(1)
+                bar.set_postfix(coverage=f"{result['stats']['final_coverage']:.3f}")
+            bar.close()
+            if n == 1 and not memory.index["val"]:
+                rows = memory.rows({1}, exclude_val=False)
+                rng = np.random.default_rng([tcfg.seed, 0])
+                pick = rng.choice(len(rows), min(tcfg.val_samples, len(rows) // 5), replace=False)
+                val: dict[str, list[int]] = {}
+                for i in pick:
+                    val.setdefault(rows[i][0], []).append(rows[i][1])
+                memory.set_validation(val)
+            timing[f"collect_{n}"] = timing.get(f"collect_{n}", 0.0) + time.perf_counter() - t0
+            state.update(phase="train", epoch=0, opt_step=0)
+            _write_json(state_path, state)
+
+        # ---- 2. train on new + replayed samples ------------------------------------------------
+        if state["phase"] == "train":
+            t0 = time.perf_counter()
+            new, replay = training_rows(memory, n, tcfg)
+            data = memory.gather(new + replay)
+            n_train = len(new) + len(replay)
+            eff = tcfg.effective_batch
+            steps_per_epoch = max(1, math.ceil(n_train / eff))
+            pending: list[dict] = []
+            sums = {"loss": 0.0, "mse": 0.0, "bce": 0.0, "k": 0}
+            bar = tqdm(total=steps_per_epoch * tcfg.epochs, initial=state["epoch"] * steps_per_epoch + state["opt_step"],
+                       desc=f"iter {n} train", unit="step", disable=not progress)
+            model.train()
+            while state["epoch"] < tcfg.epochs:
+                order = np.random.default_rng([tcfg.seed, n, 2, state["epoch"]]).permutation(n_train)
+                while state["opt_step"] < steps_per_epoch:
+                    chunk = order[state["opt_step"] * eff:(state["opt_step"] + 1) * eff]
+                    opt.zero_grad(set_to_none=True)
+                    parts_sum = {"loss": 0.0, "mse": 0.0, "bce": 0.0}
+                    for a in range(0, len(chunk), tcfg.batch_size):
+                        idx = chunk[a:a + tcfg.batch_size]
+                        x, vt, vm, ot = to_batch(data, idx, mcfg, device)
+                        v, o = model(x)
+                        total, parts = loss_fn(v, o, vt, vm, ot)
+                        (total * (len(idx) / len(chunk))).backward()
+                        w = len(idx) / len(chunk)
+                        parts_sum["loss"] += float(total.detach()) * w
+                        parts_sum["mse"] += parts["mse"] * w
+                        parts_sum["bce"] += parts["bce"] * w
+                    opt.step()
+                    state["opt_step"] += 1
+                    for k in ("loss", "mse", "bce"):
+                        sums[k] += parts_sum[k]
+                    sums["k"] += 1
+                    pending.append({"iteration": n, "epoch": state["epoch"], "opt_step": state["opt_step"],
+                                    "lr": opt.param_groups[0]["lr"], **parts_sum})
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{parts_sum['loss']:.3f}")
+                    if state["opt_step"] % tcfg.save_every == 0:
+                        save_state(pending)
+                state.update(epoch=state["epoch"] + 1, opt_step=0)
+                save_state(pending)
+            bar.close()
+            timing[f"train_{n}"] = timing.get(f"train_{n}", 0.0) + time.perf_counter() - t0
+            k = max(sums["k"], 1)
+            state["train_summary"] = {"loss": sums["loss"] / k, "mse": sums["mse"] / k, "bce": sums["bce"] / k,
+                                      "new": len(new), "replay": len(replay)} if sums["k"] else state.get("train_summary", {})
+            state["phase"] = "validate"
+            save_state(pending)
+
+        # ---- 3. validate, schedule, stop early -------------------------------------------------
+        if state["phase"] == "validate":
+            val = evaluate(model, loss_fn, memory.gather(memory.val_rows()), mcfg, tcfg.batch_size, device)
+            sched.step(val["loss"])
+            improved = state["best_val"] is None or val["loss"] < state["best_val"]
+            meta = {"iteration": n, "val": val, "config": config["train"]}
+            save_checkpoint(out / f"model_iter{n}.pt", model, loss_fn, meta=meta)
+            if improved:
+                state["best_val"] = val["loss"]
+                state["bad_iterations"] = 0
+                save_checkpoint(out / "best.pt", model, loss_fn, meta=meta)
+            else:
+                state["bad_iterations"] += 1
+            cov = [json.loads(str(memory.load(s["name"])["meta"]))["final_coverage"]
+                   for s in memory.index["shards"] if s["iteration"] == n]
+            ts = state.get("train_summary", {})
+            _append_csv(out / "log.csv", ITER_COLUMNS, [{
+                "iteration": n, "new_samples": ts.get("new"), "replay_samples": ts.get("replay"),
+                "opt_steps": max(1, math.ceil((ts.get("new", 0) + ts.get("replay", 0)) / tcfg.effective_batch)) * tcfg.epochs,
+                "train_loss": ts.get("loss"), "train_mse": ts.get("mse"), "train_bce": ts.get("bce"),
+                "val_loss": val["loss"], "val_mse": val["mse"], "val_bce": val["bce"],
+                "val_obstacle_acc": val["obstacle_acc"], "lr": opt.param_groups[0]["lr"],
+                "sigma1": float(torch.exp(loss_fn.log_sigma1)), "sigma2": float(torch.exp(loss_fn.log_sigma2)),
+                "collect_coverage_mean": float(np.mean(cov)) if cov else None,
+                "collect_coverage_std": float(np.std(cov)) if cov else None,
+                "collect_seconds": round(timing.get(f"collect_{n}", 0.0), 1),
+                "train_seconds": round(timing.get(f"train_{n}", 0.0), 1),
+                "memory_samples": len(memory), "memory_bytes": memory.bytes_on_disk()}])
+            _plot(out)
+            stop = state["bad_iterations"] >= tcfg.early_stop_patience
+            state.update(iteration=n + 1, phase="collect", epoch=0, opt_step=0, done=stop or n >= tcfg.iterations)
+            save_state([])
+            done_now += 1
+    if state["done"]:
+        best = out / "best.pt"
+        if best.exists():
+            (out / "final.pt").write_bytes(best.read_bytes())
+    return state
+
+
+def _run_tasks(tasks: list[dict], workers: int, sim: SimConfig):
+    """Yield collection results, in the main process (``workers == 0``) or in a pool."""
+    if not tasks:
+        return
+    if workers <= 0:
+        collect.worker_init(sim.to_dict(), threads=torch.get_num_threads())
+        for t in tasks:
+            yield collect.run_task(t)
+        return
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # no forked copies of torch / numba / OpenMP state
+    with ctx.Pool(workers, initializer=collect.worker_init, initargs=(sim.to_dict(), 1)) as pool:
+        yield from pool.imap_unordered(collect.run_task, tasks)
+
+
+def _plot(out: Path) -> None:
+    """``training.png``: losses per optimiser step, validation loss and collection coverage per iteration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    try:
+        with (out / "log.csv").open() as f:
+            it = list(csv.DictReader(f))
+        with (out / "steps.csv").open() as f:
+            st = list(csv.DictReader(f))
+    except OSError:
+        return
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    ax[0].plot([float(r["loss"]) for r in st], lw=0.8)
+    ax[0].set(title="training loss (Eq. 3) per optimiser step", xlabel="step")
+    x = [int(r["iteration"]) for r in it]
+    ax[1].plot(x, [float(r["val_loss"]) for r in it], "o-", label="val loss")
+    ax[1].plot(x, [float(r["train_loss"]) if r["train_loss"] else np.nan for r in it], "s--", label="train loss")
+    ax[1].set(title="loss per iteration", xlabel="iteration")
+    ax[1].legend()
+    ax[2].plot(x, [float(r["collect_coverage_mean"]) if r["collect_coverage_mean"] else np.nan for r in it], "o-")
+    ax[2].set(title="exploration coverage while collecting", xlabel="iteration", ylim=(0, 1))
+    fig.tight_layout()
+    fig.savefig(out / "training.png", dpi=90)
+    plt.close(fig)
