@@ -206,10 +206,10 @@ def _hash_build(keys, tsize):
 @njit(cache=True)
 def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, lb_key, lb_mask,
                  lb_slot, pt_lb, pt_key):
-    """Group frame points by brick: local brick id per point (-1: dropped: non-finite or outside
+    """Group frame points by brick: local brick id per point (-1: dropped: non-finite, or outside
     the padded grid, where no GT cell is a neighbour), brick keys, occupied-cell masks, and per
-    point its cell bit * sub**3 + sub-voxel. Returns the number of local bricks. The frame hash is
-    left filled; _frame_sort clears it."""
+    point its cell bit * sub**3 + sub-voxel. Runs of points in one brick skip the hash. Returns the
+    number of local bricks; the frame hash is left filled (_frame_sort clears it)."""
     m = pts.shape[0] // 3
     tmask = np.int64(ftkey.shape[0] - 1)
     nlb = 0
@@ -218,19 +218,14 @@ def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, 
     s3 = sub * sub * sub
     fsub = np.float64(sub)
     for i in range(m):
-        x = np.float64(pts[3 * i])
-        y = np.float64(pts[3 * i + 1])
-        z = np.float64(pts[3 * i + 2])
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
-            pt_lb[i] = -1
-            continue
-        ux = (x - ox) * inv
-        uy = (y - oy) * inv
-        uz = (z - oz) * inv
+        ux = (np.float64(pts[3 * i]) - ox) * inv
+        uy = (np.float64(pts[3 * i + 1]) - oy) * inv
+        uz = (np.float64(pts[3 * i + 2]) - oz) * inv
         fx = np.floor(ux)
         fy = np.floor(uy)
         fz = np.floor(uz)
-        if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx >= nx or fy >= ny or fz >= nz:
+        # NaN fails every comparison, so non-finite points are dropped here too.
+        if not (fx >= 0.0 and fy >= 0.0 and fz >= 0.0 and fx < nx and fy < ny and fz < nz):
             pt_lb[i] = -1
             continue
         ix = np.int64(fx)
@@ -258,7 +253,7 @@ def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, 
                 s = (s + 1) & tmask
         pt_lb[i] = cur
         if sub > 1:
-            # Sub-voxel: only groups points, any rounding here is harmless.
+            # The sub-voxel only groups points: rounding here is harmless.
             sx = min(np.int64((ux - fx) * fsub), sub - 1)
             sy = min(np.int64((uy - fy) * fsub), sub - 1)
             sz = min(np.int64((uz - fz) * fsub), sub - 1)
@@ -269,19 +264,19 @@ def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, 
     return nlb
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _frame_active(nlb, lb_key, lb_mask, nbx, nby, nbz, tkey, tval, tmask, brick_unc, nbr_gb, act):
     """Per frame brick: the GT bricks among its 27 neighbours that its dilated cell mask reaches
     (-1 where none), and whether any of them still has uncovered points there."""
     nbxy = nbx * nby
-    for b in prange(nlb):
+    for b in range(nlb):
         bkey = lb_key[b]
         bz = bkey // nbxy
         r = bkey - bz * nbxy
         by = r // nbx
         bx = r - by * nbx
         m = lb_mask[b]
-        a = 0
+        am = _U0
         for k in range(27):
             dx = (k % 3) - 1
             dy = ((k // 3) % 3) - 1
@@ -293,16 +288,22 @@ def _frame_active(nlb, lb_key, lb_mask, nbx, nby, nbz, tkey, tval, tmask, brick_
             qz = bz + dz
             if dm != _U0 and qx >= 0 and qy >= 0 and qz >= 0 and qx < nbx and qy < nby and qz < nbz:
                 gb = _lookup(tkey, tval, tmask, qx + nbx * (qy + nby * qz))
-                if gb >= 0 and (dm & brick_unc[gb]) == _U0:
-                    gb = -1
+                if gb >= 0:
+                    un = brick_unc[gb]
+                    if (dm & un) == _U0:
+                        gb = -1
+                    else:
+                        # Frame cells that touch a still uncovered GT cell of that brick.
+                        am |= _spill_z(_spill_y(_spill_x(un, -dx), -dy), -dz)
             nbr_gb[27 * b + k] = gb
-            if gb >= 0:
-                a = 1
-        act[b] = a
+        am &= m
+        # From here on the frame brick's mask holds only its active cells.
+        lb_mask[b] = am
+        act[b] = 1 if am != _U0 else 0
 
 
 @njit(cache=True)
-def _frame_sort(pts, nlb, pt_lb, pt_key, ftkey, lb_slot, act, s3, fcnt, fpts, cell_sv, sv_start,
+def _frame_sort(pts, nlb, pt_lb, pt_key, lb_mask, ftkey, lb_slot, act, s3, fcnt, fpts, cell_sv, sv_start,
                 sv_box, cell_box):
     """Counting sort of the points of active frame bricks by (active brick, cell, sub-voxel); the
     non-empty sub-voxels of each frame cell (contiguous, ``cell_sv``), each with its point range
@@ -323,7 +324,9 @@ def _frame_sort(pts, nlb, pt_lb, pt_key, ftkey, lb_slot, act, s3, fcnt, fpts, ce
         if lb >= 0:
             a = act[lb]
             if a >= 0:
-                fcnt[a * 64 * s3 + pt_key[i] + 1] += 1
+                key = pt_key[i]
+                if (lb_mask[lb] >> np.uint64(key // s3)) & _U1 != _U0:
+                    fcnt[a * 64 * s3 + key + 1] += 1
     for j in range(nslot):
         fcnt[j + 1] += fcnt[j]
     total = fcnt[nslot]
@@ -344,7 +347,10 @@ def _frame_sort(pts, nlb, pt_lb, pt_key, ftkey, lb_slot, act, s3, fcnt, fpts, ce
         a = act[lb]
         if a < 0:
             continue
-        slot = a * 64 * s3 + pt_key[i]
+        key = pt_key[i]
+        if (lb_mask[lb] >> np.uint64(key // s3)) & _U1 == _U0:
+            continue
+        slot = a * 64 * s3 + key
         q = fcnt[slot]
         fcnt[slot] = q + 1
         fpts[3 * q] = pts[3 * i]
@@ -512,6 +518,30 @@ def _cover(chunk_hi, resume, fill, buf, cap, act_list, lb_key, lb_mask, nbr_gb, 
 
 
 @njit(cache=True)
+def _cover_serial(chunk_hi, resume, fill, buf, cap, act_list, lb_key, lb_mask, nbr_gb, cell_sv, sv_start,
+           sv_box, cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim,
+           hint, nbx, nby, eps2):
+    # The same loop without the thread pool: cheaper for small frames or a busy machine.
+    for ch in range(chunk_hi.shape[0]):
+        n = fill[ch]
+        a = resume[ch]
+        hi = chunk_hi[ch]
+        while a < hi:
+            r = _do_brick(act_list[a], a, lb_key, lb_mask, nbr_gb, cell_sv, sv_start, sv_box,
+                          cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc,
+                          brick_base, claim, hint, nbx, nby, eps2, buf, ch * cap, n, cap)
+            if r < 0:
+                n = -r - 1
+                break
+            n = r
+            a += 1
+        resume[ch] = a
+        fill[ch] = n
+
+
+
+
+@njit(cache=True)
 def _merge(fill, buf, cap, claim, hint, perm, covered, cell_unc, cell_brick, cell_bit, brick_unc, out, o):
     """Commit the claimed ids chunk by chunk (serial: de-duplicates and keeps counts exact)."""
     for ch in range(fill.shape[0]):
@@ -564,7 +594,8 @@ class CoverageTracker:
     for the first time, each id reported once over the episode (order unspecified).
     """
 
-    def __init__(self, gt_points: np.ndarray, epsilon: float, sub: int | None = None):
+    def __init__(self, gt_points: np.ndarray, epsilon: float, parallel: bool = True,
+                 sub: int | None = None):
         gt = _as_points(gt_points, "CoverageTracker gt_points")
         if not np.isfinite(epsilon) or epsilon <= 0:
             raise NbpError(f"CoverageTracker: epsilon must be positive, got {epsilon}")
@@ -573,6 +604,7 @@ class CoverageTracker:
         if gt.shape[0] >= 2**31 - 1:
             raise NbpError("CoverageTracker: at most 2**31 - 2 ground-truth points")
         self.epsilon = float(epsilon)
+        self._parallel = bool(parallel)
         self._eps2 = float(epsilon) * float(epsilon)
         self._c = float(epsilon) * (1.0 + _REL_PAD)
         n = gt.shape[0]
@@ -738,7 +770,7 @@ class CoverageTracker:
         act[:] = -1
         act[act_list] = np.arange(na)
         self._ensure_cells(na)
-        _frame_sort(flat, nlb, self._pt_lb, self._pt_key, self._ftkey, self._lb_slot, act, self._s3,
+        _frame_sort(flat, nlb, self._pt_lb, self._pt_key, self._lb_mask, self._ftkey, self._lb_slot, act, self._s3,
                     self._fcnt, self._fpts, self._cell_sv, self._sv_start, self._sv_box,
                     self._fcell_box)
         if na == 0:
@@ -752,8 +784,9 @@ class CoverageTracker:
         if self._buf is None or len(self._buf) < 2 * nch * cap:
             self._buf = np.empty(2 * nch * cap, np.int32)
         outs = []
+        kernel = _cover if self._parallel and numba.get_num_threads() > 1 and na >= 8 else _cover_serial
         while True:
-            _cover(chunk_hi, resume, fill, self._buf, cap, act_list, self._lb_key, self._lb_mask,
+            kernel(chunk_hi, resume, fill, self._buf, cap, act_list, self._lb_key, self._lb_mask,
                    self._nbr_gb, self._cell_sv, self._sv_start, self._sv_box, self._fcell_box,
                    self._fpts, self._gpts, self._cell_start, self._cell_unc, self._brick_occ,
                    self._brick_unc, self._brick_base, self._claim, self._hint, nbx, nby, self._eps2)
