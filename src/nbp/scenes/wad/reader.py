@@ -11,6 +11,7 @@ units (x east, y north, z up) here; conversion to metres happens in :mod:`.geome
 from __future__ import annotations
 
 import hashlib
+import re
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -143,13 +144,22 @@ def parse_wad_bytes(data: bytes, path: Path | str = "<bytes>") -> WadFile:
                    sha256=hashlib.sha256(data).hexdigest())
 
 
+def _is_marker(lump: Lump) -> bool:
+    """A map marker: not a map lump itself, and empty or named like a map (E1M1, MAP01)."""
+    if lump.name in CLASSIC_LUMPS or lump.name in ("TEXTMAP", "ENDMAP", "ZNODES", "DIALOGUE"):
+        return False
+    return lump.size == 0 or re.fullmatch(r"E\dM\d+|MAP\d\d+", lump.name) is not None
+
+
 def find_maps(lumps: list[Lump]) -> list[MapEntry]:
     """Maps in directory order: a marker followed by classic map lumps, or by TEXTMAP ... ENDMAP."""
     maps = []
     i = 0
     while i < len(lumps) - 1:
         nxt = lumps[i + 1].name
-        if nxt == "TEXTMAP":
+        if not _is_marker(lumps[i]):
+            i += 1
+        elif nxt == "TEXTMAP":
             group = {}
             j = i + 1
             while j < len(lumps) and lumps[j].name != "ENDMAP":
