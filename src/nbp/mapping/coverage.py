@@ -205,12 +205,15 @@ def _hash_build(keys, tsize):
 
 @njit(cache=True)
 def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, lb_key, lb_mask,
-                 lb_slot, pt_lb, pt_key):
+                 lb_slot, pt_lb, pt_key, runs):
     """Group frame points by brick: local brick id per point (-1: dropped: non-finite, or outside
     the padded grid, where no GT cell is a neighbour), brick keys, occupied-cell masks, and per
     point its cell bit * sub**3 + sub-voxel. Runs of points in one brick skip the hash. Returns the
-    number of local bricks; the frame hash is left filled (_frame_sort clears it)."""
+    number of local bricks; the frame hash is left filled (_frame_sort clears it). ``runs`` gets
+    the start of each run of points with the same local brick (runs[0] = count, then starts)."""
     m = pts.shape[0] // 3
+    nrun = 0
+    last = -2
     tmask = np.int64(ftkey.shape[0] - 1)
     nlb = 0
     prev = np.int64(-1)
@@ -227,13 +230,17 @@ def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, 
         # NaN fails every comparison, so non-finite points are dropped here too.
         if not (fx >= 0.0 and fy >= 0.0 and fz >= 0.0 and fx < nx and fy < ny and fz < nz):
             pt_lb[i] = -1
+            if last != -1:
+                last = -1
+                nrun += 1
+                runs[nrun] = i
             continue
         ix = np.int64(fx)
         iy = np.int64(fy)
         iz = np.int64(fz)
         bk = (ix >> 2) + nbx * ((iy >> 2) + nby * (iz >> 2))
         bit = (ix & 3) + 4 * (iy & 3) + 16 * (iz & 3)
-        if bk != prev:
+        if bk != prev or last == -1:
             prev = bk
             s = _hash_slot(bk, tmask)
             while True:
@@ -251,6 +258,10 @@ def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, 
                     nlb += 1
                     break
                 s = (s + 1) & tmask
+        if cur != last:
+            last = cur
+            nrun += 1
+            runs[nrun] = i
         pt_lb[i] = cur
         if sub > 1:
             # The sub-voxel only groups points: rounding here is harmless.
@@ -261,6 +272,8 @@ def _frame_group(pts, ox, oy, oz, inv, nx, ny, nz, nbx, nby, sub, ftkey, ftval, 
         else:
             pt_key[i] = bit
         lb_mask[cur] |= _U1 << np.uint64(bit)
+    runs[0] = nrun
+    runs[nrun + 1] = m
     return nlb
 
 
@@ -303,7 +316,7 @@ def _frame_active(nlb, lb_key, lb_mask, nbx, nby, nbz, tkey, tval, tmask, brick_
 
 
 @njit(cache=True)
-def _frame_sort(pts, nlb, pt_lb, pt_key, lb_mask, ftkey, lb_slot, act, s3, fcnt, fpts, cell_sv, sv_start,
+def _frame_sort(pts, nlb, runs, pt_lb, pt_key, lb_mask, ftkey, lb_slot, act, s3, sh, fcnt, fpts, cell_sv, sv_start,
                 sv_box, cell_box):
     """Counting sort of the points of active frame bricks by (active brick, cell, sub-voxel); the
     non-empty sub-voxels of each frame cell (contiguous, ``cell_sv``), each with its point range
@@ -319,14 +332,20 @@ def _frame_sort(pts, nlb, pt_lb, pt_key, lb_mask, ftkey, lb_slot, act, s3, fcnt,
     nslot = na * 64 * s3
     for j in range(nslot + 1):
         fcnt[j] = 0
-    for i in range(m):
-        lb = pt_lb[i]
-        if lb >= 0:
-            a = act[lb]
-            if a >= 0:
-                key = pt_key[i]
-                if (lb_mask[lb] >> np.uint64(key // s3)) & _U1 != _U0:
-                    fcnt[a * 64 * s3 + key + 1] += 1
+    nrun = runs[0]
+    for r in range(nrun):
+        lb = pt_lb[runs[r + 1]]
+        if lb < 0:
+            continue
+        a = act[lb]
+        if a < 0:
+            continue
+        am = lb_mask[lb]
+        o = a * 64 * s3 + 1
+        for i in range(runs[r + 1], runs[r + 2]):
+            key = pt_key[i]
+            if (am >> np.uint64(key >> sh)) & _U1 != _U0:
+                fcnt[o + key] += 1
     for j in range(nslot):
         fcnt[j + 1] += fcnt[j]
     total = fcnt[nslot]
@@ -340,22 +359,25 @@ def _frame_sort(pts, nlb, pt_lb, pt_key, lb_mask, ftkey, lb_slot, act, s3, fcnt,
                 nsv += 1
     cell_sv[na * 64] = nsv
     sv_start[nsv] = total
-    for i in range(m):
-        lb = pt_lb[i]
+    for r in range(nrun):
+        lb = pt_lb[runs[r + 1]]
         if lb < 0:
             continue
         a = act[lb]
         if a < 0:
             continue
-        key = pt_key[i]
-        if (lb_mask[lb] >> np.uint64(key // s3)) & _U1 == _U0:
-            continue
-        slot = a * 64 * s3 + key
-        q = fcnt[slot]
-        fcnt[slot] = q + 1
-        fpts[3 * q] = pts[3 * i]
-        fpts[3 * q + 1] = pts[3 * i + 1]
-        fpts[3 * q + 2] = pts[3 * i + 2]
+        am = lb_mask[lb]
+        o = a * 64 * s3
+        for i in range(runs[r + 1], runs[r + 2]):
+            key = pt_key[i]
+            if (am >> np.uint64(key >> sh)) & _U1 == _U0:
+                continue
+            slot = o + key
+            q = fcnt[slot]
+            fcnt[slot] = q + 1
+            fpts[3 * q] = pts[3 * i]
+            fpts[3 * q + 1] = pts[3 * i + 1]
+            fpts[3 * q + 2] = pts[3 * i + 2]
     for v in range(nsv):
         q0 = sv_start[v]
         for d in range(3):
@@ -647,6 +669,9 @@ class CoverageTracker:
         # Sub-voxels of the frame cells (sub**3 per cell) sharpen the box tests when a cell holds
         # many frame points (large epsilon).
         self._sub = int(sub) if sub else (1 if self.epsilon < 0.1 else 4)
+        if self._sub not in (1, 2, 4):
+            raise NbpError(f"CoverageTracker: sub must be 1, 2 or 4, got {sub}")
+        self._sh = {1: 0, 2: 3, 4: 6}[self._sub]
         self._s3 = self._sub ** 3
         self._hint = np.zeros(ncell, np.uint8)
         self._claim = np.zeros(n, np.uint8)
@@ -703,6 +728,7 @@ class CoverageTracker:
         self._lb_mask = np.empty(cap, np.uint64)
         self._lb_slot = np.empty(cap, np.int64)
         self._pt_lb = np.empty(cap, np.int32)
+        self._runs = np.empty(cap + 2, np.int64)
         self._pt_bit = np.empty(cap, np.int32)
         self._fpts = np.empty(3 * cap, np.float32)
         self._fslots = 0
@@ -728,6 +754,7 @@ class CoverageTracker:
         self._lb_mask = np.empty(cap, np.uint64)
         self._lb_slot = np.empty(cap, np.int64)
         self._pt_lb = np.empty(cap, np.int32)
+        self._runs = np.empty(cap + 2, np.int64)
         self._pt_key = np.empty(cap, np.int32)
         self._fpts = np.empty(3 * cap, np.float32)
         self._sv_start = np.empty(cap + 1, np.int32)
@@ -759,7 +786,7 @@ class CoverageTracker:
         nbx, nby, nbz = (int(v) for v in self._nb)
         nlb = _frame_group(flat, ox, oy, oz, self._inv, nx, ny, nz, nbx, nby, self._sub, self._ftkey,
                            self._ftval, self._lb_key, self._lb_mask, self._lb_slot, self._pt_lb,
-                           self._pt_key)
+                           self._pt_key, self._runs)
         if nlb == 0:
             return np.empty(0, np.int64)
         act = self._act[:nlb]
@@ -770,7 +797,8 @@ class CoverageTracker:
         act[:] = -1
         act[act_list] = np.arange(na)
         self._ensure_cells(na)
-        _frame_sort(flat, nlb, self._pt_lb, self._pt_key, self._lb_mask, self._ftkey, self._lb_slot, act, self._s3,
+        _frame_sort(flat, nlb, self._runs, self._pt_lb, self._pt_key, self._lb_mask, self._ftkey,
+                    self._lb_slot, act, self._s3, self._sh,
                     self._fcnt, self._fpts, self._cell_sv, self._sv_start, self._sv_box,
                     self._fcell_box)
         if na == 0:
