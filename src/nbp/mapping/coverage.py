@@ -410,16 +410,27 @@ def _box_test(gx, gy, gz, box, o, eps2):
     """0: no point of the box is within eps of g; 2: every point is; 1: undecided. Exact with
     respect to the float64 test, as its rounding is monotone in the coordinate differences."""
     near = 0.0
-    far = 0.0
-    for a in range(3):
-        q = gx if a == 0 else (gy if a == 1 else gz)
-        t1 = np.float64(box[o + a]) - q
-        t2 = q - np.float64(box[o + 3 + a])
-        if t1 > 0.0:
-            near += t1 * t1
-        elif t2 > 0.0:
-            near += t2 * t2
-        far += max(t1 * t1, t2 * t2)
+    t1 = np.float64(box[o]) - gx
+    t2 = gx - np.float64(box[o + 3])
+    if t1 > 0.0:
+        near += t1 * t1
+    elif t2 > 0.0:
+        near += t2 * t2
+    far = max(t1 * t1, t2 * t2)
+    t1 = np.float64(box[o + 1]) - gy
+    t2 = gy - np.float64(box[o + 4])
+    if t1 > 0.0:
+        near += t1 * t1
+    elif t2 > 0.0:
+        near += t2 * t2
+    far += max(t1 * t1, t2 * t2)
+    t1 = np.float64(box[o + 2]) - gz
+    t2 = gz - np.float64(box[o + 5])
+    if t1 > 0.0:
+        near += t1 * t1
+    elif t2 > 0.0:
+        near += t2 * t2
+    far += max(t1 * t1, t2 * t2)
     if near > eps2:
         return 0
     if far <= eps2:
