@@ -144,14 +144,18 @@ def _quads(p: np.ndarray, q: np.ndarray, z0: np.ndarray, z1: np.ndarray) -> np.n
     return np.stack([t1, t2], axis=1).reshape(2 * n, 3, 3)
 
 
-def build_mesh(md: MapData, shapes: dict[int, SectorShape], tex_heights: dict[str, int]) -> MapMesh:
+def build_mesh(md: MapData, shapes: dict[int, SectorShape], tex_heights: dict[str, int],
+               sky_caps: bool = True) -> MapMesh:
     """Floors, ceilings (sky ceilings included, as caps) and walls of the map.
 
     One-sided lines: a wall from floor to ceiling. Two-sided lines: the lower part between the two
     floors and the upper part between the two ceilings (also between two sky ceilings, where the
     engine draws nothing, so that the caps close); a mid texture where set, over the texture's
     height (from TEXTURE1/2; the whole opening when unknown), clipped to the opening.
+    ``sky_caps=False`` drops sky ceilings and the upper walls between two sky sectors, as the
+    engine draws them (for comparing with its depth buffer; such a mesh is not closed).
     """
+    sky = np.array([t == SKY for t in md.tex_ceil], dtype=bool)
     parts, kinds = [], []
     for s, sh in shapes.items():
         if len(sh.triangles) == 0:
@@ -164,7 +168,7 @@ def build_mesh(md: MapData, shapes: dict[int, SectorShape], tex_heights: dict[st
         ceil = np.concatenate([t[:, ::-1], cz], axis=2)
         parts += [floor]
         kinds += [np.zeros(n, np.uint8)]
-        if md.ceil[s] != md.floor[s]:
+        if md.ceil[s] != md.floor[s] and (sky_caps or not sky[s]):
             parts.append(ceil)
             kinds.append(np.ones(n, np.uint8))
     fs, bs = line_sectors(md)
@@ -188,6 +192,8 @@ def build_mesh(md: MapData, shapes: dict[int, SectorShape], tex_heights: dict[st
             parts.append(w)
             kinds.append(np.full(len(w), 2, np.uint8))
         hi = c1 != c2
+        if not sky_caps:
+            hi &= ~(sky[fs[two]] & sky[bs[two]])
         if np.any(hi):
             w = _quads(pb[hi], pa[hi], np.minimum(c1, c2)[hi], np.maximum(c1, c2)[hi])
             parts.append(w)

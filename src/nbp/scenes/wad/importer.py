@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from shapely.errors import GEOSException
 
 from nbp.errors import NbpError
 from nbp.scenes.wad.geometry import (SKY, build_mesh, indexed, sector_at, sector_shapes, to_world)
@@ -49,13 +50,20 @@ class MapResult:
 
 
 def convert_map(wad: WadFile, entry: MapEntry, units_per_metre: float = DEFAULT_UNITS_PER_METRE,
-                tex_heights: dict[str, int] | None = None, open_doors: bool = True) -> ImportedMap:
-    """Geometry and start of one map (no free-space analysis). Raises NbpError."""
+                tex_heights: dict[str, int] | None = None, open_doors: bool = True,
+                sky_caps: bool = True) -> ImportedMap:
+    """Geometry and start of one map (no free-space analysis). Raises NbpError.
+
+    ``open_doors=False`` keeps doors and lifts as the map starts; ``sky_caps=False`` leaves sky
+    ceilings open as the engine draws them (both for comparisons with the engine only)."""
     if not (math.isfinite(units_per_metre) and units_per_metre > 0):
         raise NbpError(f"--units-per-metre must be a positive number, got {units_per_metre}")
     md = read_map(wad, entry)
     opened = open_map(md) if open_doors else {"doors": 0, "lifts": 0, "floors": 0}
-    shapes = sector_shapes(md)
+    try:
+        shapes = sector_shapes(md)
+    except (GEOSException, ValueError) as exc:  # degenerate geometry GEOS cannot node
+        raise NbpError(f"cannot build the sector polygons: {str(exc).splitlines()[0][:200]}") from None
     if not shapes:
         raise NbpError("no sector has boundary lines")
     starts = md.things[md.things[:, 3] == PLAYER1_START]
@@ -65,7 +73,7 @@ def convert_map(wad: WadFile, entry: MapEntry, units_per_metre: float = DEFAULT_
     sec = sector_at(shapes, sx, sy)
     if sec is None:
         raise NbpError(f"the player-1 start ({sx:.0f}, {sy:.0f}) lies in no sector")
-    mm = build_mesh(md, shapes, tex_heights or {})
+    mm = build_mesh(md, shapes, tex_heights or {}, sky_caps=sky_caps)
     verts, faces = indexed(to_world(mm.tri, units_per_metre))
     if len(faces) == 0:
         raise NbpError("the map has no geometry")

@@ -12,7 +12,9 @@ Conventions matched (see docs/wad-import.md):
 - Depth: ViZDoom's 8-bit buffer is linear in z-depth but in its own unit; we fit one affine map
   ``units = gain * level + offset`` over all poses together (two scalars for the whole run, so it
   cannot absorb a geometric error) and report it. Saturated pixels (255: too far) are skipped.
-- Doors stay shut in the engine, so the map is converted with ``open_doors=False``.
+- Doors stay shut in the engine, so the map is converted with ``open_doors=False``; the sky is
+  drawn at infinity by the engine, so the sky caps are left out (``sky_caps=False``) and sky
+  pixels (no hit in our render) are not compared.
 
 Sprites (lamps, barrels, items) are not geometry and show up as disagreement; monsters are
 removed with ``-nomonsters``.
@@ -31,7 +33,7 @@ import numpy as np
 
 from nbp.errors import NbpError
 from nbp.scenes.wad.importer import convert_map
-from nbp.scenes.wad.reader import WadFile, open_wad
+from nbp.scenes.wad.reader import WadFile, open_wad, texture_heights
 
 WIDTH, HEIGHT = 320, 240
 PIXEL_ASPECT = 1.2
@@ -138,7 +140,7 @@ def compare_depth(iwad_path: str | Path, map_name: str, n_poses: int = 4, seed: 
     entry = next((m for m in wad.maps if m.name == map_name.upper()), None)
     if entry is None:
         raise NbpError(f"{iwad_path.name} has no map {map_name}")
-    im = convert_map(wad, entry, units_per_metre, open_doors=False)
+    im = convert_map(wad, entry, units_per_metre, texture_heights([wad]), open_doors=False, sky_caps=False)
     if poses is None:
         poses = _default_poses(im, n_poses, seed)
     rc = RayCaster(im.vertices, im.faces)
