@@ -125,7 +125,7 @@ def draw_tiles(lay: Layout, rng: np.random.Generator, p: dict, props: bool = Tru
         passages.append((zs, xs, link))
 
     _octagons(lay, open_, interior, room, kind, k, rng, t)
-    _stairs(lay, passages, open_, interior, floor, room, kind, rng, t)
+    _stairs(lay, passages, open_, interior, floor, room, kind, rng, t, p["stairs_prob"])
     if props:
         _platforms_and_pits(lay, interior, floor, room, kind, rng, p, k)
         _props(lay, open_, interior, floor, ceil, room, kind, rng, p, k, t)
@@ -158,7 +158,7 @@ def _octagons(lay, open_, interior, room, kind, k, rng, t):
             interior[block] = False
 
 
-def _stairs(lay, passages, open_, interior, floor, room, kind, rng, t):
+def _stairs(lay, passages, open_, interior, floor, room, kind, rng, t, prob):
     """Stairs down into the lower space of a tree connection whose floors differ."""
     tread = max(1, int(round(0.5 / t)))
     for zs, xs, link in passages:
@@ -167,7 +167,7 @@ def _stairs(lay, passages, open_, interior, floor, room, kind, rng, t):
         ra, rb = lay.rooms[link.a], lay.rooms[link.b]
         low = ra if ra.floor < rb.floor else rb
         diff = abs(ra.floor - rb.floor)
-        if diff < 0.25 or rng.random() >= 0.6:
+        if diff < 0.25 or rng.random() >= prob:
             continue
         seed = link.seed_a if low is ra else link.seed_b
         other = link.seed_b if low is ra else link.seed_a
