@@ -201,8 +201,8 @@ def main():
     import numba
 
     numba.set_num_threads(args.threads)
-    nx = nz = 6
-    room, height = 40.0 / 6, 3.5
+    nx = nz = 7
+    room, height = 40.0 / 7, 3.6
     boxes = rooms(nx, nz, room, height, 0.2)
     gt = gt_points(boxes, height)
     rays = camera_rays()

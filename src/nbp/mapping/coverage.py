@@ -690,6 +690,7 @@ class CoverageTracker:
         self._brick_unc = np.empty_like(self._brick_occ)
         self._buf = None
         self._frame_cap = 0
+        self._nbr_gb = np.empty(0, np.int32)
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
@@ -770,7 +771,6 @@ class CoverageTracker:
         self._fpts = np.empty(3 * cap, np.float32)
         self._sv_start = np.empty(cap + 1, np.int32)
         self._sv_box = np.empty(6 * cap, np.float32)
-        self._nbr_gb = np.empty(27 * cap, np.int64)
         self._act = np.empty(cap, np.int64)
         self._fcells = 0
 
@@ -782,6 +782,11 @@ class CoverageTracker:
         self._fcnt = np.empty(na * 64 * self._s3 + 1, np.int32)
         self._cell_sv = np.empty(na * 64 + 1, np.int32)
         self._fcell_box = np.empty(6 * 64 * na, np.float32)
+
+    def _ensure_bricks(self, nlb: int) -> None:
+        if nlb * 27 <= len(self._nbr_gb):
+            return
+        self._nbr_gb = np.empty(27 * max(nlb, 2 * (len(self._nbr_gb) // 27), 256), np.int32)
 
     def update(self, points: np.ndarray) -> np.ndarray:
         """Cover with one frame's points ``(M, 3)`` float32 metres; returns the newly covered GT ids
@@ -801,6 +806,7 @@ class CoverageTracker:
         if nlb == 0:
             return np.empty(0, np.int64)
         act = self._act[:nlb]
+        self._ensure_bricks(nlb)
         _frame_active(nlb, self._lb_key, self._lb_mask, nbx, nby, nbz, self._tkey, self._tval,
                       self._tmask, self._brick_unc, self._nbr_gb, act)
         act_list = np.flatnonzero(act)

@@ -3,12 +3,14 @@
 Long episodes see millions of depth points, most of them on surfaces already seen. The
 reconstruction keeps only the **first point seen in each voxel** of side ``voxel`` metres (its exact
 float32 coordinates, not the voxel centre), so memory grows with the observed surface area, not with
-the number of frames: about 12 bytes of point plus 12-24 bytes of hash per voxel.
+the number of frames: 12 bytes of point per voxel plus 16-32 bytes of hash per occupied 4 x 4 x 4 brick.
 
-Voxel keys are ``floor(coord / voxel)`` per axis, packed into one int64 (21 bits per axis, signed):
-coordinates must lie within ``+-2**20 * voxel`` (about +-52 km at 5 cm); points outside raise
-:class:`nbp.errors.NbpError`. Non-finite points (NaN depth) are dropped; callers should pass finite
-points only. The hash is an open-addressing table in numba arrays that doubles when half full.
+Voxel indices are ``floor(coord * (1 / voxel))`` per axis (float64); coordinates must lie within
+``+-2**20 * voxel`` (about +-52 km at 5 cm), points outside raise :class:`nbp.errors.NbpError`.
+Non-finite points (NaN depth) are dropped; callers should pass finite points only. Voxels are
+grouped into 4 x 4 x 4 bricks: an open-addressing hash (numba arrays, doubled at half load) maps
+int64 brick keys to a 64-bit mask of the voxels seen, so the table is small (16 bytes per brick) and
+runs of pixels in one brick skip the hash.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ _BITS = 21
 _OFF = 1 << (_BITS - 1)
 _LIMIT = float(_OFF - 1)
 _HASH_MUL = np.int64(-7046029254386353131)  # 0x9E3779B97F4A7C15, wrapping multiply
+_U0 = np.uint64(0)
+_U1 = np.uint64(1)
 
 
 @njit(cache=True, inline="always")
@@ -34,45 +38,62 @@ def _slot(key, mask):
 
 
 @njit(cache=True)
-def _add(pts, inv, tkey, tval, buf, count):
-    """Insert flat float32 xyz points. Returns (new count, status): status 0 ok, 1 out of range."""
+def _add(pts, start, inv, tkey, tocc, nbrick, buf, count):
+    """Insert flat float32 xyz points from index ``start``. Voxels are grouped in 4 x 4 x 4 bricks
+    (hash of brick keys, a 64-bit mask of seen voxels per brick), which keeps the table small and
+    lets runs of points in one brick skip the hash.
+
+    Returns (count, nbrick, stop, status): status 0 done, 1 a point out of range, 2 the table
+    reached half load at point ``stop`` (grow it and call again from there)."""
     m = pts.shape[0] // 3
     mask = np.int64(tkey.shape[0] - 1)
+    limit = tkey.shape[0] // 2
     prev = np.int64(-1)
-    for i in range(m):
+    s = np.int64(0)
+    for i in range(start, m):
         x = pts[3 * i]
         y = pts[3 * i + 1]
         z = pts[3 * i + 2]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
-            continue
         fx = np.floor(np.float64(x) * inv)
         fy = np.floor(np.float64(y) * inv)
         fz = np.floor(np.float64(z) * inv)
-        if abs(fx) > _LIMIT or abs(fy) > _LIMIT or abs(fz) > _LIMIT:
-            return count, 1
-        key = ((np.int64(fx) + _OFF) << 42) | ((np.int64(fy) + _OFF) << 21) | (np.int64(fz) + _OFF)
-        if key == prev:  # consecutive pixels often share a voxel
+        # NaN fails the comparisons: dropped.
+        if not (abs(fx) <= _LIMIT and abs(fy) <= _LIMIT and abs(fz) <= _LIMIT):
+            if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+                return count, nbrick, i, 1
             continue
-        prev = key
-        s = _slot(key, mask)
-        while True:
-            k = tkey[s]
-            if k == key:
-                break
-            if k == -1:
-                tkey[s] = key
-                tval[s] = count
-                buf[3 * count] = x
-                buf[3 * count + 1] = y
-                buf[3 * count + 2] = z
-                count += 1
-                break
-            s = (s + 1) & mask
-    return count, 0
+        ix = np.int64(fx) + _OFF
+        iy = np.int64(fy) + _OFF
+        iz = np.int64(fz) + _OFF
+        key = ((ix >> 2) << 40) | ((iy >> 2) << 20) | (iz >> 2)
+        bit = np.uint64((ix & 3) + 4 * (iy & 3) + 16 * (iz & 3))
+        if key != prev:
+            s = _slot(key, mask)
+            while True:
+                k = tkey[s]
+                if k == key:
+                    break
+                if k == -1:
+                    if nbrick >= limit:
+                        return count, nbrick, i, 2
+                    tkey[s] = key
+                    tocc[s] = _U0
+                    nbrick += 1
+                    break
+                s = (s + 1) & mask
+            prev = key
+        occ = tocc[s]
+        if (occ >> bit) & _U1 == _U0:
+            tocc[s] = occ | (_U1 << bit)
+            buf[3 * count] = x
+            buf[3 * count + 1] = y
+            buf[3 * count + 2] = z
+            count += 1
+    return count, nbrick, m, 0
 
 
 @njit(cache=True)
-def _rehash(tkey, tval, nkey, nval):
+def _rehash(tkey, tocc, nkey, nocc):
     mask = np.int64(nkey.shape[0] - 1)
     for i in range(tkey.shape[0]):
         k = tkey[i]
@@ -82,7 +103,7 @@ def _rehash(tkey, tval, nkey, nval):
         while nkey[s] != -1:
             s = (s + 1) & mask
         nkey[s] = k
-        nval[s] = tval[i]
+        nocc[s] = tocc[i]
 
 
 class VoxelReconstruction:
@@ -100,10 +121,11 @@ class VoxelReconstruction:
         self._inv = 1.0 / self.voxel
         cap = max(1024, int(capacity))
         self._buf = np.empty(3 * cap, np.float32)
-        tsize = 1 << (2 * cap - 1).bit_length()
+        tsize = 1 << max(10, (cap // 8).bit_length())
         self._tkey = np.full(tsize, -1, np.int64)
-        self._tval = np.empty(tsize, np.int32)
+        self._tocc = np.empty(tsize, np.uint64)
         self._count = 0
+        self._nbrick = 0
 
     def _reserve(self, extra: int) -> None:
         need = self._count + extra
@@ -111,12 +133,13 @@ class VoxelReconstruction:
             nb = np.empty(3 * max(need, 2 * (len(self._buf) // 3)), np.float32)
             nb[: 3 * self._count] = self._buf[: 3 * self._count]
             self._buf = nb
-        if 2 * need > len(self._tkey):
-            tsize = 1 << (2 * need - 1).bit_length()
-            nkey = np.full(tsize, -1, np.int64)
-            nval = np.empty(tsize, np.int32)
-            _rehash(self._tkey, self._tval, nkey, nval)
-            self._tkey, self._tval = nkey, nval
+
+    def _grow_table(self) -> None:
+        tsize = 2 * len(self._tkey)
+        nkey = np.full(tsize, -1, np.int64)
+        nocc = np.empty(tsize, np.uint64)
+        _rehash(self._tkey, self._tocc, nkey, nocc)
+        self._tkey, self._tocc = nkey, nocc
 
     def add(self, points: np.ndarray) -> int:
         """Insert ``(M, 3)`` float32 world points (metres); returns the number of new voxels."""
@@ -128,9 +151,18 @@ class VoxelReconstruction:
         pts = np.ascontiguousarray(a, dtype=np.float32).reshape(-1)
         self._reserve(a.shape[0])
         before = self._count
-        self._count, status = _add(pts, self._inv, self._tkey, self._tval, self._buf, before)
-        if status:
-            raise NbpError(f"VoxelReconstruction: a point lies beyond +-{_LIMIT * self.voxel:.0f} m")
+        start = 0
+        while True:
+            self._count, self._nbrick, start, status = _add(pts, start, self._inv, self._tkey,
+                                                            self._tocc, self._nbrick, self._buf,
+                                                            self._count)
+            if status == 2:
+                self._grow_table()
+                continue
+            if status == 1:
+                raise NbpError(
+                    f"VoxelReconstruction: a point lies beyond +-{_LIMIT * self.voxel:.0f} m")
+            break
         return self._count - before
 
     @property
@@ -144,9 +176,10 @@ class VoxelReconstruction:
     @property
     def nbytes(self) -> int:
         """Bytes held (point buffer and hash table, including their spare capacity)."""
-        return self._buf.nbytes + self._tkey.nbytes + self._tval.nbytes
+        return self._buf.nbytes + self._tkey.nbytes + self._tocc.nbytes
 
     def reset(self) -> None:
         """Drop every point (keeps the allocated capacity)."""
         self._tkey[:] = -1
         self._count = 0
+        self._nbrick = 0
