@@ -115,7 +115,13 @@ def analyse(imported: ImportedMap, grid_cell: float = 0.1) -> dict:
     from nbp.scenes.navigation import floor_space, navigation_complexity
     from nbp.scenes.scene import build_scene
 
-    mesh = mesh_from_arrays(imported.vertices, imported.faces, name=imported.name)
+    import trimesh
+
+    # Same surface, triangles no longer than 1 m: the free-space code samples triangles lying
+    # inside the body's slab on a grid sized by the *largest* such triangle, and Doom floors are
+    # large (one 30 m triangle cost gigabytes). The saved mesh is not subdivided.
+    v, f = trimesh.remesh.subdivide_to_size(imported.vertices, imported.faces, max_edge=1.0, max_iter=12)
+    mesh = mesh_from_arrays(v, f, name=imported.name)
     agent = AgentConfig(grid_cell=grid_cell)
     # gt_max_points=1: ground truth is not needed here, only the free space.
     scene = build_scene(mesh, agent, CoverageConfig(gt_max_points=1), meta=imported.meta, name=imported.name)
