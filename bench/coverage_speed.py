@@ -5,7 +5,8 @@ Scene: a grid of box rooms (20 cm walls, floor, ceiling) over about 40 m x 40 m,
 (vFOV 60 deg, 116,736 points) ray-cast analytically inside the room holding the camera, along a
 path with a step of 1 m and turning headings.
 
-    nice .venv/bin/python bench/coverage_speed.py [--frames 50] [--threads 2] [--ref-frames 3] [--big]
+    nice .venv/bin/python bench/coverage_speed.py [--frames 50] [--threads 2] [--ref-frames 3]
+        [--parallel auto|on|off] [--no-check] [--big]
 
 Prints build time, tracker memory, ms/frame (median and mean over the frames, after a warm-up
 episode), the ms/frame of scipy cKDTree query_ball_point on the GT for the first few frames, and
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import resource
 import time
 
@@ -127,13 +129,13 @@ def exact_new(gt, pts, eps, covered_before):
     return cand[sure]
 
 
-def run_tracker(gt, frames, eps, check: bool, ref_frames: int):
+def run_tracker(gt, frames, eps, check: bool, ref_frames: int, parallel=None):
     from scipy.spatial import cKDTree
 
     from nbp.mapping.coverage import CoverageTracker
 
     t0 = time.perf_counter()
-    tr = CoverageTracker(gt, eps)
+    tr = CoverageTracker(gt, eps, parallel=parallel)
     build = time.perf_counter() - t0
     for f in frames:  # warm-up episode (JIT load, page faults)
         tr.update(f)
@@ -145,7 +147,8 @@ def run_tracker(gt, frames, eps, check: bool, ref_frames: int):
         times.append(time.perf_counter() - t0)
         news.append(ids)
     ms = np.array(times) * 1e3
-    print(f"tracker eps={eps}: build {build:.2f} s, {tr.nbytes / 2**20:.0f} MiB, "
+    mode = "parallel" if tr._parallel else "serial"
+    print(f"tracker eps={eps} ({mode}): build {build:.2f} s, {tr.nbytes / 2**20:.0f} MiB, "
           f"{np.median(ms):.2f} ms/frame median, {ms.mean():.2f} mean, {ms.max():.2f} max; "
           f"covered {tr.n_covered} of {len(gt)} ({100 * tr.fraction:.1f}%)")
     if check:
@@ -196,6 +199,7 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--ref-frames", type=int, default=3)
     ap.add_argument("--no-check", action="store_true")
+    ap.add_argument("--parallel", choices=["auto", "on", "off"], default="auto")
     ap.add_argument("--big", action="store_true", help="also a 100 m x 100 m x 10 m map (~11 M points)")
     args = ap.parse_args()
     import numba
@@ -210,8 +214,10 @@ def main():
     frames = [frame_points(b, height, p, h, rays) for b, p, h in poses]
     print(f"scene: {len(boxes)} rooms, {len(gt)} GT points, {len(frames)} frames of {len(frames[0])} "
           f"points, {args.threads} numba threads")
+    par = {"auto": None, "on": True, "off": False}[args.parallel]
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     for eps in (0.05, 0.5):
-        run_tracker(gt, frames, eps, not args.no_check, args.ref_frames)
+        run_tracker(gt, frames, eps, not args.no_check, args.ref_frames, par)
     run_recon(frames, 0.05)
     if args.big:
         nxb = nzb = 15
@@ -225,7 +231,7 @@ def main():
         framesb = [frame_points(b, hb, p, h, rays) for b, p, h in posesb]
         print(f"big scene: {len(gtb)} GT points over 100 x 100 x 10 m")
         for eps in (0.05, 0.5):
-            run_tracker(gtb, framesb, eps, False, 0)
+            run_tracker(gtb, framesb, eps, False, 0, par)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS of the process: {rss:.0f} MiB")
 

@@ -12,23 +12,34 @@ Design (see docs/coverage.md): GT points are binned into cubic cells of side ``e
 (a hair larger than epsilon, so a covering pair is always in the same or a neighbouring cell despite
 rounding). Cells are grouped into 4x4x4 bricks; each occupied brick has a 64-bit mask of occupied
 cells and a 64-bit mask of cells that still hold uncovered points, and is found through an
-open-addressing hash of brick keys. GT points are stored sorted by (brick, cell). Per frame, the
-frame's points are grouped by brick and cell (counting sort); for each frame brick the cell mask is
-dilated by one cell into the 27 neighbouring bricks with bit operations and ANDed with their
-"still uncovered" masks, so fully covered cells cost nothing. Only the uncovered GT points of the
-surviving cells are tested, against the frame points of the adjacent frame cells (box reject per
-frame cell, stop at the first hit). The cost of a frame therefore depends on the frame, not on the
-size of the reconstruction or of the map.
+open-addressing hash of brick keys. GT points are stored sorted by (brick, cell). Per frame:
+
+1. group the frame's points by brick (runs of pixels in one brick skip the hash);
+2. per frame brick, dilate its cell mask by one cell into the 27 neighbouring bricks with bit
+   operations and AND it with their "still uncovered" masks; frame bricks and cells that touch no
+   uncovered GT cell are dropped here, so a view of already covered surfaces costs little;
+3. counting-sort the remaining points by (brick, cell, sub-voxel) and take the box of every cell and
+   sub-voxel (``sub``**3 sub-voxels a cell: 1 for small epsilon, 64 for large);
+4. per active frame brick (numba ``prange`` over chunks), test each still uncovered GT point of the
+   reached cells against the adjacent frame cells: box reject per cell, then per sub-voxel a box
+   reject / box accept (every point of the box within epsilon), then points; stop at the first hit;
+5. commit the claimed ids serially (de-duplicated; updates the per-cell counts and masks).
+
+The cost of a frame depends on the frame, not on the size of the reconstruction or of the map.
 
 Only finite points may be passed; non-finite frame points are ignored (dropped), non-finite GT points
 are rejected with :class:`nbp.errors.NbpError`.
 
-Threads: the per-frame kernel uses numba ``prange`` over chunks of frame bricks; set the thread
-count with ``numba.set_num_threads`` (or ``NUMBA_NUM_THREADS``). The first call in a fresh process
-compiles or loads the cached kernels (``cache=True``).
+Threads: step 4 runs on numba's thread pool (``numba.set_num_threads`` / ``NUMBA_NUM_THREADS``) when
+parallel mode is on, more than one thread is set and the frame has enough work. On a machine whose
+cores are busy with other processes the serial kernel is faster, so by default (``parallel=None``)
+the tracker picks parallel mode only when the load average leaves a core free. The first call in a
+fresh process loads the cached kernels (``cache=True``; the first ever run compiles them, ~10-20 s).
 """
 
 from __future__ import annotations
+
+import os
 
 import numba
 import numpy as np
@@ -125,12 +136,12 @@ def _lookup(tkey, tval, tmask, key):
 # build
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _gt_keys(pts, ox, oy, oz, inv, nbx, nby, out):
     """Sort key brick * 64 + bit of every GT point (pts: flat float32 xyz). The cell formula
     floor((x - origin) * inv) is the same one the frame kernel uses."""
     n = pts.shape[0] // 3
-    for i in prange(n):
+    for i in range(n):
         ix = np.int64(np.floor((np.float64(pts[3 * i]) - ox) * inv))
         iy = np.int64(np.floor((np.float64(pts[3 * i + 1]) - oy) * inv))
         iz = np.int64(np.floor((np.float64(pts[3 * i + 2]) - oz) * inv))
@@ -625,9 +636,15 @@ class CoverageTracker:
     :meth:`update` takes a frame's reconstructed points ``(M, 3)`` float32 metres (finite; non-finite
     rows are ignored) and returns the int64 ids (indices into ``gt_points``) that this frame covered
     for the first time, each id reported once over the episode (order unspecified).
+
+    ``parallel``: use numba's thread pool for the per-frame kernel (True / False); None (default):
+    only when the machine's 1-minute load average leaves a core free, checked at construction and at
+    each :meth:`reset` (the serial kernel is faster on a busy machine). Results never depend on it.
+    ``sub``: sub-voxels per frame-cell axis (1, 2 or 4; default 1 below epsilon 0.1 m, else 4); a
+    speed knob only, results do not depend on it.
     """
 
-    def __init__(self, gt_points: np.ndarray, epsilon: float, parallel: bool = True,
+    def __init__(self, gt_points: np.ndarray, epsilon: float, parallel: bool | None = None,
                  sub: int | None = None):
         gt = _as_points(gt_points, "CoverageTracker gt_points")
         if not np.isfinite(epsilon) or epsilon <= 0:
@@ -637,7 +654,8 @@ class CoverageTracker:
         if gt.shape[0] >= 2**31 - 1:
             raise NbpError("CoverageTracker: at most 2**31 - 2 ground-truth points")
         self.epsilon = float(epsilon)
-        self._parallel = bool(parallel)
+        self._parallel_opt = parallel
+        self._parallel = False
         self._eps2 = float(epsilon) * float(epsilon)
         self._c = float(epsilon) * (1.0 + _REL_PAD)
         n = gt.shape[0]
@@ -702,6 +720,14 @@ class CoverageTracker:
         _diff_i32(self._cell_start, self._cell_unc)
         self._brick_unc[:] = self._brick_occ
         self._n_covered = 0
+        if self._parallel_opt is None:
+            try:
+                free = os.cpu_count() - os.getloadavg()[0]
+            except (AttributeError, OSError):
+                free = 0.0
+            self._parallel = numba.get_num_threads() > 1 and free >= 1.0
+        else:
+            self._parallel = bool(self._parallel_opt)
 
     @property
     def covered(self) -> np.ndarray:
