@@ -214,6 +214,22 @@ def test_freedoom2_maps_convert(name):
     assert im.meta["start_sector"] in im.shapes
 
 
+@need_fd2
+def test_freedoom_udmf_same_mesh(tmp_path):
+    # A real map rewritten as UDMF by omgifol imports to exactly the same mesh.
+    src = omg.WAD()
+    src.from_file(str(FD2))
+    w = omg.WAD()
+    w.udmfmaps["MAP01"] = omg.UMapEditor(src.maps["MAP01"], namespace="Doom").to_lumps()
+    w.to_file(str(tmp_path / "u.wad"))
+    a = _convert(tmp_path / "u.wad")
+    b = _convert(FD2)
+    assert a.meta["source"]["format"] == "udmf"
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    assert a.meta["opened"] == b.meta["opened"] and a.meta["start"] == b.meta["start"]
+
+
 @need_fd1
 @pytest.mark.parametrize("name", ["E1M1", "E1M4", "E3M6"])
 def test_freedoom1_maps_convert(name):
