@@ -72,6 +72,7 @@ class CoverageConfig:
     gt_seed: int = 0
     recon_voxel: float = 0.05  # reconstruction keeps one point per voxel of this size
     pixel_stride: int = 1  # use every n-th pixel of each frame (1 = all)
+    completeness: bool = False  # also report the MP3D pair Comp.(%) / Comp.(cm) per episode (costs a k-d tree query)
 
     def __post_init__(self):
         if self.epsilon <= 0 or self.gt_spacing <= 0 or self.recon_voxel <= 0:
@@ -130,7 +131,7 @@ def _mp3d() -> SimConfig:
         name="mp3d",
         camera=CameraConfig(width=256, height=256, vfov_deg=None, hfov_deg=90.0),
         agent=AgentConfig(camera_height=1.25),
-        coverage=CoverageConfig(epsilon=0.05, gt_spacing=0.05),
+        coverage=CoverageConfig(epsilon=0.05, gt_spacing=0.05, completeness=True),
         max_steps=1000,
     )
 

@@ -48,7 +48,7 @@ class EpisodeResult:
 
 
 def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, trajectory_index: int = 0,
-                progress: bool = False, completeness_metrics: bool = True) -> EpisodeResult:
+                progress: bool = False, completeness_metrics: bool | None = None) -> EpisodeResult:
     """Run ``policy`` from ``start`` for ``env.config.max_steps`` steps."""
     t0 = time.perf_counter()
     obs, info = env.reset(start=start)
@@ -67,6 +67,8 @@ def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, tra
     bar.close()
     budget = env.config.max_steps
     comp_ratio = comp_dist = None
+    if completeness_metrics is None:
+        completeness_metrics = env.config.coverage.completeness
     if completeness_metrics:
         comp_ratio, comp_dist = completeness(env.scene.gt_points, env.reconstruction.points, 0.05)
         comp_ratio, comp_dist = float(comp_ratio), float(comp_dist)

@@ -40,6 +40,8 @@ def _wall_z(x: float, z0: float, z1: float, gaps: list[tuple[float, float]], h: 
 def rooms_mesh(size: str = "small") -> tuple[trimesh.Trimesh, dict]:
     """A closed floor plan of box rooms joined by doorways, with a few pillars and crates.
 
+    Doorways are 2.4 m wide so that a 1.5 m pose lattice passes them whatever its offset.
+
     ``small``: 3 rooms in 12 m x 9 m (tests). ``demo``: 6 rooms in 24 m x 16 m.
     Returns the mesh (Y up, metres, floor at y = 0) and its ``meta`` (reference start).
     """
@@ -49,8 +51,8 @@ def rooms_mesh(size: str = "small") -> tuple[trimesh.Trimesh, dict]:
         parts = [_box(-t, W + t, -t, 0, -t, D + t), _box(-t, W + t, h, h + t, -t, D + t)]
         parts += _wall_x(0, 0, W, [], h, t) + _wall_x(D, 0, W, [], h, t)
         parts += _wall_z(0, 0, D, [], h, t) + _wall_z(W, 0, D, [], h, t)
-        parts += _wall_z(6.0, 0, D, [(1.5, 3.0)], h, t)  # splits left and right halves
-        parts += _wall_x(4.5, 6.0, W, [(8.5, 10.0)], h, t)  # splits the right half
+        parts += _wall_z(6.0, 0, D, [(1.2, 3.6)], h, t)  # splits left and right halves
+        parts += _wall_x(4.5, 6.0, W, [(8.0, 10.4)], h, t)  # splits the right half
         parts.append(_box(2.5, 3.1, 0, h, 5.5, 6.1))  # pillar
         parts.append(_box(9.8, 10.8, 0, 0.8, 6.5, 7.5))  # crate
         start = [1.5, 0.0, 1.5]
@@ -59,10 +61,10 @@ def rooms_mesh(size: str = "small") -> tuple[trimesh.Trimesh, dict]:
         parts = [_box(-t, W + t, -t, 0, -t, D + t), _box(-t, W + t, h, h + t, -t, D + t)]
         parts += _wall_x(0, 0, W, [], h, t) + _wall_x(D, 0, W, [], h, t)
         parts += _wall_z(0, 0, D, [], h, t) + _wall_z(W, 0, D, [], h, t)
-        parts += _wall_z(8.0, 0, D, [(2.0, 3.5), (11.0, 12.5)], h, t)
-        parts += _wall_z(16.0, 0, D, [(5.5, 7.0)], h, t)
-        parts += _wall_x(7.0, 0, 8.0, [(4.0, 5.5)], h, t)
-        parts += _wall_x(9.0, 16.0, W, [(19.0, 20.5)], h, t)
+        parts += _wall_z(8.0, 0, D, [(1.6, 4.0), (10.6, 13.0)], h, t)
+        parts += _wall_z(16.0, 0, D, [(5.0, 7.4)], h, t)
+        parts += _wall_x(7.0, 0, 8.0, [(3.6, 6.0)], h, t)
+        parts += _wall_x(9.0, 16.0, W, [(18.6, 21.0)], h, t)
         parts += _wall_x(6.0, 8.0, 16.0, [], h, t)
         for cx, cz in [(11.0, 10.0), (13.0, 10.0), (11.0, 13.0), (13.0, 13.0)]:  # pillared hall
             parts.append(_box(cx - 0.3, cx + 0.3, 0, h, cz - 0.3, cz + 0.3))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from nbp.config import CameraConfig
@@ -45,3 +46,22 @@ def backproject(depth: np.ndarray, cam: CameraConfig, cam_to_world: np.ndarray, 
     ok = np.isfinite(d)
     pts_cam = rays[ok] * d[ok, None]
     return (pts_cam @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]).astype(np.float32)
+
+
+@numba.njit(cache=True)
+def backproject_fast(depth: np.ndarray, rays: np.ndarray, cam_to_world: np.ndarray, stride: int) -> np.ndarray:
+    """Same as :func:`backproject` for ``depth`` flattened ``(H*W,)`` and ``rays`` from
+    :func:`pixel_rays` ``(H*W, 3)`` float32, without temporaries (the simulator's hot path)."""
+    n = depth.shape[0]
+    out = np.empty(((n + stride - 1) // stride, 3), dtype=np.float32)
+    r = cam_to_world
+    m = 0
+    for i in range(0, n, stride):
+        d = depth[i]
+        if np.isfinite(d):
+            x, y, z = rays[i, 0] * d, rays[i, 1] * d, rays[i, 2] * d
+            out[m, 0] = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + r[0, 3]
+            out[m, 1] = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + r[1, 3]
+            out[m, 2] = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + r[2, 3]
+            m += 1
+    return out[:m]

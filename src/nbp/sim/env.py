@@ -22,7 +22,7 @@ from nbp.mapping.coverage import CoverageTracker
 from nbp.mapping.reconstruction import VoxelReconstruction
 from nbp.pose import Pose, camera_to_world, interpolate
 from nbp.scenes.scene import Scene
-from nbp.sim.camera import pixel_rays
+from nbp.sim.camera import backproject_fast, pixel_rays
 from nbp.sim.motion import MOVES, allowed_moves, moved
 from nbp.sim.raycast import RayCaster
 
@@ -47,8 +47,7 @@ class ExplorationEnv:
         self.raycaster = raycaster or RayCaster(scene.mesh.vertices, scene.mesh.faces, backend=self.config.backend)
         self.coverage = CoverageTracker(scene.gt_points, self.config.coverage.epsilon)
         self.reconstruction = VoxelReconstruction(self.config.coverage.recon_voxel)
-        stride = self.config.coverage.pixel_stride
-        self._rays = np.ascontiguousarray(pixel_rays(self.config.camera)[::stride], dtype=np.float32)
+        self._rays = np.ascontiguousarray(pixel_rays(self.config.camera), dtype=np.float32)
         self.timings = {"render": 0.0, "backproject": 0.0, "coverage": 0.0, "reconstruction": 0.0}
         self.n_frames = 0
         self.pose: Pose | None = None
@@ -118,10 +117,7 @@ class ExplorationEnv:
         m = camera_to_world(position, yaw)
         depth = self.raycaster.render(m, self.config.camera)
         t1 = time.perf_counter()
-        d = depth.reshape(-1)[:: self.config.coverage.pixel_stride]
-        ok = np.isfinite(d)
-        points = self._rays[ok] * d[ok, None]
-        points = points @ m[:3, :3].T.astype(np.float32) + m[:3, 3].astype(np.float32)
+        points = backproject_fast(depth.reshape(-1), self._rays, m, self.config.coverage.pixel_stride)
         t2 = time.perf_counter()
         new_ids = self.coverage.update(points)
         t3 = time.perf_counter()

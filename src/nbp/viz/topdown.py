@@ -10,6 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 
 
 def _floor_plan(ax, scene) -> None:
@@ -47,15 +48,16 @@ def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: s
         ax.add_collection(lc)
         fig.colorbar(lc, ax=ax, fraction=0.035, label="step")
     if len(traj):
-        ax.plot(traj[0, 0], traj[0, 1], "o", color="navy", ms=8, label="start")
+        ax.plot(traj[0, 0], traj[0, 1], "o", color="navy", ms=8)
         yaw = 2 * np.pi * traj[:, 2] / n_headings
         ax.quiver(traj[:, 0], traj[:, 1], np.cos(yaw), np.sin(yaw), color="k", scale=40, width=0.002, alpha=0.6)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.set_aspect("equal")
     ax.set_title(title)
-    if covered is not None or len(traj):
-        ax.legend(loc="upper right", markerscale=12, fontsize=8)
+    handles = [Line2D([], [], marker="o", ls="", color=c, label=lab) for c, lab in
+               (("#2ca02c", "covered"), ("#d62728", "missed"), ("navy", "start"))]
+    ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.8)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
