@@ -164,7 +164,8 @@ def compute_free_space(mesh: trimesh.Trimesh, plane_y: float, body_radius: float
 
     With ``start_xz`` the reachable set is the component holding that point (an error if it is not
     free). Without, it is the largest component that does not touch the grid's border (the
-    inside of the building); if every component touches the border, the largest one.
+    inside of the building). A reachable set that touches the border (free space that leads out of
+    the mesh) is an error.
     """
     frame = grid_frame_for(mesh, cell, margin=max(1.0, 2 * body_radius + 2 * cell))
     obstacles = slab_obstacles(mesh, plane_y - body_below, plane_y + body_above, frame)
@@ -176,19 +177,25 @@ def compute_free_space(mesh: trimesh.Trimesh, plane_y: float, body_radius: float
     labels, n = ndimage.label(geometry_free)
     if n == 0:
         raise NbpError(f"the scene has no free space at the agent's height (y = {plane_y:.2f} m)")
+    # Components touching the grid's border reach outside the mesh: the agent would fly out of the scene.
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     if start_xz is not None:
         iz, ix = frame.to_index(np.asarray(start_xz, dtype=np.float64))
         if not frame.inside(np.array([iz, ix])) or labels[iz, ix] == 0:
             raise NbpError(f"the start position ({start_xz[0]:.2f}, {start_xz[1]:.2f}) is inside geometry "
                            f"or outside the scene at the agent's height")
         keep = labels[iz, ix]
+        if keep in border:
+            raise NbpError(f"the free space around the start at the agent's height (y = {plane_y:.2f} m) is not "
+                           "enclosed: it leads outside the scene (open walls, or the camera is above the mesh)")
     else:
         sizes = np.bincount(labels.ravel())
         sizes[0] = 0
-        border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-        inner = sizes.copy()
-        inner[border] = 0
-        keep = int(np.argmax(inner)) if inner.max() > 0 else int(np.argmax(sizes))
+        sizes[border] = 0
+        if sizes.max() == 0:
+            raise NbpError(f"the scene has no enclosed free space at the agent's height (y = {plane_y:.2f} m): "
+                           "give a start in meta.json, or check --up and --scale")
+        keep = int(np.argmax(sizes))
     reachable = labels == keep
     return FreeSpace(frame=frame, plane_y=float(plane_y), geometry_free=geometry_free, reachable=reachable,
                      obstacles=obstacles)

@@ -1,0 +1,111 @@
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from nbp.config import AgentConfig, CoverageConfig
+from nbp.errors import NbpError
+from nbp.scenes.builtin import rooms_mesh
+from nbp.scenes.freespace import compute_free_space
+from nbp.scenes.mesh import load_mesh
+from nbp.scenes.scene import build_scene, load_scene
+
+
+def box_room(w=6.0, d=4.0, h=3.0):
+    """An inward-facing closed box room with its floor at y = 0."""
+    b = trimesh.creation.box(extents=[w, h, d])
+    b.apply_translation([w / 2, h / 2, d / 2])
+    b.invert()
+    return b
+
+
+def test_load_mesh_up_axis_and_scale(tmp_path):
+    m = trimesh.creation.box(extents=[1, 2, 3])
+    f = tmp_path / "m.ply"
+    m.export(f)
+    y_up = load_mesh(f, up="y", scale=2.0)
+    assert np.allclose(y_up.extents, [2, 4, 6])
+    z_up = load_mesh(f, up="z")
+    assert np.allclose(z_up.extents, [1, 3, 2])  # (x, y, z) -> (x, z, -y)
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "not found"),
+    (b"", "cannot read|no triangles"),
+    (b"v 0 0 0\nv 1 0 0\n", "no triangles|cannot read"),
+    (b"v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n", "NaN"),
+    (b"this is not a mesh at all \x00\x01", "cannot read|no triangles"),
+])
+def test_bad_meshes_give_one_line_errors(tmp_path, content, message):
+    import re
+
+    f = tmp_path / "bad.obj"
+    if content is not None:
+        f.write_bytes(content)
+    with pytest.raises(NbpError) as err:
+        load_mesh(f)
+    assert re.search(message, str(err.value))
+    assert "\n" not in str(err.value)
+
+
+def test_free_space_of_a_box_room():
+    room = box_room()
+    free = compute_free_space(room, plane_y=1.65, body_radius=0.3, body_below=0.6, body_above=0.3, cell=0.05,
+                              start_xz=np.array([3.0, 2.0]))
+    # Free where the body's centre is at least 0.3 m from the walls: (6 - 0.6) x (4 - 0.6).
+    assert free.area == pytest.approx(5.4 * 3.4, rel=0.05)
+    assert free.is_free(np.array([[3.0, 2.0]]))[0]
+    assert not free.is_free(np.array([[0.1, 2.0]]))[0]
+    assert free.segment_free(np.array([1.0, 2.0]), np.array([5.0, 2.0]))
+    assert not free.segment_free(np.array([1.0, 2.0]), np.array([7.0, 2.0]))
+
+
+def test_start_inside_geometry_is_refused():
+    mesh, meta = rooms_mesh("small")
+    with pytest.raises(NbpError, match="inside geometry"):
+        build_scene(mesh, AgentConfig(grid_cell=0.1), CoverageConfig(gt_spacing=0.3),
+                    meta={"start": [2.8, 0.0, 5.8]})  # inside the pillar
+
+
+def test_no_free_space_is_an_error():
+    low = box_room(h=1.0)  # ceiling below the camera
+    with pytest.raises(NbpError, match="free space|inside geometry"):
+        build_scene(low, AgentConfig(grid_cell=0.1), CoverageConfig(gt_spacing=0.3), meta={"start": [3, 0, 2]})
+
+
+def test_scene_cache_is_reused_and_invalidated(tmp_path):
+    mesh, meta = rooms_mesh("small")
+    d = tmp_path / "s"
+    d.mkdir()
+    mesh.export(d / "mesh.obj")
+    (d / "meta.json").write_text(json.dumps(meta))
+    agent, cov = AgentConfig(grid_cell=0.1), CoverageConfig(gt_spacing=0.3)
+    a = load_scene(d, agent, cov)
+    files = list((d / ".nbpcache").glob("*.npz"))
+    assert len(files) == 1
+    b = load_scene(d, agent, cov)
+    assert np.array_equal(a.gt_points, b.gt_points)
+    assert len(list((d / ".nbpcache").glob("*.npz"))) == 1
+    load_scene(d, agent, CoverageConfig(gt_spacing=0.25))  # new setting -> new entry
+    assert len(list((d / ".nbpcache").glob("*.npz"))) == 2
+    moved = mesh.copy()
+    moved.apply_translation([0.5, 0, 0])
+    moved.export(d / "mesh.obj")
+    c = load_scene(d, agent, cov)  # changed mesh -> never the stale cache
+    assert not np.array_equal(a.gt_points, c.gt_points)
+
+
+def test_ground_truth_density_and_seed(small_scene):
+    mesh = small_scene.mesh
+    expected = mesh.area / 0.2**2
+    assert len(small_scene.gt_points) == pytest.approx(expected, rel=0.01)
+    assert small_scene.gt_points.dtype == np.float32
+
+
+def test_start_poses_deterministic_and_free(small_scene):
+    a = small_scene.start_poses(5, seed=3)
+    b = small_scene.start_poses(5, seed=3)
+    c = small_scene.start_poses(5, seed=4)
+    assert a == b and a != c
+    assert all(small_scene.free.is_free(np.array([[p.x, p.z]]))[0] for p in a)
