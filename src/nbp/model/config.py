@@ -147,6 +147,7 @@ class TrainConfig:
     # Simulator settings for collection only ("section.key=value", see nbp.config.parse_overrides).
     sim_overrides: tuple[str, ...] = ()
     save_every: int = 20  # optimiser steps between resumable training checkpoints
+    threads: int = 0  # torch threads of the training process (0 = torch's default)
     seed: int = 0
 
     def __post_init__(self):
@@ -197,9 +198,10 @@ def _cpu() -> tuple[ModelConfig, TrainConfig]:
 def _tiny() -> tuple[ModelConfig, TrainConfig]:
     # For tests: seconds per iteration on two small scenes.
     return (ModelConfig(preset="tiny", input_size=32, extent=20.0, channels=(4, 8, 16), value_size=16,
-                        obstacle_size=32),
-            TrainConfig(iterations=2, easy_iterations=1, trajectories_first=1, trajectories=1, episode_steps=12,
-                        batch_size=8, accum_steps=2, val_samples=6, workers=0, save_every=1, lr=3e-3,
+                        obstacle_size=32, value_scale=10.0),
+            TrainConfig(iterations=2, easy_iterations=1, easy_skip_steps=2, trajectories_first=1, trajectories=1,
+                        episode_steps=12,
+                        batch_size=8, accum_steps=2, val_samples=6, workers=0, save_every=1, lr=3e-3, threads=1,
                         weight_decay=0.0))
 
 

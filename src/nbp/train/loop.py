@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from nbp.config import SimConfig
+from nbp.config import SimConfig, parse_overrides
 from nbp.errors import NbpError
 from nbp.model.checkpoint import default_device, save_checkpoint
 from nbp.model.config import ModelConfig, TrainConfig
@@ -116,6 +116,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     stops after that many iterations of this call (for tests and staged runs)."""
     out = Path(out)
     device = torch.device(device) if device else default_device()
+    sim = parse_overrides(sim, list(tcfg.sim_overrides)).replace(max_steps=tcfg.episode_steps)
     config = {"model": mcfg.to_dict(), "train": tcfg.to_dict(), "sim": sim.to_dict(), "scenes": [str(s) for s in scenes]}
     state_path = out / "state.json"
     if state_path.exists() and not resume:
@@ -137,6 +138,8 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         state = {"iteration": 1, "phase": "collect", "epoch": 0, "opt_step": 0, "best_val": None,
                  "bad_iterations": 0, "done": False}
     torch.manual_seed(tcfg.seed)
+    if tcfg.threads > 0:
+        torch.set_num_threads(tcfg.threads)
     memory = ReplayMemory(out / "memory", {"input_channels": mcfg.in_channels, "input_size": mcfg.input_size,
                                            "value_size": mcfg.value_size, "n_headings": mcfg.n_headings,
                                            "obstacle_size": mcfg.obstacle_size})
@@ -279,7 +282,8 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                 "train_loss": ts.get("loss"), "train_mse": ts.get("mse"), "train_bce": ts.get("bce"),
                 "val_loss": val["loss"], "val_mse": val["mse"], "val_bce": val["bce"],
                 "val_obstacle_acc": val["obstacle_acc"], "lr": opt.param_groups[0]["lr"],
-                "sigma1": float(torch.exp(loss_fn.log_sigma1)), "sigma2": float(torch.exp(loss_fn.log_sigma2)),
+                "sigma1": float(torch.exp(loss_fn.log_sigma1.detach())),
+                "sigma2": float(torch.exp(loss_fn.log_sigma2.detach())),
                 "collect_coverage_mean": float(np.mean(cov)) if cov else None,
                 "collect_coverage_std": float(np.std(cov)) if cov else None,
                 "collect_seconds": round(timing.get(f"collect_{n}", 0.0), 1),

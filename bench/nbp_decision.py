@@ -1,0 +1,148 @@
+"""NBP speed and memory: one decision per preset, training throughput and memory, collection
+throughput and replay bytes per 1,000 samples.
+
+    .venv/bin/python bench/nbp_decision.py [--presets cpu,paper] [--threads 1] [--collect] [--json out.json]
+
+Decision = encoding the observations, the forward pass and planning (one `NBPPolicy._decide`),
+timed on the built-in `demo` scene after 30 steps of exploration, on the CPU unless --device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import resource
+import time
+
+import numpy as np
+import torch
+
+from nbp.config import parse_overrides, sim_preset
+from nbp.eval.episode import run_episode
+from nbp.model import NbpNet, UncertaintyLoss, preset
+from nbp.policies.base import EpisodeContext
+from nbp.policies.nbp import NBPPolicy
+from nbp.policies.random_walk import RandomPolicy
+from nbp.scenes.builtin import rooms_mesh
+from nbp.scenes.scene import build_scene
+from nbp.sim.env import ExplorationEnv
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def decision_time(name: str, scene, sim, device: str, repeats: int) -> dict:
+    mcfg, _ = preset(name)
+    model = NbpNet(mcfg).to(device).eval()
+    policy = NBPPolicy(model=model)
+    env = ExplorationEnv(scene, sim.replace(max_steps=30))
+    run_episode(env, RandomPolicy(), scene.start_poses(1, 0)[0], seed=0, completeness_metrics=False)
+    policy.reset(EpisodeContext(config=env.config, start=env.trajectory[0], seed=0, reconstruction=env.reconstruction))
+    for p in env.trajectory:
+        policy.trajectory.append(np.array([p.x, p.z]))
+    if policy.voxels is not None:
+        policy.voxels.add(env.reconstruction.points)
+    allowed = env.allowed_moves()
+    times, parts = [], {"encode": [], "forward": [], "plan": []}
+    for i in range(repeats + 2):
+        t0 = time.perf_counter()
+        x = policy._inputs(env.pose)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            v, o = model.predict(torch.from_numpy(x[None]).to(device))
+            v, o = v[0].cpu().numpy(), o[0].cpu().numpy()
+        t2 = time.perf_counter()
+        from nbp.model.planning import plan_greedy, window_lattice
+
+        here = np.array([env.pose.x, env.pose.z])
+        lat = window_lattice(here, env.config.agent.move_step, mcfg.extent)
+        plan = plan_greedy(lat, policy._graph(lat, env.pose, here, o, allowed), v, mcfg.extent, env.pose.heading)
+        t3 = time.perf_counter()
+        if i >= 2:  # warm-up excluded
+            times.append(t3 - t0)
+            for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2)):
+                parts[k].append(dt)
+    return {"preset": name, "device": device, "decision_ms_median": 1000 * float(np.median(times)),
+            **{f"{k}_ms": 1000 * float(np.median(v)) for k, v in parts.items()},
+            "params": sum(p.numel() for p in model.parameters()), "points": int(len(env.reconstruction.points)),
+            "path_length": int(len(plan.positions) - 1)}
+
+
+def training_speed(name: str, device: str, batches: int) -> dict:
+    mcfg, tcfg = preset(name)
+    model = NbpNet(mcfg).to(device).train()
+    loss = UncertaintyLoss().to(device)
+    opt = torch.optim.AdamW(list(model.parameters()) + list(loss.parameters()), lr=tcfg.lr)
+    b, s = tcfg.batch_size, mcfg.input_size
+    x = torch.randint(0, 20, (b, mcfg.in_channels, s, s)).float().to(device)
+    vt = torch.rand(b, mcfg.n_headings, mcfg.value_size, mcfg.value_size, device=device) * 10
+    vm = torch.rand_like(vt) < 0.01
+    ot = (torch.rand(b, mcfg.obstacle_size, mcfg.obstacle_size, device=device) < 0.4).float()
+    times = []
+    for i in range(batches + 1):
+        t0 = time.perf_counter()
+        v, o = model(x)
+        total, _ = loss(v, o, vt, vm, ot)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        if i:
+            times.append(time.perf_counter() - t0)
+    return {"preset": name, "batch": b, "train_samples_per_s": b / float(np.median(times)),
+            "peak_rss_mb_after_training": _rss_mb()}
+
+
+def collection_speed(scene_mesh, meta) -> dict:
+    from nbp.train.collect import collect_trajectory
+    from nbp.train.memory import pack_samples
+
+    mcfg, tcfg = preset("cpu")
+    sim = parse_overrides(sim_preset("aimdoom"), list(tcfg.sim_overrides)).replace(max_steps=tcfg.episode_steps)
+    scene = build_scene(scene_mesh, sim.agent, sim.coverage, meta)
+    env = ExplorationEnv(scene, sim)
+    model = NbpNet(mcfg).eval()
+    samples, stats = collect_trajectory(env, model, mcfg, tcfg, scene.start_poses(1, 0)[0], np.random.default_rng(0))
+    arrays = pack_samples(samples["inputs"], samples["obstacles"], samples["labels"], samples["steps"], {})
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    n = len(samples["steps"])
+    return {"collect_samples_per_s": n / stats["seconds"], "collect_seconds_per_trajectory": stats["seconds"],
+            "replay_bytes_per_1000_samples": 1000 * len(buf.getvalue()) / n, "env_timings_s": env.timings,
+            "final_coverage": stats["final_coverage"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", default="cpu,paper")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--train-batches", type=int, default=3)
+    ap.add_argument("--collect", action="store_true", help="also time one training trajectory (cpu preset)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    sim = sim_preset("aimdoom")
+    mesh, meta = rooms_mesh("demo")
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta)
+    out = {"threads": args.threads, "decision": [], "training": []}
+    for name in args.presets.split(","):
+        out["decision"].append(decision_time(name, scene, sim, args.device, args.repeats))
+        print(json.dumps(out["decision"][-1]))
+    for name in args.presets.split(","):
+        if name == "paper" and args.device == "cpu":
+            continue  # a paper-size training step on the CPU is minutes: not a useful figure
+        out["training"].append(training_speed(name, args.device, args.train_batches))
+        print(json.dumps(out["training"][-1]))
+    if args.collect:
+        out["collection"] = collection_speed(mesh, meta)
+        print(json.dumps(out["collection"]))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,212 @@
+"""The learned next-best-path policy (section 4.3, inference) and its obstacle oracle (Table 4).
+
+At a decision the policy encodes what it observed (:mod:`nbp.mapping.projection`), runs the
+model once, and plans on the pose lattice around it:
+
+- goal = the reachable lattice point and heading of maximum predicted value (optionally minus a
+  penalty where the goal cell already holds observed points: ``observed_penalty``);
+- traversability = the predicted obstacle map thresholded (``obstacle_threshold``), merged with
+  what the agent knows: cells holding observed points in the body's height band (dilated by the
+  body radius) block, the segments it has travelled and the moves its bump sensor allows now
+  (``info["allowed_moves"]``) are free, moves found blocked stay blocked;
+- path = scipy Dijkstra on that lattice graph, each point's heading the best of the value map.
+
+The path is followed to its end (the paper's original strategy) or, with ``redecide_every_step``,
+only its first move is taken (Table 10). A move that turns out blocked halts the path and a new
+decision is taken.
+
+``nbp-oracle-obstacles`` plans on the ground-truth free space instead of the predicted map (it is
+a declared oracle: the runner hands it the scene).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from nbp.errors import NbpError
+from nbp.mapping.projection import SubVoxels, encode_state, window_index
+from nbp.model.checkpoint import default_device, load_checkpoint
+from nbp.model.planning import (clear_segments, freespace_graph, map_graph, plan_greedy, window_frame,
+                                window_lattice)
+from nbp.policies.base import EpisodeContext, Policy
+from nbp.sim.motion import MOVES, move_between
+
+#: Where ``checkpoint=None`` looks: the checkpoint shipped with the package.
+SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "nbp_cpu_simple.pt"
+
+
+class NBPPolicy(Policy):
+    """``checkpoint``: path of a model checkpoint (default: the shipped one); ``preset``: refuse a
+    checkpoint of another preset; ``redecide_every_step``: take only the first move of each plan;
+    ``observed_penalty`` / ``obstacle_threshold``: override the checkpoint's config values;
+    ``device``: torch device (default CUDA when present)."""
+
+    name = "nbp"
+    oracle = False
+
+    def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None,
+                 redecide_every_step: bool = False, observed_penalty: float | None = None,
+                 obstacle_threshold: float | None = None, device: str | None = None, model=None):
+        if model is None:
+            path = Path(checkpoint) if checkpoint else SHIPPED
+            if checkpoint is None and not path.exists():
+                raise NbpError(f"no checkpoint given and no shipped checkpoint at {path}: pass --checkpoint")
+            model, _ = load_checkpoint(path, preset=preset, device=device or default_device())
+        self.model = model.eval()
+        self.cfg = model.cfg
+        self.device = next(model.parameters()).device
+        self.redecide = bool(redecide_every_step)
+        self.penalty = self.cfg.observed_penalty if observed_penalty is None else float(observed_penalty)
+        self.threshold = self.cfg.obstacle_threshold if obstacle_threshold is None else float(obstacle_threshold)
+        self.timings: dict[str, float] = {"decisions": 0}
+
+    # -- episode ------------------------------------------------------------------------------
+    def reset(self, context: EpisodeContext) -> None:
+        super().reset(context)
+        agent = context.config.agent
+        self.step = agent.move_step
+        self.agent = agent
+        self.voxels = SubVoxels(self.cfg) if self.cfg.density_sub > 0 else None
+        self.trajectory: list[np.ndarray] = []
+        self.blocked: list[tuple[np.ndarray, np.ndarray]] = []  # moves found blocked (world a -> b)
+        self.plan = None
+        self.k = 0
+        self.expected: np.ndarray | None = None  # where the last move should have taken us
+        self.last_value = self.last_obstacle = None
+
+    def planned_path(self) -> list:
+        if self.plan is None:
+            return []
+        return [tuple(p) for p in self.plan.positions[self.k - 1:]] if self.k > 0 else []
+
+    def act(self, obs: dict, info: dict) -> tuple[int, int]:
+        pose = obs["pose"]
+        here = np.array([pose.x, pose.z])
+        if self.voxels is not None:
+            for f in obs["frames"]:
+                self.voxels.add(f.points)
+        if not self.trajectory or not np.allclose(self.trajectory[-1], here):
+            self.trajectory.append(here)
+        if info.get("blocked") and self.expected is not None:
+            self.blocked.append((here.copy(), self.expected.copy()))
+            self.plan = None
+        if self.plan is not None and (self.k >= len(self.plan.positions) or self.redecide
+                                      or not np.allclose(self.plan.positions[self.k - 1], here, atol=1e-3)):
+            self.plan = None
+        allowed = np.asarray(info.get("allowed_moves", np.ones(len(MOVES), dtype=bool)), dtype=bool)
+        for attempt in range(2):
+            if self.plan is None:
+                self.plan = self._decide(pose, allowed)
+                self.k = 1
+            target = self.plan.positions[self.k]
+            move = move_between(here, target, self.step)
+            if allowed[move]:
+                break
+            # The bump sensor already says no: remember it and decide again.
+            self.blocked.append((here.copy(), target.copy()))
+            self.plan = None
+        else:
+            move = 0
+        heading = int(self.plan.headings[self.k]) if self.plan is not None else pose.heading
+        self.expected = here + MOVES[move] * self.step
+        self.k += 1
+        return int(move), heading
+
+    # -- one decision -------------------------------------------------------------------------
+    def _inputs(self, pose) -> np.ndarray:
+        traj = np.array(self.trajectory)
+        if self.voxels is not None:
+            return encode_state(self.voxels.points(), traj, pose.y, self.agent.camera_height, self.cfg, raw=True)
+        return encode_state(self.context.reconstruction.points, traj, pose.y, self.agent.camera_height, self.cfg)
+
+    def predict(self, pose) -> tuple[np.ndarray, np.ndarray]:
+        """``(value (N_c, V, V), obstacle probability (O, O))`` for the current observations."""
+        x = torch.from_numpy(self._inputs(pose)[None]).to(self.device)
+        v, o = self.model.predict(x)
+        self.last_value, self.last_obstacle = v[0].float().cpu().numpy(), o[0].float().cpu().numpy()
+        return self.last_value, self.last_obstacle
+
+    def _clear_map(self, pose, here: np.ndarray, prob: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        cfg, size = self.cfg, prob.shape[0]
+        clear = prob <= self.threshold
+        pts = self._observed_points()
+        if len(pts):
+            band = (pts[:, 1] >= pose.y - self.agent.body_below) & (pts[:, 1] <= pose.y + self.agent.body_above)
+            idx = window_index(pts[band][:, [0, 2]], here, cfg.extent, size)
+            idx = idx[(idx >= 0).all(axis=1) & (idx < size).all(axis=1)]
+            hit = np.zeros((size, size), dtype=bool)
+            hit[idx[:, 0], idx[:, 1]] = True
+            r = int(np.ceil(self.agent.body_radius / (cfg.extent / size)))
+            if r > 0:
+                yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+                hit = ndimage.binary_dilation(hit, structure=(yy**2 + xx**2) <= r * r)
+            clear &= ~hit
+        traj = np.array(self.trajectory)
+        if len(traj) > 1:
+            clear_segments(clear, here, cfg.extent, traj[:-1], traj[1:])
+        ok = [m for m in range(1, len(MOVES)) if allowed[m]]
+        clear_segments(clear, here, cfg.extent, np.repeat(here[None], len(ok) + 1, 0),
+                       np.array([here] + [here + MOVES[m] * self.step for m in ok]))
+        return clear
+
+    def _observed_points(self) -> np.ndarray:
+        if self.voxels is not None:
+            return self.voxels.points()
+        rec = self.context.reconstruction
+        return rec.points if rec is not None else np.zeros((0, 3), np.float32)
+
+    def _blocked_edges(self, lat, allowed: np.ndarray, here: np.ndarray) -> set:
+        out = set()
+        for a, b in self.blocked:
+            i, j = lat.node_of(a), lat.node_of(b)
+            if np.allclose(lat.xz[i], a, atol=1e-3) and np.allclose(lat.xz[j], b, atol=1e-3):
+                out.add((i, j))
+        src = lat.node_of(here)
+        for m in range(1, len(MOVES)):
+            if not allowed[m]:
+                out.add((src, lat.node_of(here + MOVES[m] * self.step)))
+        return out
+
+    def _graph(self, lat, pose, here, prob, allowed):
+        clear = self._clear_map(pose, here, prob, allowed)
+        return map_graph(lat, clear, self.cfg.extent, self._blocked_edges(lat, allowed, here))
+
+    def _penalty(self, here: np.ndarray) -> np.ndarray | None:
+        if self.penalty <= 0:
+            return None
+        pts = self._observed_points()
+        size = self.cfg.value_size
+        idx = window_index(pts[:, [0, 2]], here, self.cfg.extent, size)
+        idx = idx[(idx >= 0).all(axis=1) & (idx < size).all(axis=1)]
+        pen = np.zeros((size, size), dtype=np.float32)
+        pen[idx[:, 0], idx[:, 1]] = self.penalty
+        return pen
+
+    def _decide(self, pose, allowed: np.ndarray):
+        here = np.array([pose.x, pose.z])
+        value, prob = self.predict(pose)
+        lat = window_lattice(here, self.step, self.cfg.extent)
+        graph = self._graph(lat, pose, here, prob, allowed)
+        self.timings["decisions"] += 1
+        return plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, self._penalty(here))
+
+
+class NBPOracleObstaclesPolicy(NBPPolicy):
+    """NBP with the ground-truth obstacle map: predicted value map, planning on the scene's free
+    space (an oracle: it needs the scene in its context)."""
+
+    name = "nbp-oracle-obstacles"
+    oracle = True
+
+    def _graph(self, lat, pose, here, prob, allowed):
+        scene = getattr(self.context, "scene", None)
+        if scene is None:
+            raise NbpError("nbp-oracle-obstacles needs the scene (it is an oracle policy)")
+        return freespace_graph(lat, scene.free)
+
+
+__all__ = ["NBPPolicy", "NBPOracleObstaclesPolicy", "window_frame"]

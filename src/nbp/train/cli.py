@@ -1,0 +1,81 @@
+"""``nbp train``: online training of the next-best-path model on a folder of training scenes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from nbp.errors import NbpError
+
+
+def register(subparsers) -> None:
+    """Add the ``train`` sub-command."""
+    p = subparsers.add_parser(
+        "train", help="train the next-best-path model online (Algorithm 1 of the paper)",
+        description="Collect trajectories with the current model on every training scene, label them, mix them 1:1 "
+                    "with the replay memory, train, validate; repeat. Writes OUT/config.json, state.json, log.csv, "
+                    "steps.csv, training.png, memory/, model_iter<N>.pt, best.pt and final.pt. Killed at any "
+                    "point, run again with --resume to continue from the last completed step.")
+    p.add_argument("--level", default="simple", help="scenes DIR/<level>/<split> of a generated dataset "
+                   "[default: simple]")
+    p.add_argument("--scenes", default="data/aimdoom", help="dataset folder, or a folder of scenes "
+                   "[default: data/aimdoom]")
+    p.add_argument("--split", default="train", help="split of the dataset [default: train]")
+    p.add_argument("--preset", default="cpu", help="model/training preset: cpu, paper, tiny [default: cpu]")
+    p.add_argument("--sim-preset", default="aimdoom", help="simulator preset [default: aimdoom]")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--workers", type=int, default=None, help="collection processes [default: the preset's, 2]")
+    p.add_argument("--iterations", type=int, default=None, help="number of iterations N [default: the preset's]")
+    p.add_argument("--max-scenes", type=int, default=None, help="use only the first N scenes")
+    p.add_argument("--device", default=None, help="torch device for training [default: cuda if present, else cpu]")
+    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a training setting, e.g. --train-set batch_size=16 --train-set epochs=2")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(handler=run_train)
+
+
+def _train_overrides(tcfg, items: list[str]):
+    changes = {}
+    fields = {f.name: f for f in dataclasses.fields(tcfg)}
+    for item in items:
+        if "=" not in item:
+            raise NbpError(f"--train-set {item!r} is not KEY=VALUE")
+        k, raw = (s.strip() for s in item.split("=", 1))
+        if k not in fields:
+            raise NbpError(f"unknown training setting {k!r} (see nbp.model.config.TrainConfig)")
+        try:
+            v = json.loads(raw)
+        except json.JSONDecodeError:
+            v = raw
+        changes[k] = tuple(v) if isinstance(v, list) else v
+    from nbp.model.config import replace
+
+    return replace(tcfg, **changes)
+
+
+def run_train(args) -> int:
+    from nbp.config import sim_preset
+    from nbp.eval.benchmark import discover_scenes
+    from nbp.model.config import preset, replace
+    from nbp.train.loop import train
+
+    mcfg, tcfg = preset(args.preset)
+    if args.workers is not None:
+        tcfg = replace(tcfg, workers=args.workers)
+    if args.iterations is not None:
+        tcfg = replace(tcfg, iterations=args.iterations)
+    tcfg = _train_overrides(tcfg, args.train_set)
+    root = Path(args.scenes)
+    level_root = root / args.level if args.level and (root / args.level).is_dir() else root
+    scenes = [str(p) for p in discover_scenes(level_root, args.split)] if not args.resume or not (
+        Path(args.out) / "config.json").exists() else []
+    if args.max_scenes is not None:
+        scenes = scenes[: args.max_scenes]
+    if not scenes and not args.resume:
+        raise NbpError(f"no training scenes under {level_root}")
+    state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume, device=args.device,
+                  progress=not args.no_progress)
+    print(f"iteration {state['iteration'] - 1} done; best validation loss {state['best_val']}; run folder {args.out}")
+    return 0

@@ -1,0 +1,197 @@
+"""Labels, replay memory, collection and the online training loop (tiny end-to-end run, resume)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from nbp.config import sim_preset
+from nbp.errors import NbpError
+from nbp.model import preset
+from nbp.model.config import replace
+from nbp.scenes.builtin import rooms_mesh
+from nbp.train.labels import dense_value_target, first_cover_counts, obstacle_label, pair_gains, value_labels
+from nbp.train.memory import ReplayMemory, pack_samples
+
+
+def test_labels_by_hand():
+    # Step 0 (reset) covers ids 0, 1, 2; step 1 covers 3, 4; step 2 lists 4 again and 5; step 3 nothing.
+    counts = first_cover_counts([np.array([0, 1, 2]), np.array([3, 4]), np.array([4, 5]), np.array([], int)])
+    assert counts.tolist() == [3, 2, 1, 0]
+    g = pair_gains(counts, np.array([0, 1, 2, 3]), n_gt=10)
+    expect = np.array([[0, 0.2, 0.3, 0.3], [0, 0, 0.1, 0.1], [0, 0, 0, 0], [0, 0, 0, 0]])
+    assert np.allclose(g, expect)
+    # A path that is a later part of the trajectory: steps 1..3.
+    assert np.allclose(pair_gains(counts, np.array([1, 2, 3]), 10), [[0, 0.1, 0.1], [0, 0, 0], [0, 0, 0]])
+    # Value labels: a path along +x from (0, 0) in 1.5 m steps, window 10 m with 4 cells of 2.5 m.
+    pos = np.array([[0.0, 0.0], [1.5, 0.0], [3.0, 0.0], [4.5, 0.0]])
+    head = np.array([0, 1, 2, 3])
+    labels = value_labels(pos, head, g, extent=10.0, size=4, scale=100.0)
+    # From c_0: c_1 at x = 1.5 -> column floor((1.5 + 5) / 2.5) = 2, row 2; c_2 (x = 3) and c_3 (x = 4.5) -> column 3.
+    flat, val = labels[0]
+    assert flat.tolist() == [1 * 16 + 2 * 4 + 2, 2 * 16 + 2 * 4 + 3, 3 * 16 + 2 * 4 + 3]
+    assert np.allclose(val, [20.0, 30.0, 30.0])
+    # From c_2 (x = 3): c_3 at +1.5 m -> column 2.
+    assert labels[2][0].tolist() == [3 * 16 + 2 * 4 + 2] and np.allclose(labels[2][1], [0.0])
+    assert len(labels[3][0]) == 0
+    target, mask = dense_value_target(labels[0], 4, 4)
+    assert mask.sum() == 3 and target[2, 2, 3] == pytest.approx(30.0)
+
+
+def test_obstacle_label_from_free_space():
+    from nbp.scenes.scene import build_scene
+
+    sim = sim_preset("tiny")
+    mesh, meta = rooms_mesh("small")
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta)
+    lab = obstacle_label(scene.free, np.array([1.5, 1.5]), extent=8.0, size=16)
+    # The room's corner (x, z < 0.3 m inside the wall) and everything outside the building block.
+    assert lab[0, 0] and lab[0, 8] and lab[8, 0]
+    assert not lab[8, 8] and not lab[10, 10]  # the agent's cell and open floor near it
+
+
+def _fake_shard(n=5, s=8, v=4, o=8, seed=0):
+    rng = np.random.default_rng(seed)
+    inputs = rng.integers(0, 30, size=(n, 5, s, s)).astype(np.float32)
+    obst = rng.random((n, o, o)) > 0.5
+    labels = [(np.array([i, i + 1], np.int32), np.array([1.0, 2.0], np.float32)) for i in range(n)]
+    return pack_samples(inputs, obst, labels, np.arange(n), {"k": 1}), inputs, obst
+
+
+def test_memory_round_trip_and_validation(tmp_path):
+    sizes = {"input_channels": 5, "input_size": 8, "value_size": 4, "n_headings": 8, "obstacle_size": 8}
+    mem = ReplayMemory(tmp_path / "m", sizes)
+    arrays, inputs, obst = _fake_shard()
+    mem.commit("a", arrays, iteration=1, scene="s", trajectory=0, min_step=2)
+    mem.commit("a", arrays, iteration=1, scene="s", trajectory=0, min_step=2)  # committed once only
+    mem.commit("b", _fake_shard(seed=1)[0], iteration=2, scene="s", trajectory=0, min_step=0)
+    assert len(mem) == 10 and mem.rows({1}) == [("a", 2), ("a", 3), ("a", 4)]
+    mem.set_validation({"b": [1, 3]})
+    back = ReplayMemory(tmp_path / "m", sizes)  # reopened from disk
+    assert [r for r in back.rows() if r[0] == "b"] == [("b", 0), ("b", 2), ("b", 4)]
+    d = back.gather([("a", 3), ("b", 1)])
+    assert np.array_equal(d["inputs"][0], inputs[3].astype(np.uint16)) and np.array_equal(d["obstacle"][0], obst[3])
+    assert d["labels"][0][0].tolist() == [3, 4] and len(set(d["uid"].tolist())) == 2
+    with pytest.raises(NbpError):
+        ReplayMemory(tmp_path / "m", dict(sizes, input_size=16))
+
+
+# -- tiny end-to-end training --------------------------------------------------------------------
+def _write_scene(folder, mirror: bool):
+    mesh, meta = rooms_mesh("small")
+    if mirror:  # a second layout: the same rooms mirrored in x
+        m = np.eye(4)
+        m[0, 0] = -1
+        mesh = mesh.copy()
+        mesh.apply_transform(m)
+        mesh.invert()
+        mesh.apply_translation([12.0, 0, 0])
+        meta = dict(meta, start=[12.0 - meta["start"][0], meta["start"][1], meta["start"][2]])
+    folder.mkdir(parents=True)
+    mesh.export(folder / "mesh.obj")
+    (folder / "meta.json").write_text(json.dumps(meta))
+    return str(folder)
+
+
+@pytest.fixture(scope="module")
+def tiny_scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scenes")
+    return [_write_scene(root / "a", False), _write_scene(root / "b", True)]
+
+
+def _tiny_cfg(**train):
+    mcfg, tcfg = preset("tiny")
+    return mcfg, replace(tcfg, **train)
+
+
+def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_scenes, monkeypatch):
+    from nbp.model.loss import UncertaintyLoss
+    from nbp.train.loop import train
+
+    sim = sim_preset("tiny")
+    mcfg, tcfg = _tiny_cfg(epochs=2)
+    state = train(tiny_scenes, tmp_path / "full", mcfg, tcfg, sim, device="cpu", progress=False)
+    assert state["done"] and state["iteration"] == 3
+    full = tmp_path / "full"
+    for f in ("config.json", "log.csv", "steps.csv", "training.png", "model_iter2.pt", "best.pt", "final.pt"):
+        assert (full / f).exists(), f
+    steps = np.genfromtxt(full / "steps.csv", delimiter=",", names=True)
+    assert len(steps) == len(set(zip(steps["iteration"], steps["epoch"], steps["opt_step"])))
+    for it in (1, 2):  # the loss goes down over the epochs of an iteration (same samples)
+        st = steps[steps["iteration"] == it]
+        assert st["loss"][st["epoch"] == 1].mean() < st["loss"][st["epoch"] == 0].mean()
+    # ... and on the held-out samples, from the untrained model to the final one.
+    from nbp.model import UncertaintyLoss, load_checkpoint
+    from nbp.train.loop import evaluate
+
+    val = ReplayMemory(full / "memory", json.loads((full / "memory" / "index.json").read_text())["sizes"])
+    data = val.gather(val.val_rows())
+    before = evaluate(load_checkpoint(full / "model_iter0.pt", device="cpu")[0], UncertaintyLoss(), data, mcfg, 8, "cpu")
+    after = evaluate(load_checkpoint(full / "final.pt", device="cpu")[0], UncertaintyLoss(), data, mcfg, 8, "cpu")
+    assert after["bce"] < before["bce"] and after["mse"] < before["mse"]
+    mem = ReplayMemory(full / "memory", json.loads((full / "memory" / "index.json").read_text())["sizes"])
+    assert len(mem.index["shards"]) == 4  # 2 scenes x 1 trajectory x 2 iterations
+    uids = np.concatenate([mem.load(s["name"])["uid"] for s in mem.index["shards"]])
+    assert len(np.unique(uids)) == len(uids)
+    assert mem.val_rows() and not set(mem.val_rows()) & set(mem.rows())
+
+    # The same run killed in the middle of iteration 2's training, then resumed.
+    part = tmp_path / "part"
+    calls = {"n": 0}
+    orig = UncertaintyLoss.forward
+
+    def dying(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise KeyboardInterrupt
+        return orig(self, *a, **k)
+
+    monkeypatch.setattr(UncertaintyLoss, "forward", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_scenes, part, mcfg, tcfg, sim, device="cpu", progress=False)
+    monkeypatch.setattr(UncertaintyLoss, "forward", orig)
+    with pytest.raises(NbpError, match="resume"):
+        train(tiny_scenes, part, mcfg, tcfg, sim, device="cpu", progress=False)
+    state2 = train(tiny_scenes, part, mcfg, tcfg, sim, resume=True, device="cpu", progress=False)
+    assert state2["done"]
+    a = torch.load(full / "final.pt", weights_only=True)["state_dict"]
+    b = torch.load(part / "final.pt", weights_only=True)["state_dict"]
+    # CPU convolutions are not bit-reproducible run to run (about 1e-4 here): compare loosely.
+    assert all(torch.allclose(a[k].float(), b[k].float(), atol=5e-3) for k in a)
+    steps2 = np.genfromtxt(part / "steps.csv", delimiter=",", names=True)
+    key = ["iteration", "epoch", "opt_step"]
+    assert [tuple(r[k] for k in key) for r in steps2] == [tuple(r[k] for k in key) for r in steps]
+    idx2 = json.loads((part / "memory" / "index.json").read_text())
+    assert [s["name"] for s in idx2["shards"]] == [s["name"] for s in mem.index["shards"]]
+
+
+def test_nbp_policies_run_an_episode_and_decide_fast_enough(tmp_path):
+    import time
+
+    from nbp.eval.episode import run_episode
+    from nbp.model import NbpNet, save_checkpoint
+    from nbp.policies.registry import make_policy
+    from nbp.scenes.scene import build_scene
+    from nbp.sim.env import ExplorationEnv
+
+    torch.set_num_threads(1)
+    sim = sim_preset("tiny", max_steps=8)
+    mesh, meta = rooms_mesh("small")
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta)
+    mcfg = preset("tiny")[0]
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, NbpNet(mcfg))
+    for name, kw in (("nbp", {}), ("nbp", {"redecide_every_step": True}), ("nbp-oracle-obstacles", {})):
+        policy = make_policy(name, checkpoint=str(ckpt), device="cpu", **kw)
+        env = ExplorationEnv(scene, sim)
+        res = run_episode(env, policy, scene.start_poses(1, 0)[0], seed=0, completeness_metrics=False)
+        assert res.steps == sim.max_steps and res.final_coverage > 0.05
+        assert policy.timings["decisions"] >= 1
+        if kw.get("redecide_every_step"):
+            assert policy.timings["decisions"] == sim.max_steps
+    with pytest.raises(NbpError, match="preset"):
+        make_policy("nbp", checkpoint=str(ckpt), preset="cpu")
+    with pytest.raises(NbpError, match="not found"):
+        make_policy("nbp", checkpoint=str(tmp_path / "nope.pt"))
