@@ -58,13 +58,14 @@ def check_frames(gt, frames, eps, **kw):
     return tr
 
 
+@pytest.mark.parametrize("parallel", [False, True])
 @pytest.mark.parametrize("eps", [0.05, 0.5])
-def test_random_exact(eps):
+def test_random_exact(eps, parallel):
     rng = np.random.default_rng(1)
     gt = (rng.random((6000, 3)) * [3, 2, 3] - [1.5, 0.7, 2.0]).astype(np.float32)
     frames = [(rng.random((1500, 3)) * [3.4, 2.4, 3.4] - [1.7, 0.9, 2.2]).astype(np.float32)
               for _ in range(4)]
-    check_frames(gt, frames, eps)
+    check_frames(gt, frames, eps, parallel=parallel)
 
 
 @pytest.mark.parametrize("eps", [0.05, 0.5])
@@ -111,8 +112,8 @@ def test_incremental_equals_batch():
 
 def test_serial_parallel_and_small_buffers_agree():
     rng = np.random.default_rng(4)
-    gt = walls(0.02)
-    frames = [gt[rng.choice(len(gt), 3000)] + rng.normal(0, 0.2, (3000, 3)).astype(np.float32)
+    gt = walls(0.04)
+    frames = [gt[rng.choice(len(gt), 1500)] + rng.normal(0, 0.2, (1500, 3)).astype(np.float32)
               for _ in range(3)]
     ref = check_frames(gt, frames, 0.5, parallel=False).covered.copy()
     tr = CoverageTracker(gt, 0.5, parallel=True)
