@@ -28,7 +28,7 @@ from nbp.sim.motion import move_between
 class FBEConfig:
     extent: float = 160.0  # side of the occupancy grid (m), centred on the start
     cell: float = 0.1
-    ray_stride: int = 8  # integrate every n-th depth hit
+    rays_per_frame: int = 12000  # integrate about this many depth hits a frame (every n-th pixel)
     min_cluster_cells: int = 8  # frontier clusters smaller than this are noise
     goal_radius: float = 1.2  # a lattice point this close to a frontier cell serves it
     view_radius: float = 8.0  # frontier cells counted for choosing headings
@@ -46,8 +46,10 @@ class FrontierPolicy(Policy):
         self.step = agent.move_step
         self.n_headings = agent.n_headings
         self.radius = agent.body_radius
+        n_pixels = context.config.camera.width * context.config.camera.height
+        stride = max(1, n_pixels // self.cfg.rays_per_frame)
         self.grid = OccupancyGrid(context.start.xz, context.start.y, self.cfg.extent, self.cfg.cell,
-                                  agent.body_below, agent.body_above, self.cfg.ray_stride)
+                                  agent.body_below, agent.body_above, stride)
         self.lattice = Lattice(context.start.xz, self.step, int(self.cfg.extent / 2 / self.step) - 1)
         self.visited: set[int] = set()
         self.blocked_edges: set[tuple[int, int]] = set()

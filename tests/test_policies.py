@@ -1,0 +1,91 @@
+import numpy as np
+import pytest
+
+from nbp.eval.episode import run_episode
+from nbp.eval.metrics import coverage_auc, final_coverage, padded_curve
+from nbp.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from nbp.policies.fbe import FrontierPolicy
+from nbp.policies.planning import Lattice, path_to, shortest_paths
+from nbp.policies.random_walk import RandomPolicy
+from nbp.policies.registry import make_policy
+from nbp.errors import NbpError
+from nbp.scenes.freespace import GridFrame
+from nbp.sim.env import ExplorationEnv
+
+
+def test_auc_and_final_coverage():
+    assert coverage_auc([0.0, 1.0], 1) == pytest.approx(0.5)
+    assert coverage_auc([1.0, 1.0, 1.0], 2) == pytest.approx(1.0)
+    assert coverage_auc([0.0, 0.5, 1.0], 2) == pytest.approx((0.25 + 0.75) / 2)
+    # An episode that ended early is padded with its last value.
+    assert coverage_auc([0.2, 0.4], 4) == pytest.approx((0.3 + 0.4 * 3) / 4)
+    assert final_coverage([0.2, 0.4], 4) == 0.4
+    assert len(padded_curve([0.1] * 10, 3)) == 4
+
+
+def test_lattice_planning_goes_around_a_wall():
+    frame = GridFrame(-5.0, -5.0, 0.1, (100, 100))
+    clear = np.ones(frame.shape, dtype=bool)
+    clear[:80, 48:52] = False  # a wall at x = -0.2..0.2 from z = -5 to z = 3
+    lat = Lattice(np.array([0.0, 0.0]), 1.0, 4)
+    g = lat.graph(clear, frame)
+    a, b = lat.node_of(np.array([-2.0, 0.0])), lat.node_of(np.array([2.0, 0.0]))
+    dist, pred = shortest_paths(g, a)
+    path = path_to(pred, a, b)
+    assert path[0] == a and path[-1] == b
+    assert max(lat.xz[i][1] for i in path) >= 3.0  # it had to go round the end of the wall
+    assert dist[b] == pytest.approx(4 + 2 * 3)  # 4 m across, plus up to z = 3 (the free row) and back
+
+
+def test_occupancy_grid_marks_free_and_occupied():
+    grid = OccupancyGrid(np.array([0.0, 0.0]), plane_y=1.65, extent=20, cell=0.1, ray_stride=1)
+    cam = np.array([0.0, 1.65, 0.0])
+    hits = np.array([[5.0, 1.65, 0.0], [0.0, 0.0, 3.0]], dtype=np.float32)  # a wall hit, a floor hit
+    grid.integrate(cam, hits)
+    f = grid.frame
+    iz, ix = f.to_index(np.array([5.0, 0.0]))
+    assert grid.state[iz, ix] == OCCUPIED
+    iz, ix = f.to_index(np.array([2.5, 0.0]))
+    assert grid.state[iz, ix] == FREE
+    # The floor ray leaves the body band 0.6 m below the camera, about 1.09 m out: beyond is unknown.
+    iz, ix = f.to_index(np.array([0.0, 2.5]))
+    assert grid.state[iz, ix] == UNKNOWN
+    iz, ix = f.to_index(np.array([0.0, 0.5]))
+    assert grid.state[iz, ix] == FREE
+
+
+def test_random_walk_only_takes_allowed_moves(small_scene, tiny_sim):
+    env = ExplorationEnv(small_scene, tiny_sim)
+    policy = RandomPolicy()
+    start = small_scene.start_poses(1, seed=0)[0]
+    result = run_episode(env, policy, start, seed=0)
+    assert result.blocked_moves == 0
+
+
+def test_fbe_beats_random(tiny_sim):
+    from nbp.scenes.builtin import rooms_mesh
+    from nbp.scenes.scene import build_scene
+
+    sim = tiny_sim.replace(max_steps=40)
+    mesh, meta = rooms_mesh("demo")
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta=meta, name="demo")
+    env = ExplorationEnv(scene, sim)
+    fbe, rnd = [], []
+    for k, start in enumerate(scene.start_poses(3, seed=0)):
+        fbe.append(run_episode(env, FrontierPolicy(), start, seed=k).final_coverage)
+        rnd.append(run_episode(env, RandomPolicy(), start, seed=k).final_coverage)
+    assert np.mean(fbe) > np.mean(rnd) + 0.1
+
+
+def test_fbe_stops_when_nothing_is_left(small_scene, tiny_sim):
+    env = ExplorationEnv(small_scene, tiny_sim.replace(max_steps=60))
+    start = small_scene.start_poses(1, seed=0)[0]
+    result = run_episode(env, FrontierPolicy(), start, seed=0)
+    assert result.final_coverage > 0.9
+    tail = result.trajectory[-10:]
+    assert len({(round(x, 3), round(z, 3)) for x, z, _ in tail}) == 1  # it stays once everything is seen
+
+
+def test_unknown_policy_is_a_clear_error():
+    with pytest.raises(NbpError, match="unknown policy"):
+        make_policy("teleport")
