@@ -40,7 +40,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from nbp.scenes.freespace import FreeSpace
 
-__all__ = ["floor_space", "navigation_complexity", "lattice_locations", "geodesic_grid"]
+__all__ = ["floor_space", "navigation_complexity", "lattice_locations", "lattice_reachable", "geodesic_grid"]
 
 
 def floor_space(free: FreeSpace, body_radius: float = 0.3) -> float:
@@ -113,7 +113,7 @@ def _grid_graph(mask: np.ndarray, cell: float):
 
 
 def navigation_complexity(free: FreeSpace, lattice: float = 1.5, min_euclidean: float = 2.0, seed: int = 0,
-                          max_sources: int = 160, geo_cell: float = 0.2,
+                          max_sources: int = 64, geo_cell: float = 0.2,
                           origin: tuple[float, float] | None = None) -> float:
     """Maximum geodesic / euclidean distance ratio over sampled pairs of lattice locations.
 
@@ -143,3 +143,47 @@ def navigation_complexity(free: FreeSpace, lattice: float = 1.5, min_euclidean: 
         if np.any(ok):
             best = max(best, float(np.max(geo[ok] / euc[ok])))
     return best
+
+
+def lattice_reachable(free: FreeSpace, origin: tuple[float, float], step: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """The agent's pose lattice through ``origin`` (world x, z) and which nodes it can reach.
+
+    Nodes are ``origin + step * (i, j)`` on reachable cells; two 4-neighbouring nodes are joined
+    when the body can sweep the straight segment between them (as the simulator's moves).
+    Returns ``(nodes (K, 2) float64 world x, z, reached (K,) bool)``: reached from the node at
+    ``origin`` (all False if ``origin`` itself is not free).
+    """
+    from scipy.sparse.csgraph import breadth_first_order
+
+    nodes = lattice_locations(free, step, origin)
+    if len(nodes) == 0:
+        return nodes, np.zeros(0, dtype=bool)
+    ij = np.round((nodes - np.asarray(origin, dtype=np.float64)) / step).astype(np.int64)
+    ij -= ij.min(axis=0)
+    shape = tuple(ij.max(axis=0) + 1)
+    index = -np.ones(shape, dtype=np.int64)
+    index[ij[:, 0], ij[:, 1]] = np.arange(len(nodes))
+    rows, cols = [], []
+    n_samples = int(np.ceil(step / (0.5 * free.frame.cell))) + 1
+    t = np.linspace(0.0, 1.0, n_samples)
+    for d in ((1, 0), (0, 1)):
+        a = index[: shape[0] - d[0], : shape[1] - d[1]]
+        b = index[d[0]:, d[1]:]
+        ok = (a >= 0) & (b >= 0)
+        ia, ib = a[ok], b[ok]
+        if len(ia) == 0:
+            continue
+        pa, pb = nodes[ia], nodes[ib]
+        pts = pa[:, None, :] + t[None, :, None] * (pb - pa)[:, None, :]
+        free_edge = free.is_free(pts).all(axis=1)
+        rows.append(ia[free_edge])
+        cols.append(ib[free_edge])
+    r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+    c = np.concatenate(cols) if cols else np.zeros(0, dtype=np.int64)
+    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(len(nodes), len(nodes))).tocsr()
+    reached = np.zeros(len(nodes), dtype=bool)
+    start = np.nonzero(np.all(np.abs(nodes - np.asarray(origin)) < 1e-6, axis=1))[0]
+    if len(start):
+        order = breadth_first_order(graph, int(start[0]), directed=False, return_predecessors=False)
+        reached[order] = True
+    return nodes, reached

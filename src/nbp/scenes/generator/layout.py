@@ -169,9 +169,10 @@ def _corridor(lay: Layout, start, d, rng, p) -> Room | None:
         cur = nxt
     wmax = min(p["corridor_w_max"], lay.seed_size - 1.0)
     wmin = min(p["corridor_w_min"], wmax)
-    width = q(rng.uniform(wmin, wmax), 0.25)
+    # Widths in steps of two tiles keep the band centred on the seed's middle lattice line.
+    width = q(rng.uniform(wmin, wmax), 2 * p["tile"])
     if rng.random() < 0.25:  # narrow corridors, barely wider than the agent
-        width = q(wmin, 0.25)
+        width = q(wmin, 2 * p["tile"])
     return Room(0, "corridor", path, -1, width=max(1.0, width))
 
 
@@ -256,18 +257,23 @@ def assign_heights(lay: Layout, rng: np.random.Generator, p: dict) -> None:
         cw = min([r.width for r in (ra, rb) if r.kind == "corridor"], default=s)
         if link.kind == "door" and not corridor and rng.random() < p["open_prob"]:
             link.kind = "open"
+        # Openings are centred on a lattice line (the agent moves along those lines): the seed's
+        # middle one, or for openings up to 1 m wide any of them.
+        w2 = 2 * p["tile"]
         if link.kind == "open":
-            link.width = q(rng.uniform(2.0, s - 1.0), 0.25)
+            link.width = q(rng.uniform(2.0, s - 1.0), w2)
         elif link.kind == "window":
-            link.width = q(rng.uniform(1.0, min(3.0, s - 1.0)), 0.25)
+            link.width = q(rng.uniform(1.0, min(3.0, s - 1.0)), w2)
         else:
-            link.width = q(rng.uniform(p["door_w_min"], max(p["door_w_min"], p["door_w_max"])), 0.25)
+            link.width = q(rng.uniform(p["door_w_min"], max(p["door_w_min"], p["door_w_max"])), w2)
+        link.width = max(1.0, min(link.width, s - 2 * p["tile"]))
+        lines = [p["lattice"] * (i + 0.5) for i in range(int(round(s / p["lattice"])))]
         if corridor:
             link.width = min(link.width, cw)
             link.offset = s / 2
         else:
-            half = link.width / 2
-            link.offset = q(rng.uniform(0.5 + half, s - 0.5 - half), 0.25) if s - 1.0 > link.width else s / 2
+            fits = [o for o in lines if o - link.width / 2 >= p["tile"] - 1e-9 and o + link.width / 2 <= s - p["tile"] + 1e-9]
+            link.offset = fits[int(rng.integers(len(fits)))] if fits else s / 2
         df = max(ra.floor, rb.floor)
         if link.kind == "window":
             link.bottom = min(FLOOR_MAX, q(df + rng.uniform(0.5, 1.0)))
