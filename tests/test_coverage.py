@@ -151,6 +151,18 @@ def test_empty_nonfinite_and_far_points():
     assert list(one.update(gt[:1] + 0.1)) == [0] and one.fraction == 1.0
 
 
+def test_first_frame_far_from_gt_inside_grid():
+    # Frame points inside the grid but touching no GT cell: nothing active on the first frame.
+    gt = np.array([[0, 0, 0], [10, 10, 10]], np.float32)
+    for eps in (0.05, 0.5):
+        tr = CoverageTracker(gt, eps)
+        assert len(tr.update(np.array([[5, 5, 5]], np.float32))) == 0
+        assert list(tr.update(np.array([[0.01, 0, 0]], np.float32))) == [0]
+        assert list(tr.update(np.array([[10, 10, 10.01]], np.float32))) == [1]
+        assert tr.fraction == 1.0
+        assert len(tr.update(np.array([[10, 10, 10.01]], np.float32))) == 0
+
+
 def test_errors():
     gt = walls(0.1)
     with pytest.raises(NbpError):

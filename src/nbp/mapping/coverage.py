@@ -801,7 +801,7 @@ class CoverageTracker:
         self._fcells = 0
 
     def _ensure_cells(self, na: int) -> None:
-        if na <= self._fcells:
+        if na <= self._fcells and self._fcells > 0:
             return
         na = max(na, 2 * self._fcells, 256)
         self._fcells = na
