@@ -59,6 +59,19 @@ def test_connected_and_every_room_reachable(simple_map, simple_scene):
     assert len(simple_map.meta["start_poses"]) == 5
 
 
+def test_every_room_reachable_on_the_pose_lattice(simple_map, simple_scene):
+    from nbp.scenes.navigation import lattice_reachable
+
+    start = simple_map.meta["start"]
+    nodes, reached = lattice_reachable(simple_scene.free, (start[0], start[2]), 1.5)
+    assert reached.any()
+    assert level_mod._rooms_missing_nodes(nodes[reached], simple_map.tiles, simple_map.layout) == []
+    # Recorded start poses are reached lattice nodes.
+    got = {(round(x, 3), round(z, 3)) for x, z in nodes[reached]}
+    for x, z, _ in simple_map.meta["start_poses"]:
+        assert (round(x, 3), round(z, 3)) in got
+
+
 def test_heights_respect_the_agent_band(simple_map):
     t = simple_map.tiles
     lay = simple_map.layout
@@ -142,6 +155,7 @@ def test_cli_generate_resume_stats_show(tmp_path, capsys):
     (lambda: generate_map("simple", -3), "seed"),
     (lambda: generate_map("simple", 0, {"room_min": 3, "room_max": 2}), "room_min"),
     (lambda: generate_map("simple", 0, {"tile": 0.3}), "tile"),
+    (lambda: generate_map("simple", 0, {"seed_size": 6.0}), "odd multiple"),
 ])
 def test_bad_input(call, msg):
     with pytest.raises(NbpError, match=msg) as exc:
