@@ -109,6 +109,7 @@ def test_tiny_exact(tiny_wad):
     assert im.meta["opened"]["doors"] == 1
     assert im.meta["start"] == [4.0, 0.0, -4.0]  # (128, 128) units at 32/m; Doom y -> world -z
     assert im.meta["start_yaw_deg"] == 270.0  # Doom north is world -Z
+    assert im.meta["start_poses"] == [[4.0, -4.0, 6]]  # heading 6 of 8 looks along -Z
     assert im.meta["counts"]["sky_sectors"] == 1
     y = im.vertices[:, 1]
     assert y.min() == 0.0 and y.max() == 160 / 32
@@ -194,6 +195,8 @@ def test_tiny_scene_folder_loads(tiny_wad, tmp_path):
     assert (folder / "mesh.obj").exists() and (folder / "meta.json").exists()
     scene = load_scene(folder, AgentConfig(grid_cell=0.2), CoverageConfig(gt_spacing=0.5), use_cache=False)
     assert np.isclose(scene.camera_y, 1.65)
+    first = scene.start_poses(3, seed=0)[0]
+    assert (first.x, first.z, first.heading) == (4.0, -4.0, 6)
     assert scene.free.is_free(np.array([[4.0, -4.0], [25.0, -8.0]])).all()  # start room and room B
     meta = res[0].meta
     for key in ("floor_space", "navigation_complexity", "triangles", "units_per_metre", "import_seconds"):

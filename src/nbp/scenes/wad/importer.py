@@ -92,6 +92,8 @@ def convert_map(wad: WadFile, entry: MapEntry, units_per_metre: float = DEFAULT_
         "units_per_metre": float(units_per_metre),
         "start": [float(v) for v in start],
         "start_yaw_deg": float(yaw_deg),
+        # The player start as the first recorded start pose (heading k of 8 nearest its facing).
+        "start_poses": [[float(start[0]), float(start[2]), int(round(yaw_deg / 45.0)) % 8]],
         "start_sector": int(sec),
         "doom_start": [float(sx), float(sy), float(angle)],
         "bounds": [lo.tolist(), hi.tolist()],

@@ -3,8 +3,9 @@
 The paper explored its maps with "all doors and windows open". We move sector planes the way the
 engine would once every trigger had fired: a door's ceiling goes to the lowest neighbouring
 ceiling minus 4 units; a lift's floor to the lowest neighbouring floor (or its own, if lower);
-"lower floor" specials to their destination. Raising floors, crushers and stairs are left alone
-(they close space rather than open it).
+"lower floor" specials to their destination; a pit whose floor a "raise to next higher floor"
+special lifts is raised to its lowest neighbour. Other raising floors, crushers and stairs are
+left alone (they close space rather than open it).
 
 Manual doors (the "D" types) act on the sector behind the line; every other trigger acts on the
 sectors whose tag equals the line's tag.
@@ -24,6 +25,8 @@ LIFTS = {10, 21, 62, 88, 120, 121, 122, 123}
 FLOOR_TO_LOWEST = {23, 37, 38, 60, 82, 84}
 FLOOR_TO_HIGHEST = {19, 45, 83, 102}
 FLOOR_TO_HIGHEST_PLUS_8 = {36, 70, 71, 98}
+# Raise floor to the next higher neighbouring floor (plain, with texture change, turbo).
+FLOOR_TO_NEXT_HIGHER = {18, 20, 22, 47, 68, 69, 95, 119, 128, 129, 130, 131, 132}
 # Hexen / ZDoom specials (arg0 = tag, 0 = the sector behind the line for doors).
 HEXEN_DOORS = {11, 12, 13, 14, 202}
 HEXEN_LIFTS = {62, 206}
@@ -54,6 +57,8 @@ def _kind(special: int, dialect: str) -> tuple[str | None, bool]:
         return "highest", False
     if special in FLOOR_TO_HIGHEST_PLUS_8:
         return "highest8", False
+    if special in FLOOR_TO_NEXT_HIGHER:
+        return "next_higher", False
     # Boom generalized types: trigger in bits 0-2 (6, 7 = manual), kind in bits 5-6 for doors.
     if 0x3C00 <= special < 0x4000:  # generalized door
         kind = (special >> 5) & 3
@@ -85,6 +90,7 @@ def open_map(md: MapData) -> dict:
             by_tag.setdefault(int(t), []).append(s)
 
     actions: dict[int, str] = {}
+    groups: dict[int, set[int]] = {}  # the sectors one line moves together
     for i, sp in enumerate(md.special):
         if sp <= 0:
             continue
@@ -99,6 +105,7 @@ def open_map(md: MapData) -> dict:
             # A door beats a floor move on the same sector: the door is what seals the way.
             if actions.get(s) != "door":
                 actions[s] = kind
+                groups[s] = set(targets)
     for s, sp in enumerate(md.sector_special):
         if md.specials == "doom" and int(sp) in SECTOR_DOOR_SPECIALS:
             actions[s] = "door"
@@ -115,6 +122,14 @@ def open_map(md: MapData) -> dict:
             if top > md.ceil[s]:
                 md.ceil[s] = top
                 counts["doors"] += 1
+        elif kind == "next_higher":
+            # Only a pit (below every neighbour) is raised: it then lies level with its lowest
+            # neighbour, which opens the way (start pits, rising bridges) and blocks nothing.
+            # (A pit made of several sectors that rise together counts as one.)
+            up = [floor0[n] for n in nb - groups.get(s, set())]
+            if up and min(up) > floor0[s]:
+                md.floor[s] = min(up)
+                counts["floors"] += 1
         elif kind in ("lift", "lowest"):
             low = min(min(floor0[n] for n in nb), floor0[s])
             if low < md.floor[s]:
