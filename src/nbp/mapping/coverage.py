@@ -327,8 +327,8 @@ def _frame_active(nlb, lb_key, lb_mask, nbx, nby, nbz, tkey, tval, tmask, brick_
 
 
 @njit(cache=True)
-def _frame_sort(pts, nlb, runs, pt_lb, pt_key, lb_mask, ftkey, lb_slot, act, s3, sh, fcnt, fpts, cell_sv, sv_start,
-                sv_box, cell_box):
+def _frame_sort(pts, nlb, runs, pt_lb, pt_key, lb_mask, ftkey, lb_slot, act, s3, sh, fcnt, fpts,
+                cell_sv, sv_start, sv_box, cell_box):
     """Counting sort of the points of active frame bricks by (active brick, cell, sub-voxel); the
     non-empty sub-voxels of each frame cell (contiguous, ``cell_sv``), each with its point range
     ``sv_start`` and box ``sv_box``; and the box of each frame cell. Returns the number of sorted
@@ -755,32 +755,6 @@ class CoverageTracker:
         return int(sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray)))
 
     # -- frames --------------------------------------------------------------------------------
-    def _ensure_frame(self, m: int) -> None:
-        if m <= self._frame_cap:
-            return
-        cap = max(m, 2 * self._frame_cap, 1024)
-        self._frame_cap = cap
-        self._ftkey = np.full(_pow2_at_least(2 * cap), -1, np.int64)
-        self._ftval = np.empty(len(self._ftkey), np.int32)
-        self._lb_key = np.empty(cap, np.int64)
-        self._lb_mask = np.empty(cap, np.uint64)
-        self._lb_slot = np.empty(cap, np.int64)
-        self._pt_lb = np.empty(cap, np.int32)
-        self._runs = np.empty(cap + 2, np.int64)
-        self._pt_bit = np.empty(cap, np.int32)
-        self._fpts = np.empty(3 * cap, np.float32)
-        self._fslots = 0
-
-    def _ensure_slots(self, nlb: int) -> None:
-        ns = nlb * 64
-        if ns <= self._fslots:
-            return
-        ns = max(ns, 2 * self._fslots, 64 * 256)
-        self._fslots = ns
-        self._fstart = np.empty(ns + 1, np.int32)
-        self._fcur = np.empty(ns, np.int32)
-        self._fbox = np.empty(6 * ns, np.float32)
-
     def _ensure_frame(self, m: int) -> None:
         if m <= self._frame_cap:
             return
