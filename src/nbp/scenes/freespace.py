@@ -159,13 +159,15 @@ def grid_frame_for(mesh: trimesh.Trimesh, cell: float, margin: float = 1.0) -> G
 
 
 def compute_free_space(mesh: trimesh.Trimesh, plane_y: float, body_radius: float, body_below: float,
-                       body_above: float, cell: float, start_xz: np.ndarray | None = None) -> FreeSpace:
+                       body_above: float, cell: float, start_xz: np.ndarray | None = None,
+                       min_area: float = 2.0) -> FreeSpace:
     """Free space of the moving plane at ``plane_y`` (world metres).
 
     With ``start_xz`` the reachable set is the component holding that point (an error if it is not
     free). Without, it is the largest component that does not touch the grid's border (the
     inside of the building). A reachable set that touches the border (free space that leads out of
-    the mesh) is an error.
+    the mesh) is an error, and so is a start whose pocket of free space is under ``min_area`` m^2
+    (the inside of a hollow pillar or crate).
     """
     frame = grid_frame_for(mesh, cell, margin=max(1.0, 2 * body_radius + 2 * cell))
     obstacles = slab_obstacles(mesh, plane_y - body_below, plane_y + body_above, frame)
@@ -185,6 +187,10 @@ def compute_free_space(mesh: trimesh.Trimesh, plane_y: float, body_radius: float
             raise NbpError(f"the start position ({start_xz[0]:.2f}, {start_xz[1]:.2f}) is inside geometry "
                            f"or outside the scene at the agent's height")
         keep = labels[iz, ix]
+        pocket = float((labels == keep).sum()) * cell**2
+        if pocket < min_area:
+            raise NbpError(f"the start position ({start_xz[0]:.2f}, {start_xz[1]:.2f}) is inside geometry "
+                           f"(its free pocket at the agent's height is only {pocket:.2f} m^2)")
         if keep in border:
             raise NbpError(f"the free space around the start at the agent's height (y = {plane_y:.2f} m) is not "
                            "enclosed: it leads outside the scene (open walls, or the camera is above the mesh)")

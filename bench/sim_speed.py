@@ -1,0 +1,93 @@
+"""Simulator speed on a fixed generated scene (about 40 m x 40 m, 100k+ triangles) at 456x256.
+
+Prints raw ray-casting frames/s, full-step frames/s (render + back-projection + coverage update +
+reconstruction), the time of each part, the ratio full step / raw ray casting, and the wall time
+of a 100-step FBE episode (401 frames) with its decisions. All figures come from one run on the
+same poses, so that the ratio holds on a noisy machine.
+
+    .venv/bin/python bench/sim_speed.py [--backend auto|mitsuba|embree] [--level normal --seed 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+
+from nbp.config import sim_preset  # noqa: E402
+from nbp.eval.episode import run_episode  # noqa: E402
+from nbp.policies.fbe import FrontierPolicy  # noqa: E402
+from nbp.scenes.generator.level import generate_map  # noqa: E402
+from nbp.scenes.scene import build_scene  # noqa: E402
+from nbp.sim.env import ExplorationEnv  # noqa: E402
+from nbp.sim.raycast import RayCaster  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--backend", default="auto")
+    ap.add_argument("--level", default="normal")
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--min-triangles", type=int, default=100_000)
+    ap.add_argument("--epsilon", type=float, default=0.5)
+    args = ap.parse_args()
+
+    m = generate_map(args.level, args.seed, {})
+    mesh = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    while len(mesh.faces) < args.min_triangles:  # finer tessellation, same geometry
+        mesh = mesh.subdivide()
+    sim = sim_preset("aimdoom", backend=args.backend)
+    sim = sim.replace(coverage=__import__("dataclasses").replace(sim.coverage, epsilon=args.epsilon))
+    t0 = time.perf_counter()
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta=m.meta, name=f"{args.level}_{args.seed}")
+    t_build = time.perf_counter() - t0
+    ext = mesh.extents
+    print(f"scene {scene.name}: {ext[0]:.1f} m x {ext[2]:.1f} m, {len(mesh.faces):,} triangles, "
+          f"{len(scene.gt_points):,} GT points (eps {args.epsilon} m); scene build {t_build:.1f} s")
+    env = ExplorationEnv(scene, sim)
+    print(f"backend {env.raycaster.backend}, camera {sim.camera.width}x{sim.camera.height}")
+    start = scene.start_poses(1, 0)[0]
+    run_episode(env, FrontierPolicy(), start, seed=0)  # warm-up: JIT compilation, caches
+    for k in env.timings:
+        env.timings[k] = 0.0
+    env.n_frames = 0
+    t0 = time.perf_counter()
+    result = run_episode(env, FrontierPolicy(), start, seed=0)
+    t_episode = time.perf_counter() - t0
+    n = env.n_frames
+    parts = {k: v / n * 1e3 for k, v in env.timings.items()}
+    full = sum(parts.values())
+    # Raw ray casting on the same poses.
+    poses = []
+    env.reset(start=start)
+    for x, z, h in result.trajectory:
+        poses.append(np.array([x, scene.camera_y, z, h]))
+    from nbp.pose import camera_to_world
+
+    mats = [camera_to_world(p[:3], 2 * np.pi * p[3] / 8) for p in poses]
+    rc: RayCaster = env.raycaster
+    for mtx in mats[:5]:
+        rc.render(mtx, sim.camera)
+    t0 = time.perf_counter()
+    reps = 0
+    while reps < 400:
+        for mtx in mats:
+            rc.render(mtx, sim.camera)
+            reps += 1
+    raw = (time.perf_counter() - t0) / reps * 1e3
+    print(f"raw ray casting:      {raw:6.2f} ms/frame  ({1e3 / raw:6.0f} frames/s)")
+    print(f"full step per frame:  {full:6.2f} ms/frame  ({1e3 / full:6.0f} frames/s)")
+    for k, v in parts.items():
+        print(f"  {k:<16}{v:6.2f} ms")
+    print(f"ratio full / raw:     {full / raw:6.2f}")
+    print(f"FBE 100-step episode: {t_episode:6.2f} s for {n} frames (coverage {result.final_coverage:.3f}); "
+          f"decisions {t_episode - full * n / 1e3:.2f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""``nbp demo`` / ``make demo``: the main job on an embedded default, in a few minutes on 2 cores.
+
+It generates the first two maps of the Simple *test* split of the standard dataset
+(``nbp dataset generate --level simple --count 100 --seed 0``: maps ``simple_000070`` and
+``simple_000071``, which the shipped model never trained on), then benchmarks ``random``, ``fbe``
+and, when the shipped checkpoint is present, ``nbp`` on them from the same start poses (100 steps,
+the paper's Simple budget), and writes the table, the coverage curves and one top-down picture
+per policy.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from nbp.config import sim_preset
+from nbp.errors import NbpError
+
+DEMO_MAPS = 2
+DEMO_TRAJECTORIES = 2
+
+
+def shipped_checkpoint() -> Path | None:
+    path = Path(__file__).resolve().parent / "checkpoints" / "nbp-cpu-simple.pt"
+    return path if path.exists() else None
+
+
+def run_demo(out: Path, workers: int | None = None) -> int:
+    from nbp.eval.benchmark import discover_scenes, evaluate
+    from nbp.eval.episode import run_episode
+    from nbp.eval.metrics import padded_curve
+    from nbp.eval.report import write_reports
+    from nbp.io import write_json
+    from nbp.policies.registry import make_policy
+    from nbp.scenes.generator.dataset import generate_dataset, plan_dataset
+    from nbp.scenes.scene import load_scene
+    from nbp.sim.env import ExplorationEnv
+    from nbp.viz.topdown import coverage_plot, episode_picture
+
+    out.mkdir(parents=True, exist_ok=True)
+    scenes_root = out / "scenes"
+    jobs = [j for j in plan_dataset("simple", 100, 0, scenes_root) if j.split == "test"][:DEMO_MAPS]
+    print(f"demo: generating {len(jobs)} Simple test maps into {scenes_root}/")
+    generate_dataset(jobs, workers=workers, progress=True)
+    sim = sim_preset("aimdoom", max_steps=100)
+    policies = ["random", "fbe"]
+    policy_kwargs = {}
+    ckpt = shipped_checkpoint()
+    if ckpt is not None:
+        policies.append("nbp")
+        policy_kwargs["nbp"] = {"checkpoint": str(ckpt)}
+    else:
+        print("demo: no shipped NBP checkpoint found; running the baselines only")
+    scenes = discover_scenes(scenes_root, "test")
+    write_json(out / "config.json", {"sim": sim.to_dict(), "policies": policies, "maps": [j.folder for j in jobs],
+                                     "trajectories": DEMO_TRAJECTORIES, "seed": 0,
+                                     "checkpoint": None if ckpt is None else str(ckpt)})
+    print(f"demo: {len(scenes)} maps x {DEMO_TRAJECTORIES} start poses x {len(policies)} policies, 100 steps")
+    results = evaluate(scenes, scenes_root, policies, DEMO_TRAJECTORIES, 0, out, sim, workers=workers,
+                       policy_kwargs=policy_kwargs)
+    table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps)
+    coverage_plot({p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
+                   for p in policies}, out / "coverage.png", title="Simple test maps (demo)")
+    # One picture per policy, on the first map and start pose (re-run: episodes are deterministic).
+    scene = load_scene(scenes[0], sim.agent, sim.coverage)
+    env = ExplorationEnv(scene, sim)
+    start = scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
+    for name in policies:
+        r = run_episode(env, make_policy(name, **policy_kwargs.get(name, {})), start, seed=0)
+        episode_picture(scene, r.trajectory, env.coverage.covered.copy(), out / f"topdown_{name}.png",
+                        title=f"{name} on {scene.name}: final coverage {r.final_coverage:.3f}")
+    print()
+    print(table)
+    by = {r["policy"]: r for r in json.loads((out / "summary.json").read_text())["policies"]}
+    if by["fbe"]["final_coverage_mean"] <= by["random"]["final_coverage_mean"]:
+        raise NbpError("demo: FBE did not beat random on the demo maps; something is wrong")
+    print(f"demo: results in {out}/ (summary.md, episodes.csv, coverage.png, topdown_*.png)")
+    return 0

@@ -1,0 +1,104 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from nbp.cli import main
+
+TINY = ["--preset", "tiny", "--steps", "6"]
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert "nbp" in capsys.readouterr().out
+    for cmd in (["explore", "--help"], ["evaluate", "--help"], ["dataset", "--help"], ["demo", "--help"]):
+        with pytest.raises(SystemExit):
+            main(cmd)
+        assert "usage" in capsys.readouterr().out
+
+
+def test_explore_writes_its_outputs(small_scene_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["explore", "--scene", str(small_scene_dir), "--policy", "fbe", "--out", str(out)] + TINY) == 0
+    for name in ("trajectory.json", "coverage.csv", "reconstruction.ply", "topdown.png", "config.json"):
+        assert (out / name).exists(), name
+    traj = json.loads((out / "trajectory.json").read_text())
+    assert len(traj["poses"]) == 7
+    lines = (out / "coverage.csv").read_text().splitlines()
+    assert lines[0] == "step,coverage" and len(lines) == 8
+    assert (out / "reconstruction.ply").read_bytes().startswith(b"ply\n")
+    assert "final coverage" in capsys.readouterr().out
+
+
+def test_evaluate_tables_and_resume(small_scene_dir, tmp_path):
+    out = tmp_path / "res"
+    args = ["evaluate", "--scenes", str(small_scene_dir.parent), "--policies", "random,fbe", "--trajectories", "2",
+            "--out", str(out), "--workers", "1"] + TINY
+    assert main(args) == 0
+    rows = json.loads((out / "episodes.json").read_text())
+    assert len(rows) == 4 and {r["policy"] for r in rows} == {"random", "fbe"}
+    md = (out / "summary.md").read_text()
+    assert "epsilon = 0.5 m" in md and "± " in md and "| fbe |" in md
+    assert (out / "coverage.png").exists() and (out / "summary.csv").exists()
+    # Resume: a deleted episode is the only one run again; the others are kept untouched.
+    files = sorted((out / "episodes").rglob("*.json"))
+    assert len(files) == 4
+    mtimes = {f: f.stat().st_mtime_ns for f in files}
+    files[0].unlink()
+    assert main(args) == 0
+    assert files[0].exists()
+    assert all(f.stat().st_mtime_ns == t for f, t in mtimes.items() if f != files[0])
+    again = json.loads((out / "episodes.json").read_text())
+    assert sorted(r["final_coverage"] for r in again) == sorted(r["final_coverage"] for r in rows)
+
+
+def test_evaluate_refuses_a_different_config_in_the_same_folder(small_scene_dir, tmp_path, capsys):
+    out = tmp_path / "res"
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "1",
+            "--out", str(out), "--workers", "1", "--preset", "tiny"]
+    assert main(base + ["--steps", "3"]) == 0
+    assert main(base + ["--steps", "4"]) == 2
+    assert "different configuration" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--scene", "/nonexistent/mesh.obj"], "not found"),
+    (["--policy", "teleport"], "unknown policy"),
+    (["--steps", "0"], "--steps must be positive"),
+    (["--preset", "huge"], "unknown simulator preset"),
+    (["--set", "camera.nope=3"], "unknown setting"),
+    (["--seed", "-1"], "--seed must be non-negative"),
+])
+def test_explore_bad_input_is_one_line(small_scene_dir, tmp_path, capsys, extra, message):
+    args = ["explore", "--scene", str(small_scene_dir), "--out", str(tmp_path / "x"), "--preset", "tiny"]
+    # later options win in argparse, so the bad value replaces the good one
+    assert main(args + extra) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and "\n" not in err
+
+
+def test_bad_mesh_and_start_inside_geometry(tmp_path, capsys):
+    d = tmp_path / "nan"
+    d.mkdir()
+    (d / "mesh.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
+    assert main(["explore", "--scene", str(d), "--out", str(tmp_path / "o")] + TINY) == 2
+    assert "NaN" in capsys.readouterr().err
+    from nbp.scenes.builtin import rooms_mesh
+
+    mesh, _ = rooms_mesh("small")
+    d = tmp_path / "inside"
+    d.mkdir()
+    mesh.export(d / "mesh.obj")
+    (d / "meta.json").write_text(json.dumps({"start": [2.8, 0.0, 5.8]}))
+    assert main(["explore", "--scene", str(d), "--out", str(tmp_path / "o2")] + TINY) == 2
+    assert "inside geometry" in capsys.readouterr().err
+
+
+def test_no_traceback_from_the_console_script(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "nbp.cli", "explore", "--scene", str(tmp_path / "missing.obj"),
+                           "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: ")
