@@ -129,6 +129,26 @@ def test_tiny_exact(tiny_wad):
     assert im.meta["triangles"] == len(im.faces) == 66
 
 
+@pytest.mark.parametrize("blocking", [True, False])
+def test_tiny_mid_texture_only_on_blocking_lines(tmp_path, blocking):
+    m = tiny_map()
+    line = m.linedefs[9]  # room A -> door, two-sided
+    assert line.back != Linedef.NONE
+    m.sidedefs[line.front].tx_mid = "MIDBARS3"
+    line.impassable = blocking
+    im = _convert(write_wad(tmp_path / "mid.wad", {"MAP01": m}))
+    base = _convert(write_wad(tmp_path / "base.wad", {"MAP01": tiny_map()}))
+    extra = im.meta["triangles"] - base.meta["triangles"]
+    # No TEXTURE1 here, so the bars fill the whole opening: 128 wide, floor 0 to door ceiling 124.
+    assert extra == (2 if blocking else 0)
+    if blocking:
+        tri = im.vertices[im.faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+        tri0 = base.vertices[base.faces]
+        area0 = 0.5 * np.linalg.norm(np.cross(tri0[:, 1] - tri0[:, 0], tri0[:, 2] - tri0[:, 0]), axis=1).sum()
+        assert math.isclose(area - area0, 128 * 124 / 32 ** 2)
+
+
 def test_tiny_units_per_metre(tiny_wad):
     im = _convert(tiny_wad, units_per_metre=50.0)
     assert im.meta["start"] == [128 / 50, 0.0, -128 / 50]
@@ -215,6 +235,14 @@ def test_freedoom2_maps_convert(name):
         # Earcut (or the constrained Delaunay fallback) covers each sector polygon exactly.
         assert abs(sh.triangle_area - sh.area) <= 1e-6 * max(sh.area, 1.0), f"sector {s}"
     assert im.meta["start_sector"] in im.shapes
+
+
+@need_fd2
+def test_freedoom_start_pit_raised():
+    # MAP07 starts in a pit (floor -128) that a switch raises to its neighbours' floor (0).
+    im = _convert(FD2, "MAP07")
+    assert im.meta["start"][1] == 0.0 and im.meta["opened"]["floors"] > 0
+    assert _convert(FD2, "MAP07", open_doors=False).meta["start"][1] == -4.0
 
 
 @need_fd2

@@ -150,7 +150,7 @@ def build_mesh(md: MapData, shapes: dict[int, SectorShape], tex_heights: dict[st
 
     One-sided lines: a wall from floor to ceiling. Two-sided lines: the lower part between the two
     floors and the upper part between the two ceilings (also between two sky ceilings, where the
-    engine draws nothing, so that the caps close); a mid texture where set, over the texture's
+    engine draws nothing, so that the caps close); on blocking lines, a mid texture where set, over the texture's
     height (from TEXTURE1/2; the whole opening when unknown), clipped to the opening.
     ``sky_caps=False`` drops sky ceilings and the upper walls between two sky sectors, as the
     engine draws them (for comparing with its depth buffer; such a mesh is not closed).
@@ -212,7 +212,9 @@ def build_mesh(md: MapData, shapes: dict[int, SectorShape], tex_heights: dict[st
 
 
 def _mid_textures(md, fs, bs, a, b, ok, tex_heights):
-    two = np.flatnonzero(ok & (md.back >= 0) & (fs != bs))
+    # Only lines that block the player: there a middle texture is bars, a railing or a window.
+    # On passable lines it is decoration the player walks through (waterfalls, vines).
+    two = np.flatnonzero(ok & (md.back >= 0) & (fs != bs) & md.blocking)
     p, q, z0, z1 = [], [], [], []
     for i in two:
         for side in (md.front[i], md.back[i]):

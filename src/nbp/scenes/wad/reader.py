@@ -91,6 +91,7 @@ class MapData:
     special: np.ndarray
     tag: np.ndarray
     lower_unpegged: np.ndarray
+    blocking: np.ndarray
     side_sector: np.ndarray
     side_offset_y: np.ndarray
     tex_upper: list[str]
@@ -232,12 +233,13 @@ def _read_classic(wad: WadFile, entry: MapEntry) -> MapData:
     else:
         tag = np.array([ln.tag for ln in lines], dtype=np.int64)
     lower_unpegged = np.array([bool(ln.lower_unpeg) for ln in lines], dtype=bool)
+    blocking = np.array([bool(ln.impassable) for ln in lines], dtype=bool)
     sides = m.sidedefs
     sectors = m.sectors
     things = np.array([(t.x, t.y, t.angle, t.type) for t in m.things], dtype=np.float64).reshape(-1, 4)
     md = MapData(
         name=entry.name, fmt=entry.fmt, specials="hexen" if hexen else "doom", vertices=verts,
-        v1=v1, v2=v2, front=front, back=back, special=special, tag=tag, lower_unpegged=lower_unpegged,
+        v1=v1, v2=v2, front=front, back=back, special=special, tag=tag, lower_unpegged=lower_unpegged, blocking=blocking,
         side_sector=np.array([s.sector for s in sides], dtype=np.int64),
         side_offset_y=np.array([s.off_y for s in sides], dtype=np.float64),
         tex_upper=[_txt(s.tx_up) for s in sides], tex_lower=[_txt(s.tx_low) for s in sides],
@@ -307,6 +309,7 @@ def _read_udmf(wad: WadFile, entry: MapEntry) -> MapData:
         special=np.array([idx(ln.special or 0) for ln in lines], dtype=np.int64),
         tag=np.array(tags, dtype=np.int64),
         lower_unpegged=np.array([bool(ln.dontpegbottom) for ln in lines], dtype=bool),
+        blocking=np.array([bool(ln.blocking) for ln in lines], dtype=bool),
         side_sector=np.array([idx(s.sector) for s in m.sidedefs], dtype=np.int64),
         side_offset_y=np.array([num(s.offsety) for s in m.sidedefs], dtype=np.float64),
         tex_upper=[_txt(s.texturetop) for s in m.sidedefs], tex_lower=[_txt(s.texturebottom) for s in m.sidedefs],
