@@ -32,8 +32,10 @@ are rejected with :class:`nbp.errors.NbpError`.
 
 Threads: step 4 runs on numba's thread pool (``numba.set_num_threads`` / ``NUMBA_NUM_THREADS``) when
 parallel mode is on, more than one thread is set and the frame has enough work. On a machine whose
-cores are busy with other processes the serial kernel is faster, so by default (``parallel=None``)
-the tracker picks parallel mode only when the load average leaves a core free. The first call in a
+cores are busy with other processes the serial kernel is faster (OpenMP workers spin after each
+parallel region and take the core the serial steps need) unless ``OMP_WAIT_POLICY=PASSIVE`` is set
+before the OpenMP runtime starts; by default (``parallel=None``) the tracker picks parallel mode only
+when the load average leaves a core free or that policy is set. The first call in a
 fresh process loads the cached kernels (``cache=True``; the first ever run compiles them, ~10-20 s).
 """
 
@@ -638,8 +640,9 @@ class CoverageTracker:
     for the first time, each id reported once over the episode (order unspecified).
 
     ``parallel``: use numba's thread pool for the per-frame kernel (True / False); None (default):
-    only when the machine's 1-minute load average leaves a core free, checked at construction and at
-    each :meth:`reset` (the serial kernel is faster on a busy machine). Results never depend on it.
+    only when the machine's 1-minute load average leaves a core free or ``OMP_WAIT_POLICY=PASSIVE``
+    is set, checked at construction and at each :meth:`reset` (on a busy machine with spinning
+    OpenMP workers the serial kernel is faster). Results never depend on it.
     ``sub``: sub-voxels per frame-cell axis (1, 2 or 4; default 1 below epsilon 0.1 m, else 4); a
     speed knob only, results do not depend on it.
     """
@@ -725,7 +728,10 @@ class CoverageTracker:
                 free = os.cpu_count() - os.getloadavg()[0]
             except (AttributeError, OSError):
                 free = 0.0
-            self._parallel = numba.get_num_threads() > 1 and free >= 1.0
+            # With busy cores, OpenMP workers spinning after a parallel region steal the time the
+            # serial steps need; OMP_WAIT_POLICY=PASSIVE (read when the runtime starts) avoids it.
+            passive = os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE"
+            self._parallel = numba.get_num_threads() > 1 and (free >= 1.0 or passive)
         else:
             self._parallel = bool(self._parallel_opt)
 
