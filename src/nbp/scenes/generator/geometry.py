@@ -145,17 +145,18 @@ def _octagons(lay, open_, interior, room, kind, k, rng, t):
         side = min(z1 - z0, x1 - x0)
         c = int(rng.integers(max(2, side // 5), max(3, side // 3) + 1))
         zz, xx = np.mgrid[z0:z1, x0:x1]
+        # Keep doors reachable: no cut within three tiles of a passage.
+        m = 4  # the dilation sees passages up to m tiles outside the box
+        za, xa = max(0, z0 - m), max(0, x0 - m)
+        near = ndimage.binary_dilation(kind[za:z1 + m, xa:x1 + m] > 0, iterations=3)
+        near = near[z0 - za:z0 - za + (z1 - z0), x0 - xa:x0 - xa + (x1 - x0)]
         for cz, cx in ((z0, x0), (z0, x1 - 1), (z1 - 1, x0), (z1 - 1, x1 - 1)):
             cut = (np.abs(zz - cz) + np.abs(xx - cx)) < c
             cut &= room[z0:z1, x0:x1] == r.id
-            block = np.zeros_like(open_)
-            block[z0:z1, x0:x1] = cut
-            # Keep doors reachable: no cut within two tiles of a passage.
-            near = ndimage.binary_dilation(kind > 0, iterations=3)
-            if np.any(block & near):
+            if np.any(cut & near):
                 continue
-            open_[block] = False
-            interior[block] = False
+            open_[z0:z1, x0:x1][cut] = False
+            interior[z0:z1, x0:x1][cut] = False
 
 
 def _stairs(lay, passages, open_, interior, floor, room, kind, rng, t, prob):
@@ -177,9 +178,7 @@ def _stairs(lay, passages, open_, interior, floor, room, kind, rng, t, prob):
         z_lo, z_hi, x_lo, x_hi = zs.start, zs.stop, xs.start, xs.stop
         if dz:
             row = z_hi if dz > 0 else z_lo - 1
-            lines = [slice(row + dz * i, row + dz * i + 1) if dz > 0 else slice(row + dz * i, row + dz * i + 1)
-                     for i in range(steps * tread)]
-            cells = [(ln, slice(x_lo, x_hi)) for ln in lines]
+            cells = [(slice(row + dz * i, row + dz * i + 1), slice(x_lo, x_hi)) for i in range(steps * tread)]
         else:
             col = x_hi if dx > 0 else x_lo - 1
             cells = [(slice(z_lo, z_hi), slice(col + dx * i, col + dx * i + 1)) for i in range(steps * tread)]
@@ -296,7 +295,6 @@ def _rects(valid: np.ndarray, value: np.ndarray):
     iz, x0, x1, val = iz[order], x0[order], x1[order], val[order]
     new = np.ones(len(iz), dtype=bool)
     new[1:] = ~((x0[1:] == x0[:-1]) & (x1[1:] == x1[:-1]) & (val[1:] == val[:-1]) & (iz[1:] == iz[:-1] + 1))
-    gid = np.cumsum(new) - 1
     first = np.nonzero(new)[0]
     last = np.append(first[1:] - 1, len(iz) - 1)
     return iz[first], iz[last] + 1, x0[first], x1[first], val[first]

@@ -56,7 +56,6 @@ def show_map(path: str | Path, out: str | Path, dpi: int = 120) -> Path:
                    vmax=max(1.0, np.nanmax(shown)) if np.isfinite(shown).any() else 1)
     walls = np.ma.masked_where(~free.obstacles, np.ones(free.frame.shape))
     ax.imshow(walls, origin="lower", extent=ext, cmap="gray_r", vmin=0, vmax=1.2, interpolation="nearest")
-    blocked = np.ma.masked_where(~(free.geometry_free & ~free.reachable) | free.obstacles, np.ones(free.frame.shape))
     colours = {"door": "tab:orange", "window": "tab:cyan", "open": "tab:purple"}
     for x0, z0, x1, z1, kind in scene.meta.get("openings_xz", []):
         ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, color=colours.get(kind, "red"), lw=0))
@@ -75,7 +74,6 @@ def show_map(path: str | Path, out: str | Path, dpi: int = 120) -> Path:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.legend(loc="upper right", fontsize=7)
-    del blocked
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
