@@ -221,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Before numba / torch start OpenMP: idle worker threads must sleep, not spin, or two parallel
+    # kernels on a 2-core machine starve each other (docs/coverage.md); one BLAS thread per process.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -1,0 +1,70 @@
+"""Compare the ray-casting backends on one scene and the same poses, in one run.
+
+    .venv/bin/python bench/render_backends.py [--level normal --seed 3 --min-triangles 100000]
+
+Prints median ms per 456x256 frame (pose in, z-depth array out) per backend and their largest
+depth difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+
+from nbp.config import CameraConfig  # noqa: E402
+from nbp.pose import camera_to_world  # noqa: E402
+from nbp.scenes.generator.level import generate_map  # noqa: E402
+from nbp.sim.raycast import RayCaster, available_backends  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--level", default="normal")
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--min-triangles", type=int, default=100_000)
+    ap.add_argument("--frames", type=int, default=60)
+    args = ap.parse_args()
+    m = generate_map(args.level, args.seed, {})
+    mesh = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    while len(mesh.faces) < args.min_triangles:
+        mesh = mesh.subdivide()
+    cam = CameraConfig()
+    rng = np.random.default_rng(0)
+    lo, hi = mesh.bounds
+    start = m.meta["start"]
+    poses = [camera_to_world(np.array([rng.uniform(lo[0] + 2, hi[0] - 2), start[1] + 1.65,
+                                       rng.uniform(lo[2] + 2, hi[2] - 2)]), rng.uniform(0, 2 * np.pi))
+             for _ in range(args.frames)]
+    print(f"{args.level} seed {args.seed}: {len(mesh.faces):,} triangles, {cam.width}x{cam.height}, "
+          f"{args.frames} poses")
+    depths = {}
+    for backend in available_backends():
+        t0 = time.perf_counter()
+        rc = RayCaster(mesh.vertices, mesh.faces, backend)
+        build = time.perf_counter() - t0
+        for p in poses[:5]:
+            rc.render(p, cam)
+        times, out = [], []
+        for p in poses:
+            t0 = time.perf_counter()
+            out.append(rc.render(p, cam))
+            times.append(time.perf_counter() - t0)
+        depths[backend] = np.stack(out)
+        print(f"  {backend:<8} build {build * 1e3:7.1f} ms   frame median {np.median(times) * 1e3:6.2f} ms  "
+              f"(min {np.min(times) * 1e3:.2f}, max {np.max(times) * 1e3:.2f})")
+    if len(depths) == 2:
+        a, b = depths.values()
+        both = np.isfinite(a) & np.isfinite(b)
+        print(f"  largest depth difference {np.max(np.abs(a[both] - b[both])) * 1e3:.3f} mm; "
+              f"hit/miss disagreement on {np.mean(np.isfinite(a) != np.isfinite(b)) * 100:.4f}% of pixels")
+
+
+if __name__ == "__main__":
+    main()
