@@ -62,7 +62,9 @@ def main() -> None:
     if len(depths) == 2:
         a, b = depths.values()
         both = np.isfinite(a) & np.isfinite(b)
-        print(f"  largest depth difference {np.max(np.abs(a[both] - b[both])) * 1e3:.3f} mm; "
+        diff = np.abs(a[both] - b[both])
+        print(f"  depth difference: median {np.median(diff) * 1e3:.4f} mm, over 1 cm on "
+              f"{np.mean(diff > 0.01) * 100:.4f}% of pixels (grazing rays at edges), largest {diff.max() * 1e3:.1f} mm; "
               f"hit/miss disagreement on {np.mean(np.isfinite(a) != np.isfinite(b)) * 100:.4f}% of pixels")
 
 
