@@ -46,7 +46,9 @@ def decision_time(name: str, scene, sim, device: str, repeats: int) -> dict:
         policy.voxels.add(env.reconstruction.points)
     allowed = env.allowed_moves()
     times, parts = [], {"encode": [], "forward": [], "plan": []}
+    cpu = []
     for i in range(repeats + 2):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         x = policy._inputs(env.pose)
         t1 = time.perf_counter()
@@ -62,9 +64,11 @@ def decision_time(name: str, scene, sim, device: str, repeats: int) -> dict:
         t3 = time.perf_counter()
         if i >= 2:  # warm-up excluded
             times.append(t3 - t0)
+            cpu.append(time.process_time() - c0)
             for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2)):
                 parts[k].append(dt)
     return {"preset": name, "device": device, "decision_ms_median": 1000 * float(np.median(times)),
+            "decision_cpu_ms_median": 1000 * float(np.median(cpu)),
             **{f"{k}_ms": 1000 * float(np.median(v)) for k, v in parts.items()},
             "params": sum(p.numel() for p in model.parameters()), "points": int(len(env.reconstruction.points)),
             "path_length": int(len(plan.positions) - 1)}
@@ -80,9 +84,9 @@ def training_speed(name: str, device: str, batches: int) -> dict:
     vt = torch.rand(b, mcfg.n_headings, mcfg.value_size, mcfg.value_size, device=device) * 10
     vm = torch.rand_like(vt) < 0.01
     ot = (torch.rand(b, mcfg.obstacle_size, mcfg.obstacle_size, device=device) < 0.4).float()
-    times = []
+    times, cpu = [], []
     for i in range(batches + 1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         v, o = model(x)
         total, _ = loss(v, o, vt, vm, ot)
         opt.zero_grad()
@@ -90,8 +94,9 @@ def training_speed(name: str, device: str, batches: int) -> dict:
         opt.step()
         if i:
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
     return {"preset": name, "batch": b, "train_samples_per_s": b / float(np.median(times)),
-            "peak_rss_mb_after_training": _rss_mb()}
+            "train_cpu_s_per_sample": float(np.median(cpu)) / b, "peak_rss_mb_after_training": _rss_mb()}
 
 
 def collection_speed(scene_mesh, meta) -> dict:
@@ -103,12 +108,15 @@ def collection_speed(scene_mesh, meta) -> dict:
     scene = build_scene(scene_mesh, sim.agent, sim.coverage, meta)
     env = ExplorationEnv(scene, sim)
     model = NbpNet(mcfg).eval()
+    c0 = time.process_time()
     samples, stats = collect_trajectory(env, model, mcfg, tcfg, scene.start_poses(1, 0)[0], np.random.default_rng(0))
+    cpu = time.process_time() - c0
     arrays = pack_samples(samples["inputs"], samples["obstacles"], samples["labels"], samples["steps"], {})
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     n = len(samples["steps"])
     return {"collect_samples_per_s": n / stats["seconds"], "collect_seconds_per_trajectory": stats["seconds"],
+            "collect_cpu_seconds_per_trajectory": cpu,
             "replay_bytes_per_1000_samples": 1000 * len(buf.getvalue()) / n, "env_timings_s": env.timings,
             "final_coverage": stats["final_coverage"]}
 

@@ -28,6 +28,7 @@ import torch
 from scipy import ndimage
 
 from nbp.errors import NbpError
+from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_index
 from nbp.model.checkpoint import default_device, load_checkpoint
 from nbp.model.planning import (clear_segments, freespace_graph, map_graph, plan_greedy, window_frame,
@@ -43,14 +44,16 @@ class NBPPolicy(Policy):
     """``checkpoint``: path of a model checkpoint (default: the shipped one); ``preset``: refuse a
     checkpoint of another preset; ``redecide_every_step``: take only the first move of each plan;
     ``observed_penalty`` / ``obstacle_threshold``: override the checkpoint's config values;
-    ``device``: torch device (default CUDA when present)."""
+    ``device``: torch device (default CUDA when present); ``observed_free``: also trust the cells
+    that the camera's rays crossed at body height (:class:`nbp.mapping.occupancy.OccupancyGrid`)."""
 
     name = "nbp"
     oracle = False
 
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None,
                  redecide_every_step: bool = False, observed_penalty: float | None = None,
-                 obstacle_threshold: float | None = None, device: str | None = None, model=None):
+                 obstacle_threshold: float | None = None, device: str | None = None, model=None,
+                 observed_free: bool = True):
         if model is None:
             path = Path(checkpoint) if checkpoint else SHIPPED
             if checkpoint is None and not path.exists():
@@ -60,6 +63,7 @@ class NBPPolicy(Policy):
         self.cfg = model.cfg
         self.device = next(model.parameters()).device
         self.redecide = bool(redecide_every_step)
+        self.observed_free = bool(observed_free)
         self.penalty = self.cfg.observed_penalty if observed_penalty is None else float(observed_penalty)
         self.threshold = self.cfg.obstacle_threshold if obstacle_threshold is None else float(obstacle_threshold)
         self.timings: dict[str, float] = {"decisions": 0}
@@ -77,6 +81,8 @@ class NBPPolicy(Policy):
         self.k = 0
         self.expected: np.ndarray | None = None  # where the last move should have taken us
         self.last_value = self.last_obstacle = None
+        self.occupancy = OccupancyGrid(np.array([context.start.x, context.start.z]), context.start.y,
+                                       below=agent.body_below, above=agent.body_above) if self.observed_free else None
 
     def planned_path(self) -> list:
         if self.plan is None:
@@ -86,9 +92,11 @@ class NBPPolicy(Policy):
     def act(self, obs: dict, info: dict) -> tuple[int, int]:
         pose = obs["pose"]
         here = np.array([pose.x, pose.z])
-        if self.voxels is not None:
-            for f in obs["frames"]:
+        for f in obs["frames"]:
+            if self.voxels is not None:
                 self.voxels.add(f.points)
+            if self.occupancy is not None:
+                self.occupancy.integrate(f.cam_to_world[:3, 3], f.points)
         if not self.trajectory or not np.allclose(self.trajectory[-1], here):
             self.trajectory.append(here)
         if info.get("blocked") and self.expected is not None:
@@ -133,6 +141,15 @@ class NBPPolicy(Policy):
     def _clear_map(self, pose, here: np.ndarray, prob: np.ndarray, allowed: np.ndarray) -> np.ndarray:
         cfg, size = self.cfg, prob.shape[0]
         clear = prob <= self.threshold
+        if self.occupancy is not None:  # cells the rays crossed at body height
+            from nbp.mapping.projection import window_centres
+
+            occ = self.occupancy
+            idx = occ.frame.to_index(window_centres(here, cfg.extent, size))
+            inside = occ.frame.inside(idx)
+            seen_free = np.zeros((size, size), dtype=bool)
+            seen_free[inside] = occ.state[idx[inside][:, 0], idx[inside][:, 1]] == FREE
+            clear |= seen_free
         pts = self._observed_points()
         if len(pts):
             band = (pts[:, 1] >= pose.y - self.agent.body_below) & (pts[:, 1] <= pose.y + self.agent.body_above)
