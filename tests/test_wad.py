@@ -298,7 +298,7 @@ def test_freedoom_connectivity_and_watertight():
 
 @need_fd2
 def test_vizdoom_depth_agrees():
-    from nbp.scenes.wad.vizdoom_check import compare_depth, vizdoom_available
+    from nbp.scenes.wad.vizdoom_check import VizdoomUnavailable, compare_depth, vizdoom_available
 
     why = vizdoom_available()
     if why:
@@ -306,7 +306,10 @@ def test_vizdoom_depth_agrees():
     # Poses (Doom x, y, angle) where no sprite fills the view: the start, the start turned north,
     # and three rooms (docs/wad-import.md also shows a pose facing a tree sprite, 73% agreement).
     poses = [(-192, -160, 0), (-192, -160, 90), (1204, -995, 225), (-62, -1510, 180), (923, -584, 90)]
-    r = compare_depth(FD2, "MAP01", poses=poses)
+    try:
+        r = compare_depth(FD2, "MAP01", poses=poses)
+    except VizdoomUnavailable as exc:
+        pytest.skip(str(exc))
     # One depth-buffer level is about 7.1 Doom units (ViZDoom's own unit); the fit is two scalars
     # over all poses, so a wrong scale, axis, yaw sign or eye height shows as low agreement.
     assert 6.6 < r.gain < 7.6 and -5 < r.offset < 25

@@ -57,6 +57,10 @@ class DepthComparison:
     images: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list, repr=False)
 
 
+class VizdoomUnavailable(NbpError):
+    """ViZDoom is installed but its engine would not start here (no display libraries, ...)."""
+
+
 def vizdoom_available() -> str | None:
     """None when vizdoom imports, else the reason."""
     try:
@@ -111,7 +115,10 @@ def _vizdoom_depth(iwad: Path, pwad: Path, map_name: str):
     g.add_game_args("-nomonsters")
     g.set_mode(vzd.Mode.PLAYER)
     try:
-        g.init()
+        try:
+            g.init()
+        except Exception as exc:  # vizdoom raises its own exception types for a failed start
+            raise VizdoomUnavailable(f"ViZDoom did not start: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
         g.new_episode()
         g.make_action([0.0], 2)  # let the first tics run (view height settles)
         s = g.get_state()
