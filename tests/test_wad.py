@@ -27,6 +27,14 @@ FD1 = FREEDOOM / "freedoom1.wad"
 FD2 = FREEDOOM / "freedoom2.wad"
 need_fd2 = pytest.mark.skipif(not FD2.exists(), reason=f"{FD2} missing: run scripts/fetch_freedoom.sh")
 need_fd1 = pytest.mark.skipif(not FD1.exists(), reason=f"{FD1} missing: run scripts/fetch_freedoom.sh")
+# Debian's freedoom 0.12.1: the figures and poses below are for these files (the vizdoom wheel
+# ships a newer Freedoom with other maps).
+DEBIAN_FD2_SHA256 = "c72de2af7e2d0c17f6213e751a167e2f1913278aaf37ae6957854fe3cd6588ca"
+
+
+def _require_debian_fd2():
+    if open_wad(FD2).sha256 != DEBIAN_FD2_SHA256:
+        pytest.skip(f"{FD2} is not Debian's freedoom 0.12.1 (the expected figures are for that release)")
 
 
 # --- a tiny hand-built map -------------------------------------------------------------------
@@ -239,6 +247,7 @@ def test_freedoom2_maps_convert(name):
 
 @need_fd2
 def test_freedoom_start_pit_raised():
+    _require_debian_fd2()
     # MAP07 starts in a pit (floor -128) that a switch raises to its neighbours' floor (0).
     im = _convert(FD2, "MAP07")
     assert im.meta["start"][1] == 0.0 and im.meta["opened"]["floors"] > 0
@@ -271,6 +280,7 @@ def test_freedoom1_maps_convert(name):
 
 @need_fd2
 def test_freedoom_sector_areas_known():
+    _require_debian_fd2()
     # Sum of sector polygon areas at 32 units per metre (independently measured figures, m^2).
     for name, area in (("MAP01", 4042), ("MAP02", 3370)):
         im = _convert(FD2, name)
@@ -293,7 +303,8 @@ def test_freedoom_connectivity_and_watertight():
     start = np.array([im.meta["start"][0], im.meta["start"][2]])
     assert scene.free.is_free(start[None])[0]
     # MAP02: a large part of the map is reachable at the start's height (see docs/wad-import.md).
-    assert scene.free.area > 1000
+    if open_wad(FD2).sha256 == DEBIAN_FD2_SHA256:
+        assert scene.free.area > 1000
 
 
 @need_fd2
@@ -303,6 +314,7 @@ def test_vizdoom_depth_agrees():
     why = vizdoom_available()
     if why:
         pytest.skip(f"vizdoom not importable: {why}")
+    _require_debian_fd2()
     # Poses (Doom x, y, angle) where no sprite fills the view: the start, the start turned north,
     # and three rooms (docs/wad-import.md also shows a pose facing a tree sprite, 73% agreement).
     poses = [(-192, -160, 0), (-192, -160, 90), (1204, -995, 225), (-62, -1510, 180), (923, -584, 90)]
