@@ -187,8 +187,8 @@ def _paper() -> tuple[ModelConfig, TrainConfig]:
 
 def _cpu() -> tuple[ModelConfig, TrainConfig]:
     return (ModelConfig(preset="cpu"),
-            TrainConfig(iterations=6, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
-                        val_samples=600, max_train_samples=2500, early_stop_patience=2,
+            TrainConfig(iterations=8, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
+                        val_samples=600, max_train_samples=3000, early_stop_patience=3,
                         # The published code's 5% of pixels and 50k GT points; a quarter-size image
                         # keeps the same points per frame at a quarter of the rays.
                         sim_overrides=("camera.width=228", "camera.height=128", "coverage.pixel_stride=5",
