@@ -67,6 +67,8 @@ def run_train(args) -> int:
     if args.iterations is not None:
         tcfg = replace(tcfg, iterations=args.iterations)
     tcfg = _train_overrides(tcfg, args.train_set)
+    if args.resume and not (Path(args.out) / "state.json").exists():
+        raise NbpError(f"nothing to resume in {args.out} (no state.json)")
     root = Path(args.scenes)
     level_root = root / args.level if args.level and (root / args.level).is_dir() else root
     scenes = [str(p) for p in discover_scenes(level_root, args.split)] if not args.resume or not (
