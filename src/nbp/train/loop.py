@@ -194,7 +194,9 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             bar = tqdm(total=len(tasks), desc=f"iter {n} collect", unit="traj", disable=not progress)
             for result in _run_tasks(tasks, tcfg.workers, sim):
                 t = result["task"]
-                memory.commit(result["name"], result["arrays"], n, t["scene"], t["trajectory"], min_step)
+                memory.commit(result["name"], result["arrays"], n, t["scene"], t["trajectory"], min_step,
+                              extra={"final_coverage": result["stats"]["final_coverage"],
+                                     "seconds": round(result["stats"]["seconds"], 2)})
                 bar.update(1)
                 bar.set_postfix(coverage=f"{result['stats']['final_coverage']:.3f}")
             bar.close()
@@ -273,8 +275,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                 save_checkpoint(out / "best.pt", model, loss_fn, meta=meta)
             else:
                 state["bad_iterations"] += 1
-            cov = [json.loads(str(memory.load(s["name"])["meta"]))["final_coverage"]
-                   for s in memory.index["shards"] if s["iteration"] == n]
+            cov = [s["final_coverage"] for s in memory.index["shards"] if s["iteration"] == n and "final_coverage" in s]
             ts = state.get("train_summary", {})
             _append_csv(out / "log.csv", ITER_COLUMNS, [{
                 "iteration": n, "new_samples": ts.get("new"), "replay_samples": ts.get("replay"),

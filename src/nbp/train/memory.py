@@ -23,7 +23,7 @@ key             shape, dtype                meaning
 ==============  ==========================  =================================================
 
 An entry of ``index.json["shards"]`` is ``{"name", "id", "n", "iteration", "scene", "trajectory",
-"min_step"}``; samples with ``step < min_step`` (the curriculum's first steps) are not part of the
+"min_step"}`` (plus ``final_coverage`` of the trajectory); samples with ``step < min_step`` (the curriculum's first steps) are not part of the
 memory. ``index.json["val"]`` maps shard names to the rows held out for validation. A shard not
 listed in the index (a run killed while writing) is ignored and rewritten.
 """
@@ -98,8 +98,10 @@ class ReplayMemory:
     def has(self, name: str) -> bool:
         return any(s["name"] == name for s in self.index["shards"])
 
-    def commit(self, name: str, arrays: dict, iteration: int, scene: str, trajectory: int, min_step: int) -> dict:
-        """Write a shard and list it in the index (a shard already listed is left as it is)."""
+    def commit(self, name: str, arrays: dict, iteration: int, scene: str, trajectory: int, min_step: int,
+               extra: dict | None = None) -> dict:
+        """Write a shard and list it in the index (a shard already listed is left as it is);
+        ``extra`` (JSON-able) is stored in its index entry."""
         if self.has(name):
             return next(s for s in self.index["shards"] if s["name"] == name)
         sid = 1 + max((s["id"] for s in self.index["shards"]), default=-1)
@@ -110,7 +112,7 @@ class ReplayMemory:
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, self.root / "shards" / f"{name}.npz")
         entry = {"name": name, "id": sid, "n": n, "iteration": iteration, "scene": scene, "trajectory": trajectory,
-                 "min_step": min_step}
+                 "min_step": min_step, **(extra or {})}
         self.index["shards"].append(entry)
         self._save()
         return entry
