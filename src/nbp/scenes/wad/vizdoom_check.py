@@ -101,6 +101,8 @@ def _vizdoom_depth(iwad: Path, pwad: Path, map_name: str):
     g.set_doom_game_path(str(iwad))
     g.set_doom_scenario_path(str(pwad))
     g.set_doom_map(map_name)
+    # The engine writes its ini file; keep it out of the working directory.
+    g.set_doom_config_path(str(pwad.parent / "_vizdoom.ini"))
     g.set_screen_resolution(vzd.ScreenResolution.RES_320X240)
     g.set_screen_format(vzd.ScreenFormat.GRAY8)
     g.set_depth_buffer_enabled(True)
