@@ -195,3 +195,18 @@ def test_nbp_policies_run_an_episode_and_decide_fast_enough(tmp_path):
         make_policy("nbp", checkpoint=str(ckpt), preset="cpu")
     with pytest.raises(NbpError, match="not found"):
         make_policy("nbp", checkpoint=str(tmp_path / "nope.pt"))
+
+
+def test_log_rows_after_the_last_save_are_dropped_on_resume(tmp_path):
+    from nbp.train.loop import STEP_COLUMNS, _append_csv, _step_done, _trim_csv
+
+    rows = [{"iteration": i, "epoch": e, "opt_step": s, "loss": 1, "mse": 1, "bce": 1, "lr": 1}
+            for i in (1, 2) for e in (0, 1) for s in (1, 2, 3)]
+    path = tmp_path / "steps.csv"
+    _append_csv(path, STEP_COLUMNS, rows)
+    state = {"iteration": 2, "phase": "train", "epoch": 1, "opt_step": 1}
+    _trim_csv(path, lambda r: _step_done(r, state))
+    kept = np.genfromtxt(path, delimiter=",", names=True)
+    assert len(kept) == 6 + 3 + 1 and tuple(kept[-1])[:3] == (2, 1, 1)
+    assert _step_done({"iteration": 2, "epoch": 0, "opt_step": 3}, {"iteration": 2, "phase": "validate"})
+    assert not _step_done({"iteration": 2, "epoch": 0, "opt_step": 1}, {"iteration": 2, "phase": "collect"})

@@ -63,6 +63,35 @@ def _append_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
         w.writerows(rows)
 
 
+def _trim_csv(path: Path, keep) -> None:
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        columns, rows = reader.fieldnames, list(reader)
+    kept = [r for r in rows if keep(r)]
+    if len(kept) != len(rows):
+        tmp = path.with_name(f".{path.name}.tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=columns)
+            w.writeheader()
+            w.writerows(kept)
+        os.replace(tmp, path)
+
+
+def _step_done(row: dict, state: dict) -> bool:
+    """Whether a ``steps.csv`` row is covered by the saved ``state``."""
+    it, ep, st = int(row["iteration"]), int(row["epoch"]), int(row["opt_step"])
+    n = state["iteration"]
+    if it != n:
+        return it < n
+    if state["phase"] == "collect":
+        return False
+    if state["phase"] == "validate":
+        return True
+    return ep < state["epoch"] or (ep == state["epoch"] and st <= state["opt_step"])
+
+
 def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device) -> tuple[torch.Tensor, ...]:
     """Tensors of samples ``idx`` of gathered memory ``data``: inputs ``(B, K+1, S, S)``, value
     target and mask ``(B, N_c, V, V)``, obstacle target ``(B, O, O)``."""
@@ -137,6 +166,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         _write_json(out / "config.json", config)
         state = {"iteration": 1, "phase": "collect", "epoch": 0, "opt_step": 0, "best_val": None,
                  "bad_iterations": 0, "done": False}
+        _write_json(state_path, state)
     torch.manual_seed(tcfg.seed)
     if tcfg.threads > 0:
         torch.set_num_threads(tcfg.threads)
@@ -151,6 +181,8 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                             weight_decay=tcfg.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=tcfg.lr_factor,
                                                        patience=tcfg.lr_patience, min_lr=tcfg.min_lr)
+    # train_state.pt is the one source of truth: weights, optimiser, scheduler and the loop's
+    # position are replaced together (state.json is a readable copy written after it).
     ckpt_state = out / "train_state.pt"
     if ckpt_state.exists():
         saved = torch.load(ckpt_state, map_location=device, weights_only=True)
@@ -158,17 +190,21 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         loss_fn.load_state_dict(saved["loss"])
         opt.load_state_dict(saved["opt"])
         sched.load_state_dict(saved["sched"])
+        state = json.loads(saved["state"])
+    if resume:  # drop log rows written after the last save: they are redone
+        _trim_csv(out / "steps.csv", lambda r: _step_done(r, state))
+        _trim_csv(out / "log.csv", lambda r: int(r["iteration"]) < state["iteration"])
     if not (out / "model_iter0.pt").exists():
         save_checkpoint(out / "model_iter0.pt", model, loss_fn, meta={"iteration": 0})
 
     def save_state(pending_steps: list[dict]) -> None:
         tmp = ckpt_state.with_name(".train_state.pt.tmp")
         torch.save({"model": model.state_dict(), "loss": loss_fn.state_dict(), "opt": opt.state_dict(),
-                    "sched": sched.state_dict()}, tmp)
+                    "sched": sched.state_dict(), "state": json.dumps(state)}, tmp)
         os.replace(tmp, ckpt_state)
-        _append_csv(out / "steps.csv", STEP_COLUMNS, pending_steps)  # rows after the last save are redone
-        pending_steps.clear()
         _write_json(state_path, state)
+        _append_csv(out / "steps.csv", STEP_COLUMNS, pending_steps)
+        pending_steps.clear()
 
     done_now = 0
     while not state["done"] and state["iteration"] <= tcfg.iterations:
@@ -210,7 +246,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                 memory.set_validation(val)
             timing[f"collect_{n}"] = timing.get(f"collect_{n}", 0.0) + time.perf_counter() - t0
             state.update(phase="train", epoch=0, opt_step=0)
-            _write_json(state_path, state)
+            save_state([])
 
         # ---- 2. train on new + replayed samples ------------------------------------------------
         if state["phase"] == "train":
