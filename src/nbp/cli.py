@@ -139,9 +139,19 @@ def cmd_evaluate(args) -> int:
                   "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint}
     previous = out / "config.json"
     if previous.exists():
+        # Adding policies to a results folder is fine; changing anything that shapes the episodes is not.
         old = json.loads(previous.read_text())
-        if {k: v for k, v in old.items() if k != "policies"} != {k: v for k, v in run_config.items() if k != "policies"}:
+        volatile = ("policies", "checkpoint")
+        if {k: v for k, v in old.items() if k not in volatile} != {k: v for k, v in run_config.items()
+                                                                   if k not in volatile}:
             raise NbpError(f"{out} holds results of a different configuration; choose another --out")
+        learned = [p for p in policies if p.startswith("nbp")]
+        if learned and old.get("checkpoint") not in (None, args.checkpoint) and old.get("policies") and \
+                any(p in old["policies"] for p in learned):
+            raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint {old['checkpoint']}; "
+                           "choose another --out")
+        run_config["policies"] = list(dict.fromkeys(old.get("policies", []) + policies))
+        run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
     write_json(previous, run_config)
     print(f"{len(scenes)} scene(s) x {args.trajectories} start pose(s) x {len(policies)} polic(ies), "
           f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
