@@ -90,7 +90,7 @@ def slab_obstacles(mesh: trimesh.Trimesh, y_lo: float, y_hi: float, frame: GridF
     """Cells whose column meets the mesh between heights ``y_lo`` and ``y_hi``.
 
     Cross-sections of the mesh are taken every half cell in height (walls, pillars, slopes) and
-    triangles lying wholly inside the slab (props, platform tops) are filled by sampling.
+    triangles lying wholly inside the slab (props, platform tops) are filled by rasterisation.
     Returns ``(nz, nx)`` bool.
     """
     occ = np.zeros(frame.shape, dtype=bool)
@@ -112,7 +112,7 @@ def slab_obstacles(mesh: trimesh.Trimesh, y_lo: float, y_hi: float, frame: GridF
             points.append(_sample_segments(lines[:, :, [0, 2]], step))
     inside = (ty[near].min(axis=1) >= y_lo) & (ty[near].max(axis=1) <= y_hi)
     if np.any(inside):
-        points.append(_sample_triangles(tri[near][inside][:, :, [0, 2]], step))
+        _fill_triangles(occ, tri[near][inside][:, :, [0, 2]], frame, step)
     if points:
         idx = frame.to_index(np.concatenate(points))
         idx = idx[frame.inside(idx)]
@@ -131,18 +131,20 @@ def _sample_segments(seg: np.ndarray, step: float) -> np.ndarray:
     return a + t[:, None] * (b - a)
 
 
-def _sample_triangles(tri: np.ndarray, step: float) -> np.ndarray:
-    """Points covering ``(N, 3, 2)`` triangles with spacing at most ``step``."""
-    out = [tri.reshape(-1, 2)]
-    edge = max(float(np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2))), step)
-    k = int(np.ceil(edge / step))
-    u, v = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
-    keep = (u + v) <= k
-    bary = np.stack([u[keep], v[keep]], axis=1) / k  # (M, 2)
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    pts = a[:, None] + bary[None, :, 0:1] * (b - a)[:, None] + bary[None, :, 1:2] * (c - a)[:, None]
-    out.append(pts.reshape(-1, 2))
-    return np.concatenate(out)
+def _fill_triangles(occ: np.ndarray, tri: np.ndarray, frame: GridFrame, step: float) -> None:
+    """Mark the cells of ``(N, 3, 2)`` world (x, z) triangles in ``occ``: their interiors by polygon
+    rasterisation (memory does not grow with their area), their edges by sampling (thin slivers)."""
+    from skimage.draw import polygon
+
+    cols = (tri[:, :, 0] - frame.x0) / frame.cell - 0.5
+    rows = (tri[:, :, 1] - frame.z0) / frame.cell - 0.5
+    for r, c in zip(rows, cols):
+        rr, cc = polygon(r, c, shape=frame.shape)
+        occ[rr, cc] = True
+    edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    idx = frame.to_index(_sample_segments(edges, step))
+    idx = idx[frame.inside(idx)]
+    occ[idx[:, 0], idx[:, 1]] = True
 
 
 def grid_frame_for(mesh: trimesh.Trimesh, cell: float, margin: float = 1.0) -> GridFrame:
