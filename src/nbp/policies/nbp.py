@@ -45,7 +45,9 @@ class NBPPolicy(Policy):
     checkpoint of another preset; ``redecide_every_step``: take only the first move of each plan;
     ``observed_penalty`` / ``obstacle_threshold``: override the checkpoint's config values;
     ``device``: torch device (default CUDA when present); ``observed_free``: also trust the cells
-    that the camera's rays crossed at body height (:class:`nbp.mapping.occupancy.OccupancyGrid`)."""
+    that the camera's rays crossed at body height (:class:`nbp.mapping.occupancy.OccupancyGrid`);
+    ``max_frame_points``: the encoder's sub-voxels take at most about this many points of a frame
+    (an evenly strided subset: neighbouring pixels mostly fall in the same 15 cm sub-voxel)."""
 
     name = "nbp"
     oracle = False
@@ -53,7 +55,7 @@ class NBPPolicy(Policy):
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None,
                  redecide_every_step: bool = False, observed_penalty: float | None = None,
                  obstacle_threshold: float | None = None, device: str | None = None, model=None,
-                 observed_free: bool = True):
+                 observed_free: bool = True, max_frame_points: int = 16000):
         if model is None:
             path = Path(checkpoint) if checkpoint else SHIPPED
             if checkpoint is None and not path.exists():
@@ -64,6 +66,7 @@ class NBPPolicy(Policy):
         self.device = next(model.parameters()).device
         self.redecide = bool(redecide_every_step)
         self.observed_free = bool(observed_free)
+        self.max_frame_points = int(max_frame_points)
         self.penalty = self.cfg.observed_penalty if observed_penalty is None else float(observed_penalty)
         self.threshold = self.cfg.obstacle_threshold if obstacle_threshold is None else float(obstacle_threshold)
         self.timings: dict[str, float] = {"decisions": 0}
@@ -94,7 +97,7 @@ class NBPPolicy(Policy):
         here = np.array([pose.x, pose.z])
         for f in obs["frames"]:
             if self.voxels is not None:
-                self.voxels.add(f.points)
+                self.voxels.add(f.points[:: max(1, len(f.points) // max(1, self.max_frame_points))])
             if self.occupancy is not None:
                 self.occupancy.integrate(f.cam_to_world[:3, 3], f.points)
         if not self.trajectory or not np.allclose(self.trajectory[-1], here):
