@@ -16,11 +16,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
-import trimesh  # noqa: E402
+from common import bench_mesh  # noqa: E402
 
 from nbp.config import CameraConfig  # noqa: E402
 from nbp.pose import camera_to_world  # noqa: E402
-from nbp.scenes.generator.level import generate_map  # noqa: E402
 from nbp.sim.raycast import RayCaster, available_backends  # noqa: E402
 
 
@@ -31,14 +30,11 @@ def main() -> None:
     ap.add_argument("--min-triangles", type=int, default=100_000)
     ap.add_argument("--frames", type=int, default=60)
     args = ap.parse_args()
-    m = generate_map(args.level, args.seed, {})
-    mesh = trimesh.Trimesh(m.vertices, m.faces, process=False)
-    while len(mesh.faces) < args.min_triangles:
-        mesh = mesh.subdivide()
+    mesh, meta = bench_mesh(args.level, args.seed, args.min_triangles)
     cam = CameraConfig()
     rng = np.random.default_rng(0)
     lo, hi = mesh.bounds
-    start = m.meta["start"]
+    start = meta["start"]
     poses = [camera_to_world(np.array([rng.uniform(lo[0] + 2, hi[0] - 2), start[1] + 1.65,
                                        rng.uniform(lo[2] + 2, hi[2] - 2)]), rng.uniform(0, 2 * np.pi))
              for _ in range(args.frames)]

@@ -11,6 +11,7 @@ same poses, so that the ratio holds on a noisy machine.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -18,12 +19,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
-import trimesh  # noqa: E402
+from common import bench_mesh  # noqa: E402
 
 from nbp.config import sim_preset  # noqa: E402
 from nbp.eval.episode import run_episode  # noqa: E402
 from nbp.policies.fbe import FrontierPolicy  # noqa: E402
-from nbp.scenes.generator.level import generate_map  # noqa: E402
 from nbp.scenes.scene import build_scene  # noqa: E402
 from nbp.sim.env import ExplorationEnv  # noqa: E402
 from nbp.sim.raycast import RayCaster  # noqa: E402
@@ -38,14 +38,11 @@ def main() -> None:
     ap.add_argument("--epsilon", type=float, default=0.5)
     args = ap.parse_args()
 
-    m = generate_map(args.level, args.seed, {})
-    mesh = trimesh.Trimesh(m.vertices, m.faces, process=False)
-    while len(mesh.faces) < args.min_triangles:  # finer tessellation, same geometry
-        mesh = mesh.subdivide()
+    mesh, meta = bench_mesh(args.level, args.seed, args.min_triangles)
     sim = sim_preset("aimdoom", backend=args.backend)
-    sim = sim.replace(coverage=__import__("dataclasses").replace(sim.coverage, epsilon=args.epsilon))
+    sim = sim.replace(coverage=dataclasses.replace(sim.coverage, epsilon=args.epsilon))
     t0 = time.perf_counter()
-    scene = build_scene(mesh, sim.agent, sim.coverage, meta=m.meta, name=f"{args.level}_{args.seed}")
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta=meta, name=f"{args.level}_{args.seed}")
     t_build = time.perf_counter() - t0
     ext = mesh.extents
     print(f"scene {scene.name}: {ext[0]:.1f} m x {ext[2]:.1f} m, {len(mesh.faces):,} triangles, "
