@@ -21,8 +21,9 @@ DEMO_TRAJECTORIES = 2
 
 
 def shipped_checkpoint() -> Path | None:
-    path = Path(__file__).resolve().parent / "checkpoints" / "nbp-cpu-simple.pt"
-    return path if path.exists() else None
+    from nbp.policies.nbp import SHIPPED
+
+    return SHIPPED if SHIPPED.exists() else None
 
 
 def run_demo(out: Path, workers: int | None = None) -> int:
