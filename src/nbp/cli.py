@@ -38,11 +38,22 @@ def _sim_config(args):
 
 
 def _policy_kwargs(args, policies: list[str]) -> dict:
+    """Constructor arguments of the learned policies: --checkpoint and --policy-option KEY=VALUE."""
+    options = {}
+    for item in getattr(args, "policy_option", None) or []:
+        if "=" not in item:
+            raise NbpError(f"--policy-option {item!r} is not of the form key=value")
+        key, raw = item.split("=", 1)
+        try:
+            options[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            options[key.strip()] = raw
     kwargs = {}
     for name in policies:
         if name.startswith("nbp"):
+            kwargs[name] = dict(options)
             if getattr(args, "checkpoint", None):
-                kwargs[name] = {"checkpoint": args.checkpoint}
+                kwargs[name]["checkpoint"] = args.checkpoint
     return kwargs
 
 
@@ -59,6 +70,8 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=["auto", "mitsuba", "embree"], default=None, help="ray-casting backend")
     p.add_argument("--checkpoint", default=None, help="model checkpoint for the nbp policies "
                    "(default: the shipped one)")
+    p.add_argument("--policy-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="option of the nbp policies, e.g. redecide_every_step=true or obstacle_threshold=0.3")
 
 
 # -- commands --------------------------------------------------------------------------------
@@ -136,7 +149,8 @@ def cmd_evaluate(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": args.split, "policies": policies,
-                  "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint}
+                  "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint,
+                  "policy_options": sorted(args.policy_option)}
     previous = out / "config.json"
     if previous.exists():
         # Adding policies to a results folder is fine; changing anything that shapes the episodes is not.

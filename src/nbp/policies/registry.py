@@ -28,4 +28,12 @@ def make_policy(name: str, **kwargs):
         factory = getattr(import_module(module), cls)
     except (ImportError, AttributeError) as exc:
         raise NbpError(f"policy {name!r} is not available: {exc}") from None
+    import inspect
+
+    params = inspect.signature(factory).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        unknown = sorted(set(kwargs) - set(params))
+        if unknown:
+            raise NbpError(f"policy {name!r} has no option {', '.join(unknown)} "
+                           f"(options: {', '.join(k for k in params if k != 'model') or 'none'})")
     return factory(**kwargs)
