@@ -4,8 +4,8 @@ The agent keeps a 2D occupancy grid of the moving plane from its own depth frame
 (:class:`nbp.mapping.occupancy.OccupancyGrid`). Frontiers are known-free cells next to unknown
 cells, grouped into 8-connected clusters (small ones dropped). The goal is the lattice point
 nearest along the path (scipy Dijkstra over moves whose sweep crosses only known-free cells
-clear of observed obstacles) that lies within ``goal_radius`` of a frontier cluster and was not
-visited before. Along the path, each pose faces the heading that sees most frontier cells.
+clear of observed obstacles; if no frontier is reachable that way, also through unknown cells)
+that lies within ``goal_radius`` of a frontier cluster and was not visited before. Along the path, each pose faces the heading that sees most frontier cells.
 The goal is kept until reached, or until no frontier is left near it; a refused move removes
 that edge and replans. With no reachable frontier the agent turns in place once, then stays.
 """
@@ -135,21 +135,27 @@ class FrontierPolicy(Policy):
         return out
 
     def _replan(self, here: int, frontier: np.ndarray) -> None:
+        """Nearest unvisited lattice node serving a frontier, first over known-free cells only; if
+        none is reachable that way, optimistically through unknown cells too (a refused move then
+        removes the edge), so that a frontier seen through a doorway is still pursued."""
         state = self.grid.state[self.win]
         occupied = state == OCCUPIED
-        clear = state == FREE
+        far_from_walls = np.ones(state.shape, dtype=bool)
         if occupied.any():
-            clear &= ndimage.distance_transform_edt(~occupied) * self.win_frame.cell > self.radius
-        graph = self.lattice.graph(clear, self.win_frame, self.blocked_edges)
-        dist, pred = shortest_paths(graph, here)
-        candidates = self._near_frontier(frontier) & np.isfinite(dist)
-        candidates[list(self.visited)] = False
-        if not candidates.any():
-            self.goal, self.path = None, []
-            return
-        ids = np.flatnonzero(candidates)
-        self.goal = int(ids[np.argmin(dist[ids])])
-        self.path = path_to(pred, here, self.goal)
+            far_from_walls = ndimage.distance_transform_edt(~occupied) * self.win_frame.cell > self.radius
+        near = self._near_frontier(frontier)
+        if self.visited:
+            near[list(self.visited)] = False
+        for clear in ((state == FREE) & far_from_walls, (state != OCCUPIED) & far_from_walls):
+            graph = self.lattice.graph(clear, self.win_frame, self.blocked_edges)
+            dist, pred = shortest_paths(graph, here)
+            candidates = near & np.isfinite(dist)
+            if candidates.any():
+                ids = np.flatnonzero(candidates)
+                self.goal = int(ids[np.argmin(dist[ids])])
+                self.path = path_to(pred, here, self.goal)
+                return
+        self.goal, self.path = None, []
 
     def _sector_offsets(self):
         cell = self.grid.frame.cell
