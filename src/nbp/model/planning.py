@@ -6,7 +6,10 @@ with ``L * step < extent / 2``. Maps of the window (obstacle map ``(O, O)``, val
 ``(N_c, V, V)``) are placed by :func:`window_frame`: rows = world Z, columns = world X.
 
 - :func:`plan_greedy` (inference): goal = the reachable lattice point and heading of maximum value
-  (minus an optional penalty map), each point's heading the best one of the value map there.
+  (minus an optional penalty map, skipping excluded points such as the ones already visited), each
+  point's heading the best one of the value map there.
+- :func:`calibrate_threshold`: the obstacle-probability threshold that best separates free from
+  blocked cells on labelled samples (the validation samples of the replay memory).
 - :func:`plan_boltzmann` (training data collection): goal drawn with probability
   ``exp(M / beta)`` (Eq. 1) over reachable points and headings; headings along the path drawn
   from the value map there (or uniformly with probability ``heading_random``).
@@ -93,9 +96,13 @@ def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int]:
 
 
 def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
-                penalty: np.ndarray | None = None) -> Plan:
+                penalty: np.ndarray | None = None, exclude: np.ndarray | None = None) -> Plan:
     """Inference: goal = reachable point and heading of maximum ``value`` ``(N_c, V, V)`` (minus
-    ``penalty`` ``(V, V)`` if given); every point of the path gets its best heading."""
+    ``penalty`` ``(V, V)`` if given); every point of the path gets its best heading.
+
+    ``exclude``: ``(n_nodes,)`` bool, points not to take as a goal (e.g. already visited: the
+    value map is relative to the current pose, so without it two neighbours can each rate the
+    other best and the agent shuttles between them); ignored when it excludes every reachable point."""
     ok, pred, source = _reachable(lat, graph)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)
@@ -104,7 +111,10 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
     if not ok.any():
         h = int(np.argmax(vals[source]))
         return Plan(np.stack([lat.xz[source]] * 2), np.array([current_heading, h]), float(vals[source, h]), 0)
-    goal = int(np.flatnonzero(ok)[np.argmax(score[ok])])
+    cand = ok
+    if exclude is not None and (ok & ~exclude).any():
+        cand = ok & ~exclude
+    goal = int(np.flatnonzero(cand)[np.argmax(score[cand])])
     nodes = path_to(pred, source, goal)
     headings = vals[nodes].argmax(axis=1).astype(np.int64)
     headings[0] = current_heading
@@ -134,3 +144,36 @@ def plan_boltzmann(lat: Lattice, graph, value: np.ndarray, extent: float, beta: 
             headings[i] = _softmax_sample(vals[nodes[i]] / beta, rng)
     headings[-1] = goal_h
     return Plan(lat.xz[nodes], headings, float(vals[goal, goal_h]), int(ok.sum()))
+
+
+def calibrate_threshold(prob: np.ndarray, obstacle: np.ndarray, thresholds: np.ndarray | None = None,
+                        metric: str = "iou") -> tuple[float, list[dict]]:
+    """The obstacle threshold that best recovers the free cells of labelled samples.
+
+    ``prob``: predicted obstacle probabilities, ``obstacle``: the labels (True = cannot stand
+    there), same shape (any, e.g. ``(n, O, O)``). A cell is *clear* when ``prob <= t``; ``metric``
+    (``iou`` or ``f1``) of clear against free is computed for every ``t`` of ``thresholds``
+    (default 0.02 .. 0.98 by 0.02) and the best ``t`` returned with the table (``t``, ``clear``
+    share, ``precision``, ``recall``, ``iou``, ``f1`` per row). A model that is not trained far
+    enough puts every probability above the published 0.13, which makes planning use nothing of
+    the predicted map; this picks the threshold the model actually supports."""
+    if metric not in ("iou", "f1"):
+        raise ValueError(f"metric must be iou or f1, got {metric!r}")
+    p = np.asarray(prob, dtype=np.float32).ravel()
+    free = ~np.asarray(obstacle, dtype=bool).ravel()
+    ts = np.arange(0.02, 0.99, 0.02) if thresholds is None else np.asarray(thresholds, dtype=np.float64)
+    # Counts for every threshold at once from the sorted probabilities.
+    order = np.argsort(p, kind="stable")
+    ps, fs = p[order], free[order]
+    cum_free = np.concatenate([[0], np.cumsum(fs)])
+    n_free = int(free.sum())
+    table = []
+    for t in ts:
+        k = int(np.searchsorted(ps, t, side="right"))  # cells with prob <= t
+        tp = int(cum_free[k])
+        fp, fn = k - tp, n_free - tp
+        table.append({"t": float(t), "clear": k / max(len(p), 1), "precision": tp / max(k, 1),
+                      "recall": tp / max(n_free, 1), "iou": tp / max(tp + fp + fn, 1),
+                      "f1": 2 * tp / max(2 * tp + fp + fn, 1)})
+    best = max(table, key=lambda r: (r[metric], -abs(r["t"] - 0.5)))
+    return best["t"], table

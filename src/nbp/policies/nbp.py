@@ -4,8 +4,11 @@ At a decision the policy encodes what it observed (:mod:`nbp.mapping.projection`
 model once, and plans on the pose lattice around it:
 
 - goal = the reachable lattice point and heading of maximum predicted value (optionally minus a
-  penalty where the goal cell already holds observed points: ``observed_penalty``);
-- traversability = the predicted obstacle map thresholded (``obstacle_threshold``), merged with
+  penalty where the goal cell already holds observed points: ``observed_penalty``), not counting
+  the lattice points already visited (``avoid_visited``, unless every reachable point was visited);
+- traversability = the predicted obstacle map thresholded (``obstacle_threshold``; by default the
+  checkpoint's calibrated ``meta["obstacle_threshold"]`` if it has one, else the config's; or
+  calibrated on the validation samples of a replay memory: ``calibration_memory``), merged with
   what the agent knows: cells holding observed points in the body's height band (dilated by the
   body radius) block, the segments it has travelled and the moves its bump sensor allows now
   (``info["allowed_moves"]``) are free, moves found blocked stay blocked;
@@ -31,8 +34,8 @@ from nbp.errors import NbpError
 from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_index
 from nbp.model.checkpoint import default_device, load_checkpoint
-from nbp.model.planning import (clear_segments, freespace_graph, map_graph, plan_greedy, window_frame,
-                                window_lattice)
+from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, plan_greedy,
+                                window_frame, window_lattice)
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.sim.motion import MOVES, move_between
 
@@ -47,7 +50,14 @@ class NBPPolicy(Policy):
     ``device``: torch device (default CUDA when present); ``observed_free``: also trust the cells
     that the camera's rays crossed at body height (:class:`nbp.mapping.occupancy.OccupancyGrid`);
     ``max_frame_points``: the encoder's sub-voxels take at most about this many points of a frame
-    (an evenly strided subset: neighbouring pixels mostly fall in the same 15 cm sub-voxel)."""
+    (an evenly strided subset: neighbouring pixels mostly fall in the same 15 cm sub-voxel);
+    ``avoid_visited``: never take an already visited lattice point as the goal (while another
+    reachable one exists); ``calibration_memory``: a replay-memory folder (``<run>/memory``) whose
+    validation samples set the obstacle threshold (:func:`validation_threshold`, max IoU of the
+    clear cells), unless ``obstacle_threshold`` is given.
+
+    ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
+    ``path_moves`` (planned moves, summed), ``visited_goal`` (goals on visited points)."""
 
     name = "nbp"
     oracle = False
@@ -55,12 +65,15 @@ class NBPPolicy(Policy):
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None,
                  redecide_every_step: bool = False, observed_penalty: float | None = None,
                  obstacle_threshold: float | None = None, device: str | None = None, model=None,
-                 observed_free: bool = True, max_frame_points: int = 16000):
+                 observed_free: bool = True, max_frame_points: int = 16000, avoid_visited: bool = True,
+                 calibration_memory: str | Path | None = None):
+        meta: dict = {}
         if model is None:
             path = Path(checkpoint) if checkpoint else SHIPPED
             if checkpoint is None and not path.exists():
                 raise NbpError(f"no checkpoint given and no shipped checkpoint at {path}: pass --checkpoint")
-            model, _ = load_checkpoint(path, preset=preset, device=device or default_device())
+            model, payload = load_checkpoint(path, preset=preset, device=device or default_device())
+            meta = payload.get("meta") or {}
         self.model = model.eval()
         self.cfg = model.cfg
         self.device = next(model.parameters()).device
@@ -68,8 +81,17 @@ class NBPPolicy(Policy):
         self.observed_free = bool(observed_free)
         self.max_frame_points = int(max_frame_points)
         self.penalty = self.cfg.observed_penalty if observed_penalty is None else float(observed_penalty)
-        self.threshold = self.cfg.obstacle_threshold if obstacle_threshold is None else float(obstacle_threshold)
+        self.avoid_visited = bool(avoid_visited)
+        if obstacle_threshold is not None:
+            self.threshold = float(obstacle_threshold)
+        elif calibration_memory is not None:
+            self.threshold = validation_threshold(self.model, calibration_memory)[0]
+        elif isinstance(meta.get("obstacle_threshold"), (int, float)):
+            self.threshold = float(meta["obstacle_threshold"])
+        else:
+            self.threshold = self.cfg.obstacle_threshold
         self.timings: dict[str, float] = {"decisions": 0}
+        self.stats: dict[str, int] = {}
 
     # -- episode ------------------------------------------------------------------------------
     def reset(self, context: EpisodeContext) -> None:
@@ -84,6 +106,8 @@ class NBPPolicy(Policy):
         self.k = 0
         self.expected: np.ndarray | None = None  # where the last move should have taken us
         self.last_value = self.last_obstacle = None
+        self.visited: set[tuple[int, int]] = set()  # lattice points stood on, in move_step units
+        self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0}
         self.occupancy = OccupancyGrid(np.array([context.start.x, context.start.z]), context.start.y,
                                        below=agent.body_below, above=agent.body_above) if self.observed_free else None
 
@@ -102,6 +126,7 @@ class NBPPolicy(Policy):
                 self.occupancy.integrate(f.cam_to_world[:3, 3], f.points)
         if not self.trajectory or not np.allclose(self.trajectory[-1], here):
             self.trajectory.append(here)
+        self.visited.add(self._key(here))
         if info.get("blocked") and self.expected is not None:
             self.blocked.append((here.copy(), self.expected.copy()))
             self.plan = None
@@ -126,6 +151,10 @@ class NBPPolicy(Policy):
         self.expected = here + MOVES[move] * self.step
         self.k += 1
         return int(move), heading
+
+    def _key(self, xz: np.ndarray) -> tuple[int, int]:
+        s = self.context.start
+        return (int(np.round((xz[0] - s.x) / self.step)), int(np.round((xz[1] - s.z) / self.step)))
 
     # -- one decision -------------------------------------------------------------------------
     def _inputs(self, pose) -> np.ndarray:
@@ -212,7 +241,16 @@ class NBPPolicy(Policy):
         lat = window_lattice(here, self.step, self.cfg.extent)
         graph = self._graph(lat, pose, here, prob, allowed)
         self.timings["decisions"] += 1
-        return plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, self._penalty(here))
+        exclude = None
+        if self.avoid_visited:
+            exclude = np.fromiter((self._key(p) in self.visited for p in lat.xz), dtype=bool, count=len(lat.xz))
+        plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, self._penalty(here), exclude)
+        st = self.stats
+        st["decisions"] += 1
+        st["no_path"] += int(plan.reachable == 0)
+        st["path_moves"] += int(plan.reachable > 0) * (len(plan.positions) - 1)
+        st["visited_goal"] += int(plan.reachable > 0 and self._key(plan.positions[-1]) in self.visited)
+        return plan
 
 
 class NBPOracleObstaclesPolicy(NBPPolicy):
@@ -229,4 +267,42 @@ class NBPOracleObstaclesPolicy(NBPPolicy):
         return freespace_graph(lat, scene.free)
 
 
-__all__ = ["NBPPolicy", "NBPOracleObstaclesPolicy", "window_frame"]
+def validation_threshold(model, memory_root: str | Path, max_samples: int = 600, metric: str = "iou",
+                         batch: int = 32) -> tuple[float, list[dict]]:
+    """Calibrate the obstacle threshold of ``model`` on the validation samples of the replay memory
+    at ``memory_root`` (``<run>/memory``, read only): the threshold of best ``metric`` (IoU or F1
+    of the predicted clear cells against the free cells of the labels), with the table of
+    :func:`nbp.model.planning.calibrate_threshold`. Uses at most ``max_samples`` samples."""
+    import json
+
+    root = Path(memory_root)
+    try:
+        index = json.loads((root / "index.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise NbpError(f"no readable replay memory at {root}: {exc}") from None
+    rows = [(k, int(r)) for k, v in sorted(index.get("val", {}).items()) for r in v][:max_samples]
+    if not rows:
+        raise NbpError(f"replay memory {root} holds no validation samples")
+    size = model.cfg.obstacle_size
+    device = next(model.parameters()).device
+    probs, labels = [], []
+    by_shard: dict[str, list[int]] = {}
+    for name, r in rows:
+        by_shard.setdefault(name, []).append(r)
+    for name, rs in by_shard.items():
+        try:
+            with np.load(root / "shards" / f"{name}.npz") as d:
+                x, ob = d["inputs"][rs], d["obstacle"][rs]
+        except Exception as exc:
+            raise NbpError(f"replay shard {name} is unreadable: {exc}") from None
+        if x.shape[1:] != (model.cfg.in_channels, model.cfg.input_size, model.cfg.input_size):
+            raise NbpError(f"replay memory {root} holds samples of another model size {x.shape[1:]}")
+        labels.append(np.unpackbits(ob, axis=1, count=size * size).reshape(-1, size, size).astype(bool))
+        for i in range(0, len(x), batch):
+            with torch.no_grad():
+                _, p = model.predict(torch.from_numpy(x[i:i + batch].astype(np.float32)).to(device))
+            probs.append(p.float().cpu().numpy())
+    return calibrate_threshold(np.concatenate(probs), np.concatenate(labels), metric=metric)
+
+
+__all__ = ["NBPPolicy", "NBPOracleObstaclesPolicy", "validation_threshold", "window_frame"]

@@ -1,0 +1,122 @@
+"""Inference choices of the NBP policy: calibrated obstacle threshold, no goal on visited points."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from nbp.errors import NbpError
+from nbp.eval.episode import run_episode
+from nbp.mapping.projection import window_index
+from nbp.model import NbpNet, preset, save_checkpoint
+from nbp.model.planning import calibrate_threshold, map_graph, node_values, plan_greedy, window_lattice
+from nbp.policies.nbp import NBPPolicy, validation_threshold
+from nbp.sim.env import ExplorationEnv
+
+
+def test_calibrate_threshold_separates_free_from_blocked():
+    rng = np.random.default_rng(0)
+    obstacle = rng.random((20, 16, 16)) < 0.7
+    # An under-trained head: every probability above the published 0.13, but still ordered.
+    prob = np.where(obstacle, rng.uniform(0.6, 0.8, obstacle.shape), rng.uniform(0.35, 0.55, obstacle.shape))
+    t, table = calibrate_threshold(prob, obstacle)
+    assert 0.55 <= t < 0.6
+    best = next(r for r in table if r["t"] == t)
+    assert best["iou"] == pytest.approx(1.0) and best["precision"] == pytest.approx(1.0)
+    at_013 = min(table, key=lambda r: abs(r["t"] - 0.13))
+    assert at_013["clear"] == 0.0 and at_013["iou"] == 0.0
+    t_f1, _ = calibrate_threshold(prob, obstacle, metric="f1")
+    assert 0.55 <= t_f1 < 0.6
+    with pytest.raises(ValueError):
+        calibrate_threshold(prob, obstacle, metric="acc")
+
+
+def test_greedy_goal_skips_excluded_points_and_falls_back():
+    extent, step = 20.0, 1.5
+    lat = window_lattice(np.zeros(2), step, extent)
+    graph = map_graph(lat, np.ones((40, 40), dtype=bool), extent)
+    value = np.zeros((8, 10, 10), dtype=np.float32)
+    best, second = np.array([-1.5, 0.0]), np.array([4.5, 0.0])
+    for p, v in ((best, 10.0), (second, 5.0)):
+        ij = window_index(p, np.zeros(2), extent, 10)
+        value[2, ij[0], ij[1]] = v
+    assert np.allclose(plan_greedy(lat, graph, value, extent).positions[-1], best)
+    exclude = node_values(lat, value, extent).max(axis=1) > 9.0  # every point of the best cell
+    plan = plan_greedy(lat, graph, value, extent, exclude=exclude)
+    assert np.allclose(plan.positions[-1], second) and plan.goal_value == pytest.approx(5.0)
+    # Everything excluded: the exclusion is dropped rather than leaving no goal.
+    plan = plan_greedy(lat, graph, value, extent, exclude=np.ones(len(lat.xz), dtype=bool))
+    assert np.allclose(plan.positions[-1], best)
+
+
+def _tiny_memory(root, model, n=6, seed=0):
+    """A replay memory folder with one shard whose samples are all validation rows."""
+    cfg = model.cfg
+    rng = np.random.default_rng(seed)
+    (root / "shards").mkdir(parents=True)
+    x = rng.integers(0, 5, (n, cfg.in_channels, cfg.input_size, cfg.input_size)).astype(np.uint16)
+    obstacle = rng.random((n, cfg.obstacle_size ** 2)) < 0.6
+    np.savez_compressed(root / "shards" / "s0.npz", inputs=x, obstacle=np.packbits(obstacle, axis=1))
+    (root / "index.json").write_text(json.dumps({"shards": [{"name": "s0", "n": n}], "val": {"s0": list(range(n))}}))
+    return x, obstacle.reshape(n, cfg.obstacle_size, cfg.obstacle_size)
+
+
+def test_validation_threshold_reads_the_memory(tmp_path):
+    torch.manual_seed(0)
+    model = NbpNet(preset("tiny")[0]).eval()
+    x, obstacle = _tiny_memory(tmp_path / "memory", model)
+    t, table = validation_threshold(model, tmp_path / "memory")
+    with torch.no_grad():
+        _, p = model.predict(torch.from_numpy(x.astype(np.float32)))
+    t2, table2 = calibrate_threshold(p.numpy(), obstacle)
+    assert t == pytest.approx(t2)
+    assert [r["iou"] for r in table] == pytest.approx([r["iou"] for r in table2], abs=1e-6)
+    with pytest.raises(NbpError):
+        validation_threshold(model, tmp_path / "nothing")
+
+
+def test_threshold_precedence(tmp_path):
+    cfg = preset("tiny")[0]
+    model = NbpNet(cfg).eval()
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model, meta={"obstacle_threshold": 0.42})
+    assert NBPPolicy(checkpoint=path, device="cpu").threshold == pytest.approx(0.42)
+    assert NBPPolicy(checkpoint=path, device="cpu", obstacle_threshold=0.3).threshold == pytest.approx(0.3)
+    _tiny_memory(tmp_path / "memory", model)
+    t, _ = validation_threshold(model, tmp_path / "memory")
+    assert NBPPolicy(checkpoint=path, device="cpu", calibration_memory=tmp_path / "memory").threshold == pytest.approx(t)
+    save_checkpoint(path, model)
+    assert NBPPolicy(checkpoint=path, device="cpu").threshold == pytest.approx(cfg.obstacle_threshold)
+
+
+class _NearFirst(nn.Module):
+    """A stand-in model: value falls with the distance from the agent, obstacle probability 0 (so
+    only the observed points and the bump sensor limit the moves)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.w = nn.Parameter(torch.zeros(1))
+        v = cfg.value_size
+        yy, xx = np.mgrid[:v, :v] - (v - 1) / 2
+        self.value = torch.from_numpy(np.broadcast_to(10.0 - np.hypot(yy, xx), (cfg.n_headings, v, v)).copy()).float()
+
+    def predict(self, x):
+        b, o = x.shape[0], self.cfg.obstacle_size
+        return self.value[None].expand(b, -1, -1, -1), torch.zeros(b, o, o)
+
+
+def test_visited_points_are_not_goals(small_scene, tiny_sim):
+    env = ExplorationEnv(small_scene, tiny_sim)
+    model = _NearFirst(preset("tiny")[0])
+    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
+    policy = NBPPolicy(model=model, avoid_visited=True)
+    run_episode(env, policy, start, seed=0)
+    st = policy.stats
+    assert st["decisions"] > 0 and st["no_path"] == 0
+    # A goal on a visited point only when nothing unvisited is reachable: rare on this scene.
+    assert st["visited_goal"] <= st["decisions"] // 4
+    unique = {(round(p.x, 2), round(p.z, 2)) for p in env.trajectory}
+    assert len(unique) >= min(10, len(env.trajectory) // 3)
