@@ -120,3 +120,18 @@ def test_visited_points_are_not_goals(small_scene, tiny_sim):
     assert st["visited_goal"] <= st["decisions"] // 4
     unique = {(round(p.x, 2), round(p.z, 2)) for p in env.trajectory}
     assert len(unique) >= min(10, len(env.trajectory) // 3)
+
+
+def test_calibration_is_computed_once_per_checkpoint(tmp_path, monkeypatch):
+    import nbp.policies.nbp as mod
+
+    model = NbpNet(preset("tiny")[0]).eval()
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model)
+    _tiny_memory(tmp_path / "memory", model)
+    calls = []
+    real = mod.validation_threshold
+    monkeypatch.setattr(mod, "validation_threshold", lambda *a, **k: calls.append(1) or real(*a, **k))
+    a = NBPPolicy(checkpoint=path, device="cpu", calibration_memory=tmp_path / "memory").threshold
+    b = NBPPolicy(checkpoint=path, device="cpu", calibration_memory=tmp_path / "memory").threshold
+    assert a == b and len(calls) == 1

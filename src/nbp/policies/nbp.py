@@ -39,6 +39,9 @@ from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_g
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.sim.motion import MOVES, move_between
 
+#: Thresholds already calibrated in this process: (memory, its index stamp, checkpoint) -> threshold.
+_CALIBRATED: dict = {}
+
 #: Where ``checkpoint=None`` looks: the checkpoint shipped with the package.
 SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "nbp_cpu_simple.pt"
 
@@ -68,6 +71,7 @@ class NBPPolicy(Policy):
                  observed_free: bool = True, max_frame_points: int = 16000, avoid_visited: bool = True,
                  calibration_memory: str | Path | None = None):
         meta: dict = {}
+        model_given = model is not None
         if model is None:
             path = Path(checkpoint) if checkpoint else SHIPPED
             if checkpoint is None and not path.exists():
@@ -85,7 +89,16 @@ class NBPPolicy(Policy):
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
         elif calibration_memory is not None:
-            self.threshold = validation_threshold(self.model, calibration_memory)[0]
+            # evaluate builds one policy per episode: calibrate once per (memory, checkpoint)
+            mem = Path(calibration_memory).resolve()
+            stamp = (mem / "index.json").stat().st_mtime_ns if (mem / "index.json").exists() else None
+            if model_given:  # no stable identity for a model object: no cache
+                self.threshold = validation_threshold(self.model, mem)[0]
+            else:
+                key = (str(mem), stamp, str(path.resolve()), path.stat().st_mtime_ns)
+                if key not in _CALIBRATED:
+                    _CALIBRATED[key] = validation_threshold(self.model, mem)[0]
+                self.threshold = _CALIBRATED[key]
         elif isinstance(meta.get("obstacle_threshold"), (int, float)):
             self.threshold = float(meta["obstacle_threshold"])
         else:
