@@ -46,8 +46,9 @@ def discover_scenes(root: str | Path, split: str | None = None) -> list[Path]:
         return [root]
     if any((root / f"mesh{s}").exists() for s in (".obj", ".ply", ".glb", ".stl", ".off")):
         return [root]
-    found = sorted({p.parent for p in root.rglob("mesh.*") if p.suffix.lower() in
-                    (".obj", ".ply", ".glb", ".gltf", ".stl", ".off") and ".nbpcache" not in p.parts})
+    found = sorted({Path(d) for d, _, files in os.walk(root, followlinks=True) if ".nbpcache" not in Path(d).parts
+                    and any(f.startswith("mesh.") and Path(f).suffix.lower() in
+                            (".obj", ".ply", ".glb", ".gltf", ".stl", ".off") for f in files)})
     if split is not None:
         found = [p for p in found if split in p.relative_to(root).parts]
     if not found:
