@@ -117,6 +117,10 @@ def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_sce
     full = tmp_path / "full"
     for f in ("config.json", "log.csv", "steps.csv", "training.png", "model_iter2.pt", "best.pt", "final.pt"):
         assert (full / f).exists(), f
+    from nbp.model.checkpoint import read_checkpoint
+
+    thr = read_checkpoint(full / "best.pt")["meta"].get("obstacle_threshold")
+    assert thr is not None and 0.0 < thr < 1.0  # calibrated on validation samples, shipped with the weights
     steps = np.genfromtxt(full / "steps.csv", delimiter=",", names=True)
     assert len(steps) == len(set(zip(steps["iteration"], steps["epoch"], steps["opt_step"])))
     for it in (1, 2):  # the loss goes down over the epochs of an iteration (same samples)

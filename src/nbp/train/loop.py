@@ -304,6 +304,13 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             sched.step(val["loss"])
             improved = state["best_val"] is None or val["loss"] < state["best_val"]
             meta = {"iteration": n, "val": val, "config": config["train"]}
+            try:  # the obstacle threshold of best IoU on the validation samples travels with the weights
+                from nbp.policies.nbp import validation_threshold
+
+                meta["obstacle_threshold"] = float(validation_threshold(model, out / "memory")[0])
+                meta["obstacle_threshold_source"] = "best IoU on the run's validation samples"
+            except NbpError:
+                pass
             save_checkpoint(out / f"model_iter{n}.pt", model, loss_fn, meta=meta)
             if improved:
                 state["best_val"] = val["loss"]
