@@ -37,6 +37,15 @@ def _sim_config(args):
     return cfg
 
 
+def _level_budget(sim, args, levels: set):
+    """With neither --steps nor --level, scenes that all share one level get that level's budget."""
+    from nbp.config import STEP_BUDGETS
+
+    if args.steps is None and args.level is None and len(levels) == 1 and next(iter(levels)) in STEP_BUDGETS:
+        return sim.replace(max_steps=STEP_BUDGETS[next(iter(levels))])
+    return sim
+
+
 def _policy_kwargs(args, policies: list[str]) -> dict:
     """Constructor arguments of the learned policies: --checkpoint and --policy-option KEY=VALUE."""
     options = {}
@@ -76,7 +85,6 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
 
 # -- commands --------------------------------------------------------------------------------
 def cmd_explore(args) -> int:
-    from nbp.config import STEP_BUDGETS
     from nbp.eval.episode import run_episode
     from nbp.io import atomic_write_text, write_json
     from nbp.policies.registry import make_policy
@@ -89,8 +97,7 @@ def cmd_explore(args) -> int:
     if args.seed < 0:
         raise NbpError("--seed must be non-negative")
     scene = load_scene(args.scene, sim.agent, sim.coverage, up=args.up, scale=args.scale)
-    if args.steps is None and args.level is None and scene.meta.get("level") in STEP_BUDGETS:
-        sim = sim.replace(max_steps=STEP_BUDGETS[scene.meta["level"]])
+    sim = _level_budget(sim, args, {scene.meta.get("level")})
     env = ExplorationEnv(scene, sim)
     start = scene.start_poses(args.start_index + 1, args.seed, sim.agent.n_headings, sim.agent.move_step)[args.start_index]
     result = run_episode(env, policy, start, seed=args.seed, progress=True)
@@ -129,7 +136,6 @@ def cmd_evaluate(args) -> int:
     from nbp.eval.benchmark import discover_scenes, evaluate
     from nbp.eval.report import write_reports
     from nbp.io import write_json
-    from nbp.config import STEP_BUDGETS
     from nbp.eval.metrics import padded_curve
     from nbp.scenes.scene import find_mesh, read_meta
     from nbp.viz.topdown import coverage_plot
@@ -142,10 +148,7 @@ def cmd_evaluate(args) -> int:
     root = Path(args.scenes)
     scenes = discover_scenes(root, args.split)
     sim = _sim_config(args)
-    if args.steps is None and args.level is None:
-        levels = {read_meta(find_mesh(p)).get("level") for p in scenes}
-        if len(levels) == 1 and next(iter(levels)) in STEP_BUDGETS:
-            sim = sim.replace(max_steps=STEP_BUDGETS[next(iter(levels))])
+    sim = _level_budget(sim, args, {read_meta(find_mesh(p)).get("level") for p in scenes})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": args.split, "policies": policies,

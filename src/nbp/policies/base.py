@@ -39,6 +39,3 @@ class Policy:
         """Return ``(move, heading)``: move in 0..4 (stay, +X, -X, +Z, -Z), heading in 0..n-1."""
         raise NotImplementedError
 
-    def planned_path(self) -> list:
-        """Lattice points (world x, z) the policy currently intends to visit (for pictures)."""
-        return []

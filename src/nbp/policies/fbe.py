@@ -87,8 +87,6 @@ class FrontierPolicy(Policy):
         move = move_between(self.lattice.xz[here], self.lattice.xz[nxt], self.step)
         return move, self._best_heading(self.lattice.xz[nxt], frontier, self.lattice.xz[nxt] - self.lattice.xz[here])
 
-    def planned_path(self) -> list:
-        return [tuple(self.lattice.xz[i]) for i in self.path]
 
     # -- pieces ---------------------------------------------------------------------------
     def _set_window(self) -> None:

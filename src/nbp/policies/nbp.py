@@ -124,10 +124,6 @@ class NBPPolicy(Policy):
         self.occupancy = OccupancyGrid(np.array([context.start.x, context.start.z]), context.start.y,
                                        below=agent.body_below, above=agent.body_above) if self.observed_free else None
 
-    def planned_path(self) -> list:
-        if self.plan is None:
-            return []
-        return [tuple(p) for p in self.plan.positions[self.k - 1:]] if self.k > 0 else []
 
     def act(self, obs: dict, info: dict) -> tuple[int, int]:
         pose = obs["pose"]

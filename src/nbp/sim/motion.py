@@ -9,7 +9,6 @@ from nbp.scenes.freespace import FreeSpace
 
 #: Move index -> unit step in world (x, z): stay, +X, -X, +Z, -Z.
 MOVES = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.float64)
-MOVE_NAMES = ("stay", "+x", "-x", "+z", "-z")
 
 
 def moved(pose: Pose, move: int, heading: int, step: float) -> Pose:
