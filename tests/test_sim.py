@@ -107,6 +107,38 @@ def test_env_reset_step_and_coverage(small_scene, tiny_sim):
     assert len(np.unique(ids)) == len(ids)
 
 
+def test_coverage_is_that_of_the_kept_reconstruction(small_scene, tiny_sim):
+    from nbp.mapping.coverage import brute_force_covered
+
+    env = ExplorationEnv(small_scene, tiny_sim)
+    _, info = env.reset(seed=1)
+    for _ in range(4):
+        move = int(np.flatnonzero(info["allowed_moves"])[-1])
+        _, _, _, _, info = env.step((move, (env.pose.heading + 3) % 8))
+    ref = brute_force_covered(small_scene.gt_points, env.reconstruction.points, tiny_sim.coverage.epsilon)
+    assert np.array_equal(env.coverage.covered, ref) and ref.any()
+
+
+@pytest.mark.parametrize("backend", available_backends())
+def test_face_ids_name_the_triangle_hit(small_scene, tiny_sim, backend):
+    sim = tiny_sim.replace(face_ids=True, backend=backend)
+    env = ExplorationEnv(small_scene, sim)
+    obs, _ = env.reset(seed=0)
+    f = obs["frames"][0]
+    assert f.face_ids.shape == f.depth.shape and f.face_ids.dtype == np.int32
+    hit = np.isfinite(f.depth)
+    assert np.array_equal(f.face_ids >= 0, hit)
+    # Every hit point lies on the plane of the triangle named for its pixel.
+    ids = f.face_ids.reshape(-1)[::sim.coverage.pixel_stride]
+    ids = ids[ids >= 0]
+    tri = small_scene.mesh.vertices[small_scene.mesh.faces[ids]]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    dist = np.abs(np.einsum("ij,ij->i", f.points - tri[:, 0], normal))
+    assert dist.max() < 1e-3
+    assert ExplorationEnv(small_scene, tiny_sim).reset(seed=0)[0]["frames"][0].face_ids is None
+
+
 def test_blocked_move_is_refused(small_scene, tiny_sim):
     env = ExplorationEnv(small_scene, tiny_sim)
     # 0.5 m from the west wall: moving -X by 1.5 m would cross it.

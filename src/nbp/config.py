@@ -70,7 +70,7 @@ class CoverageConfig:
     gt_spacing: float = 0.05
     gt_max_points: int | None = None  # cap (uniform subsample), None = no cap
     gt_seed: int = 0
-    recon_voxel: float = 0.05  # reconstruction keeps one point per voxel of this size
+    recon_voxel: float = 0.05  # reconstruction keeps one point per voxel of this size; coverage counts those points
     pixel_stride: int = 1  # use every n-th pixel of each frame (1 = all)
     completeness: bool = False  # also report the MP3D pair Comp.(%) / Comp.(cm) per episode (costs a k-d tree query)
 
@@ -91,6 +91,7 @@ class SimConfig:
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     max_steps: int = 100
     backend: str = "auto"  # "auto", "mitsuba" or "embree"
+    face_ids: bool = False  # also give each frame the (H, W) int32 ids of the triangles hit
 
     def __post_init__(self):
         if self.max_steps <= 0:
@@ -114,6 +115,7 @@ class SimConfig:
             coverage=CoverageConfig(**d.get("coverage", {})),
             max_steps=d.get("max_steps", 100),
             backend=d.get("backend", "auto"),
+            face_ids=bool(d.get("face_ids", False)),
         )
 
 
@@ -131,7 +133,9 @@ def _mp3d() -> SimConfig:
         name="mp3d",
         camera=CameraConfig(width=256, height=256, vfov_deg=None, hfov_deg=90.0),
         agent=AgentConfig(camera_height=1.25),
-        coverage=CoverageConfig(epsilon=0.05, gt_spacing=0.05, completeness=True),
+        # 2 cm voxels: a raw depth point is at most 3.5 cm from the point kept for its voxel,
+        # small against the 5 cm threshold (coverage is measured on the kept points).
+        coverage=CoverageConfig(epsilon=0.05, gt_spacing=0.05, recon_voxel=0.02, completeness=True),
         max_steps=1000,
     )
 

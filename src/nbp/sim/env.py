@@ -31,11 +31,13 @@ from nbp.sim.raycast import RayCaster
 class Frame:
     """One rendered frame. ``depth`` ``(H, W)`` float32 z-depth metres, NaN = no depth;
     ``cam_to_world`` ``(4, 4)`` float64; ``points`` ``(M, 3)`` float32 world points of the valid
-    pixels (every ``coverage.pixel_stride``-th pixel)."""
+    pixels (every ``coverage.pixel_stride``-th pixel); ``face_ids`` ``(H, W)`` int32 index of the
+    mesh triangle each pixel hit, -1 = none (only with ``SimConfig.face_ids``, else None)."""
 
     depth: np.ndarray
     cam_to_world: np.ndarray
     points: np.ndarray
+    face_ids: np.ndarray | None = None
 
 
 class ExplorationEnv:
@@ -69,7 +71,7 @@ class ExplorationEnv:
         self.pose = start
         self.trajectory = [start]
         self.step_count = 0
-        frame, new_ids = self._observe(start.position, start.yaw)
+        (frame,), (new_ids,) = self._observe_all([(start.position, start.yaw)])
         self.coverage_curve = [self.coverage.fraction]
         return {"frames": [frame], "pose": start}, self._info(False, [new_ids])
 
@@ -84,11 +86,7 @@ class ExplorationEnv:
         blocked = not allowed_moves(self.scene.free, self.pose, step)[move]
         target = moved(self.pose, 0 if blocked else move, heading, step)
         before = self.coverage.fraction
-        frames, new_ids = [], []
-        for position, yaw in interpolate(self.pose, target, self.config.agent.interp_frames):
-            frame, ids = self._observe(position, yaw)
-            frames.append(frame)
-            new_ids.append(ids)
+        frames, new_ids = self._observe_all(interpolate(self.pose, target, self.config.agent.interp_frames))
         self.pose = target
         self.trajectory.append(target)
         self.step_count += 1
@@ -112,21 +110,39 @@ class ExplorationEnv:
         """``(5,)`` bool for ``pose`` (default: the current one)."""
         return allowed_moves(self.scene.free, pose or self.pose, self.config.agent.move_step)
 
-    def _observe(self, position: np.ndarray, yaw: float) -> tuple[Frame, np.ndarray]:
+    def _observe_all(self, placements) -> tuple[list[Frame], list[np.ndarray]]:
+        """Render and integrate the frames at ``placements`` ((position, yaw) pairs) in order.
+        Frame ``i + 1`` is traced while frame ``i`` is back-projected and integrated (the ray
+        caster's thread pool and this thread overlap); ``timings["render"]`` counts only the time
+        spent waiting for an image."""
+        cam, stride = self.config.camera, self.config.coverage.pixel_stride
+        mats = [camera_to_world(position, yaw) for position, yaw in placements]
+        frames, new_ids = [], []
         t0 = time.perf_counter()
-        m = camera_to_world(position, yaw)
-        depth = self.raycaster.render(m, self.config.camera)
-        t1 = time.perf_counter()
-        points = backproject_fast(depth.reshape(-1), self._rays, m, self.config.coverage.pixel_stride)
-        t2 = time.perf_counter()
-        new_ids = self.coverage.update(points)
-        t3 = time.perf_counter()
-        self.reconstruction.add(points)
-        t4 = time.perf_counter()
-        for key, dt in zip(self.timings, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
-            self.timings[key] += dt
-        self.n_frames += 1
-        return Frame(depth, m, points), new_ids
+        want_faces = self.config.face_ids
+        pending = self.raycaster.render_async(mats[0], cam, want_faces)
+        for i, m in enumerate(mats):
+            depth, faces = pending.result(), pending.face_ids()
+            if i + 1 < len(mats):
+                pending = self.raycaster.render_async(mats[i + 1], cam, want_faces)
+            t1 = time.perf_counter()
+            points = backproject_fast(depth.reshape(-1), self._rays, m, stride)
+            t2 = time.perf_counter()
+            n_new = self.reconstruction.add(points)
+            t3 = time.perf_counter()
+            # Only points that opened a voxel can cover anything new: coverage is measured
+            # against the kept reconstruction (one point per voxel).
+            new_ids.append(self.coverage.update(self.reconstruction.points[len(self.reconstruction) - n_new:]))
+            t4 = time.perf_counter()
+            tm = self.timings
+            tm["render"] += t1 - t0
+            tm["backproject"] += t2 - t1
+            tm["reconstruction"] += t3 - t2
+            tm["coverage"] += t4 - t3
+            t0 = t4
+            self.n_frames += 1
+            frames.append(Frame(depth, m, points, faces))
+        return frames, new_ids
 
     def _info(self, blocked: bool, new_ids: list[np.ndarray]) -> dict:
         return {

@@ -92,9 +92,45 @@ class RayCaster:
     def render(self, cam_to_world: np.ndarray, camera: CameraConfig) -> np.ndarray:
         """z-depth image ``(H, W)`` float32 metres of a pinhole camera, NaN where nothing is hit
         (or beyond ``camera.max_range``)."""
-        depth = self._impl.render(np.asarray(cam_to_world, dtype=np.float64), camera)
-        depth[~(depth <= camera.max_range)] = np.nan
-        return depth.reshape(camera.height, camera.width)
+        return self.render_async(cam_to_world, camera).result()
+
+    def render_async(self, cam_to_world: np.ndarray, camera: CameraConfig,
+                     face_ids: bool = False) -> "PendingDepth":
+        """Start rendering like :meth:`render` and return at once; ``.result()`` waits for the
+        image (and ``.face_ids()`` for the triangle ids, when asked for). With Mitsuba the frame
+        is traced on Dr.Jit's thread pool meanwhile, so the caller can process the previous frame
+        (the simulator overlaps the two); Embree renders here, before returning."""
+        depth, faces = self._impl.render(np.asarray(cam_to_world, dtype=np.float64), camera, face_ids)
+        return PendingDepth(depth, faces, camera)
+
+
+class PendingDepth:
+    """A depth image being rendered. :meth:`result`: ``(H, W)`` float32 z-depth metres, NaN = no
+    depth; :meth:`face_ids`: ``(H, W)`` int32 index of the triangle hit, -1 where the depth is NaN
+    (None when not asked for)."""
+
+    def __init__(self, depth, faces, camera: CameraConfig):
+        self._raw, self._raw_faces, self._camera = depth, faces, camera
+        self._depth: np.ndarray | None = None
+        self._faces: np.ndarray | None = None
+
+    def result(self) -> np.ndarray:
+        if self._depth is None:
+            cam = self._camera
+            depth = np.array(self._raw, dtype=np.float32)  # waits for the Dr.Jit kernel, if any
+            far = ~(depth <= cam.max_range)
+            depth[far] = np.nan
+            self._depth = depth.reshape(cam.height, cam.width)
+            if self._raw_faces is not None:
+                faces = np.array(self._raw_faces, dtype=np.int32)
+                faces[far] = -1
+                self._faces = faces.reshape(cam.height, cam.width)
+            self._raw = self._raw_faces = None
+        return self._depth
+
+    def face_ids(self) -> np.ndarray | None:
+        self.result()
+        return self._faces
 
 
 @lru_cache(maxsize=8)
@@ -124,12 +160,12 @@ class _EmbreeBackend:
         prim[miss] = -1
         return t, prim
 
-    def render(self, m, camera):
+    def render(self, m, camera, face_ids=False):
         dirs, zfac = _unit_rays(camera)
         world = (dirs @ m[:3, :3].T.astype(np.float32))
         origins = np.broadcast_to(m[:3, 3].astype(np.float32), world.shape)
-        t, _ = self.intersect(np.ascontiguousarray(origins), np.ascontiguousarray(world))
-        return t * zfac
+        t, prim = self.intersect(np.ascontiguousarray(origins), np.ascontiguousarray(world))
+        return t * zfac, (prim if face_ids else None)
 
 
 class _MitsubaBackend:
@@ -167,7 +203,7 @@ class _MitsubaBackend:
         self._zfac = mi.Float(zfac)
         self._camera_key = camera
 
-    def render(self, m, camera):
+    def render(self, m, camera, face_ids=False):
         mi, dr = self.mi, self.dr
         self._set_camera(camera)
         # Opaque scalars: Python floats would be baked into the kernel and force a recompile per frame.
@@ -177,6 +213,11 @@ class _MitsubaBackend:
         direction = mi.Vector3f(r[0] * dx + r[1] * dy + r[2] * dz, r[3] * dx + r[4] * dy + r[5] * dz,
                                 r[6] * dx + r[7] * dy + r[8] * dz)
         pi = self._scene.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(o[0], o[1], o[2]), direction), coherent=True)
-        depth = dr.select(pi.is_valid(), pi.t * self._zfac, dr.nan)
-        dr.eval(depth)
-        return np.array(depth, dtype=np.float32)
+        valid = pi.is_valid()
+        depth = dr.select(valid, pi.t * self._zfac, dr.nan)
+        if not face_ids:
+            dr.eval(depth)  # launches the kernel; converting to numpy waits for it
+            return depth, None
+        prim = dr.select(valid, mi.Int32(pi.prim_index), -1)
+        dr.eval(depth, prim)
+        return depth, prim
