@@ -19,7 +19,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
-from common import bench_mesh  # noqa: E402
+from common import bench_mesh, box_rooms_mesh  # noqa: E402
 
 from nbp.config import sim_preset  # noqa: E402
 from nbp.eval.episode import run_episode  # noqa: E402
@@ -85,6 +85,19 @@ def main() -> None:
     print(f"ratio full / raw:     {full / raw:6.2f}")
     print(f"FBE 100-step episode: {t_episode:6.2f} s for {n} frames (coverage {result.final_coverage:.3f}); "
           f"decisions {t_episode - full * n / 1e3:.2f} s")
+    # The machine against the facts sheet's renderer table (Mitsuba 2.0 ms a frame at 62k triangles there).
+    ref, centres = box_rooms_mesh()
+    rc_ref = RayCaster(ref.vertices, ref.faces, backend=args.backend)
+    rng = np.random.default_rng(0)
+    ref_mats = [camera_to_world(np.array([x, 1.65, z]), rng.uniform(0, 2 * np.pi)) for x, z in centres for _ in range(6)]
+    for mtx in ref_mats[:5]:
+        rc_ref.render(mtx, sim.camera)
+    t0 = time.perf_counter()
+    for mtx in ref_mats:
+        rc_ref.render(mtx, sim.camera)
+    ref_ms = (time.perf_counter() - t0) / len(ref_mats) * 1e3
+    print(f"reference box rooms:  {ref_ms:6.2f} ms/frame raw ray casting ({len(ref.faces):,} triangles; "
+          f"the facts sheet measured 2.0 ms with Mitsuba)")
 
 
 if __name__ == "__main__":
