@@ -53,9 +53,10 @@ def main() -> None:
     run_episode(env, FrontierPolicy(), start, seed=0)  # warm-up: JIT compilation, caches
     for k in env.timings:
         env.timings[k] = 0.0
-    env.n_frames = 0
+    env.n_frames = env.n_points = 0
     t0 = time.perf_counter()
     result = run_episode(env, FrontierPolicy(), start, seed=0)
+    kept = len(env.reconstruction)
     t_episode = time.perf_counter() - t0
     n = env.n_frames
     parts = {k: v / n * 1e3 for k, v in env.timings.items()}
@@ -83,6 +84,8 @@ def main() -> None:
     for k, v in parts.items():
         print(f"  {k:<16}{v:6.2f} ms")
     print(f"ratio full / raw:     {full / raw:6.2f}")
+    print(f"points per frame:     {env.n_points / n:8.0f} back-projected, {kept / n:8.0f} opened a voxel "
+          f"(the ones coverage tests)")
     print(f"FBE 100-step episode: {t_episode:6.2f} s for {n} frames (coverage {result.final_coverage:.3f}); "
           f"decisions {t_episode - full * n / 1e3:.2f} s")
     # The machine against the facts sheet's renderer table (Mitsuba 2.0 ms a frame at 62k triangles there).

@@ -52,6 +52,7 @@ class ExplorationEnv:
         self._rays = np.ascontiguousarray(pixel_rays(self.config.camera), dtype=np.float32)
         self.timings = {"render": 0.0, "backproject": 0.0, "coverage": 0.0, "reconstruction": 0.0}
         self.n_frames = 0
+        self.n_points = 0  # depth points back-projected so far (all episodes); len(reconstruction) were kept
         self.pose: Pose | None = None
         self.trajectory: list[Pose] = []
         self.coverage_curve: list[float] = []
@@ -129,6 +130,7 @@ class ExplorationEnv:
             points = backproject_fast(depth.reshape(-1), self._rays, m, stride)
             t2 = time.perf_counter()
             n_new = self.reconstruction.add(points)
+            self.n_points += len(points)
             t3 = time.perf_counter()
             # Only points that opened a voxel can cover anything new: coverage is measured
             # against the kept reconstruction (one point per voxel).
