@@ -172,6 +172,9 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
                     results.append(res)
                     bar.set_postfix(last=f"{res['policy']} {res['final_coverage']:.3f}")
                 bar.update(1)
+            if pool is not None:  # let the workers exit on their own: no leaked semaphores
+                pool.close()
+                pool.join()
         finally:
             if pool is not None:
                 pool.terminate()
