@@ -187,7 +187,9 @@ def _paper() -> tuple[ModelConfig, TrainConfig]:
 
 def _cpu() -> tuple[ModelConfig, TrainConfig]:
     return (ModelConfig(preset="cpu"),
-            TrainConfig(iterations=8, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
+            # 14 iterations: 85 min on the 2-core Intel machine of 2026-12-15 (the shipped model);
+            # on a machine that traces rays ~3x slower, 8 iterations already took 1 h 49 min.
+            TrainConfig(iterations=14, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
                         val_samples=600, max_train_samples=3000, early_stop_patience=3,
                         # The published code's 5% of pixels and 50k GT points; a quarter-size image
                         # keeps the same points per frame at a quarter of the rays.
