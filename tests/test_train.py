@@ -106,6 +106,34 @@ def _tiny_cfg(**train):
     return mcfg, replace(tcfg, **train)
 
 
+def test_bf16_autocast_training_pass_matches_float32():
+    from nbp.model import UncertaintyLoss
+    from nbp.model.network import NbpNet
+    from nbp.train.loop import use_bf16
+
+    assert use_bf16("off", torch.device("cpu")) is False and use_bf16("bf16", torch.device("cpu")) is True
+    with pytest.raises(NbpError, match="autocast"):
+        replace(preset("tiny")[1], autocast="fp8")
+    mcfg, _ = preset("tiny")
+    torch.manual_seed(0)
+    model, loss_fn = NbpNet(mcfg), UncertaintyLoss()
+    x = torch.rand(4, mcfg.in_channels, mcfg.input_size, mcfg.input_size) * 5
+    vt = torch.rand(4, mcfg.n_headings, mcfg.value_size, mcfg.value_size) * 10
+    vm = torch.rand(vt.shape) < 0.1
+    ot = (torch.rand(4, mcfg.obstacle_size, mcfg.obstacle_size) < 0.3).float()
+    losses = []
+    for bf16 in (False, True):
+        model.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            v, o = model(x)
+        assert v.dtype == (torch.bfloat16 if bf16 else torch.float32)
+        total, _ = loss_fn(v.float(), o.float(), vt, vm, ot)
+        total.backward()
+        assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+        losses.append(float(total.detach()))
+    assert losses[1] == pytest.approx(losses[0], rel=0.05)
+
+
 def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_scenes, monkeypatch):
     from nbp.model.loss import UncertaintyLoss
     from nbp.train.loop import train

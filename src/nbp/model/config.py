@@ -148,6 +148,10 @@ class TrainConfig:
     sim_overrides: tuple[str, ...] = ()
     save_every: int = 20  # optimiser steps between resumable training checkpoints
     threads: int = 0  # torch threads of the training process (0 = torch's default)
+    # Mixed precision of the training passes: "bf16" autocast, "off" (float32), or "auto" = bf16 on
+    # CUDA and on CPUs with native bf16 matrix units (Intel AMX), float32 elsewhere (there bf16 is
+    # emulated and slower). Validation, calibration and inference always run in float32.
+    autocast: str = "auto"
     seed: int = 0
 
     def __post_init__(self):
@@ -157,6 +161,8 @@ class TrainConfig:
             raise NbpError("train: heading_random must be in [0, 1]")
         if self.beta <= 0:
             raise NbpError("train: beta must be positive")
+        if self.autocast not in ("auto", "bf16", "off"):
+            raise NbpError(f"train: autocast must be 'auto', 'bf16' or 'off', got {self.autocast!r}")
 
     @property
     def effective_batch(self) -> int:
@@ -187,9 +193,9 @@ def _paper() -> tuple[ModelConfig, TrainConfig]:
 
 def _cpu() -> tuple[ModelConfig, TrainConfig]:
     return (ModelConfig(preset="cpu"),
-            # 14 iterations: 85 min on the 2-core Intel machine of 2026-12-15 (the shipped model);
-            # on a machine that traces rays ~3x slower, 8 iterations already took 1 h 49 min.
-            TrainConfig(iterations=14, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
+            # 26 iterations with bf16 training passes on the 2-core Intel (AMX) machine of
+            # 2026-12-15 (docs/nbp.md has the measured time); float32 passes took 85 min for 14.
+            TrainConfig(iterations=26, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
                         val_samples=600, max_train_samples=3000, early_stop_patience=3,
                         # The published code's 5% of pixels and 50k GT points; a quarter-size image
                         # keeps the same points per frame at a quarter of the rays.
@@ -204,7 +210,7 @@ def _tiny() -> tuple[ModelConfig, TrainConfig]:
             TrainConfig(iterations=2, easy_iterations=1, easy_skip_steps=2, trajectories_first=1, trajectories=1,
                         episode_steps=12,
                         batch_size=8, accum_steps=2, val_samples=6, workers=0, save_every=1, lr=3e-3, threads=1,
-                        weight_decay=0.0))
+                        weight_decay=0.0, autocast="off"))  # float32: the same figures on every CPU
 
 
 PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}

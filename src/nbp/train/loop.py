@@ -103,6 +103,20 @@ def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device) -> tuple[tor
     return x.to(device), vt.to(device), vm.to(device), ot.to(device)
 
 
+def use_bf16(setting: str, device: torch.device) -> bool:
+    """Whether training passes run under bf16 autocast (``TrainConfig.autocast``)."""
+    if setting != "auto":
+        return setting == "bf16"
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        try:  # AMX tiles make bf16 convolutions ~2.5x faster than float32; emulated bf16 is slower
+            return "amx_bf16" in Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+    return False
+
+
 def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConfig, batch: int, device) -> dict:
     """Mean loss parts over a gathered set (eval mode); MSE averaged over labelled cells."""
     model.eval()
@@ -170,6 +184,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     torch.manual_seed(tcfg.seed)
     if tcfg.threads > 0:
         torch.set_num_threads(tcfg.threads)
+    bf16 = use_bf16(tcfg.autocast, device)
     memory = ReplayMemory(out / "memory", {"input_channels": mcfg.in_channels, "input_size": mcfg.input_size,
                                            "value_size": mcfg.value_size, "n_headings": mcfg.n_headings,
                                            "obstacle_size": mcfg.obstacle_size})
@@ -270,8 +285,9 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                     for a in range(0, len(chunk), tcfg.batch_size):
                         idx = chunk[a:a + tcfg.batch_size]
                         x, vt, vm, ot = to_batch(data, idx, mcfg, device)
-                        v, o = model(x)
-                        total, parts = loss_fn(v, o, vt, vm, ot)
+                        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                            v, o = model(x)
+                        total, parts = loss_fn(v.float(), o.float(), vt, vm, ot)  # the loss in float32
                         (total * (len(idx) / len(chunk))).backward()
                         w = len(idx) / len(chunk)
                         parts_sum["loss"] += float(total.detach()) * w

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -158,7 +159,8 @@ class ReplayMemory:
         labels: list = [None] * n
         step = np.zeros(n, dtype=np.int16)
         uid = np.zeros(n, dtype=np.int64)
-        for name, positions in by_shard.items():
+        def fill(item):
+            name, positions = item
             d = self.load(name)
             for pos in positions:
                 r = rows[pos][1]
@@ -168,6 +170,10 @@ class ReplayMemory:
                 labels[pos] = (d["label_index"][a:b], d["label_value"][a:b])
                 step[pos] = d["step"][r]
                 uid[pos] = d["uid"][r]
+
+        # Decompressing the shards dominates; zlib releases the GIL, so threads overlap it.
+        with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as pool:
+            list(pool.map(fill, by_shard.items()))
         return {"inputs": inputs, "obstacle": obstacle, "labels": labels, "step": step, "uid": uid}
 
     def bytes_on_disk(self) -> int:
