@@ -136,7 +136,10 @@ class TrainConfig:
     weight_decay: float = 0.01
     lr_factor: float = 0.1
     lr_patience: int = 2
-    early_stop_patience: int = 3  # iterations without validation improvement before stopping
+    # Iterations without validation improvement before stopping. ReduceLROnPlateau lowers the lr
+    # after lr_patience + 1 such iterations; stopping must come later than that, or the lowered
+    # rate is never used (with 3 and 2 both fired on the same iteration): 5 leaves 2 iterations.
+    early_stop_patience: int = 5
     min_lr: float = 1e-6
     val_samples: int = 1000
     replay_ratio: float = 1.0  # old samples per new sample in an iteration's training set
@@ -196,7 +199,7 @@ def _cpu() -> tuple[ModelConfig, TrainConfig]:
             # 26 iterations with bf16 training passes on the 2-core Intel (AMX) machine of
             # 2026-12-15 (docs/nbp.md has the measured time); float32 passes took 85 min for 14.
             TrainConfig(iterations=26, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
-                        val_samples=600, max_train_samples=3000, early_stop_patience=3,
+                        val_samples=600, max_train_samples=3000,
                         # The published code's 5% of pixels and 50k GT points; a quarter-size image
                         # keeps the same points per frame at a quarter of the rays.
                         sim_overrides=("camera.width=228", "camera.height=128", "coverage.pixel_stride=5",
