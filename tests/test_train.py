@@ -198,6 +198,19 @@ def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_sce
     idx2 = json.loads((part / "memory" / "index.json").read_text())
     assert [s["name"] for s in idx2["shards"]] == [s["name"] for s in mem.index["shards"]]
 
+    # A finished run extended on resume: only stopping / running settings may change.
+    with pytest.raises(NbpError, match="cannot change lr"):
+        train(tiny_scenes, full, mcfg, tcfg, sim, resume=True, device="cpu", progress=False,
+              resume_changes={"lr": 0.5, "iterations": 3})
+    state3 = train(tiny_scenes, full, mcfg, tcfg, sim, resume=True, device="cpu", progress=False,
+                   resume_changes={"iterations": 3})
+    assert state3["done"] and state3["iteration"] == 4
+    assert json.loads((full / "config.json").read_text())["train"]["iterations"] == 3
+    log = np.genfromtxt(full / "log.csv", delimiter=",", names=True)
+    assert list(log["iteration"]) == [1, 2, 3] and (full / "model_iter3.pt").exists()
+    mem3 = ReplayMemory(full / "memory", mem.sizes)
+    assert len(mem3.index["shards"]) == 6 and mem3.val_rows() == mem.val_rows()
+
 
 def test_nbp_policies_run_an_episode_and_decide_fast_enough(tmp_path):
     import time

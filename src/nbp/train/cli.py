@@ -25,7 +25,9 @@ def register(subparsers) -> None:
     p.add_argument("--preset", default="cpu", help="model/training preset: cpu, paper, tiny [default: cpu]")
     p.add_argument("--sim-preset", default="aimdoom", help="simulator preset [default: aimdoom]")
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out with its saved settings; "
+                   "--iterations, --workers and --train-set early_stop_patience/threads/save_every given with it "
+                   "change them (e.g. --iterations 30 extends a finished run)")
     p.add_argument("--workers", type=int, default=None, help="collection processes [default: the preset's, 2]")
     p.add_argument("--iterations", type=int, default=None, help="number of iterations N [default: the preset's]")
     p.add_argument("--max-scenes", type=int, default=None, help="use only the first N scenes")
@@ -37,6 +39,13 @@ def register(subparsers) -> None:
 
 
 def _train_overrides(tcfg, items: list[str]):
+    from nbp.model.config import replace
+
+    return replace(tcfg, **_parse_train_set(tcfg, items))
+
+
+def _parse_train_set(tcfg, items: list[str]) -> dict:
+    """``--train-set KEY=VALUE`` items as a dict of typed settings."""
     changes = {}
     fields = {f.name: f for f in dataclasses.fields(tcfg)}
     for item in items:
@@ -50,9 +59,7 @@ def _train_overrides(tcfg, items: list[str]):
         except json.JSONDecodeError:
             v = raw
         changes[k] = tuple(v) if isinstance(v, list) else v
-    from nbp.model.config import replace
-
-    return replace(tcfg, **changes)
+    return changes
 
 
 def run_train(args) -> int:
@@ -77,7 +84,9 @@ def run_train(args) -> int:
         scenes = scenes[: args.max_scenes]
     if not scenes and not args.resume:
         raise NbpError(f"no training scenes under {level_root}")
+    changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers)) if v is not None}
+    changes.update(_parse_train_set(tcfg, args.train_set))
     state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume, device=args.device,
-                  progress=not args.no_progress)
+                  progress=not args.no_progress, resume_changes=changes if args.resume else None)
     print(f"iteration {state['iteration'] - 1} done; best validation loss {state['best_val']}; run folder {args.out}")
     return 0

@@ -48,6 +48,11 @@ ITER_COLUMNS = ["iteration", "new_samples", "replay_samples", "opt_steps", "trai
 STEP_COLUMNS = ["iteration", "epoch", "opt_step", "loss", "mse", "bce", "lr"]
 
 
+#: Training settings a resumed run may change: they decide when it stops and how it runs, not what
+#: the iterations already done contain.
+RESUME_CHANGEABLE = {"iterations", "early_stop_patience", "workers", "threads", "save_every"}
+
+
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=1))
@@ -154,9 +159,14 @@ def training_rows(memory: ReplayMemory, iteration: int, tcfg: TrainConfig) -> tu
 
 
 def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConfig, sim: SimConfig,
-          resume: bool = False, device: str | None = None, progress: bool = True, max_iterations: int | None = None) -> dict:
+          resume: bool = False, device: str | None = None, progress: bool = True, max_iterations: int | None = None,
+          resume_changes: dict | None = None) -> dict:
     """Run (or resume) online training in ``out``; returns the final state. ``max_iterations``
-    stops after that many iterations of this call (for tests and staged runs)."""
+    stops after that many iterations of this call (for tests and staged runs).
+
+    A resumed run keeps its saved settings; ``resume_changes`` changes those of
+    :data:`RESUME_CHANGEABLE` (e.g. ``{"iterations": 30}`` extends a finished run: it continues if
+    the new limits let it, with its memory, optimiser and scheduler as they were)."""
     out = Path(out)
     device = torch.device(device) if device else default_device()
     sim = parse_overrides(sim, list(tcfg.sim_overrides)).replace(max_steps=tcfg.episode_steps)
@@ -173,6 +183,17 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             raise NbpError(f"{out} was started with another model config (preset {saved['model'].get('preset')})")
         config = saved
         tcfg = TrainConfig.from_dict(saved["train"])
+        changes = {k: v for k, v in (resume_changes or {}).items() if getattr(tcfg, k, None) != v}
+        bad = sorted(set(changes) - RESUME_CHANGEABLE)
+        if bad:
+            raise NbpError(f"cannot change {', '.join(bad)} of the run in {out} on resume (only "
+                           f"{', '.join(sorted(RESUME_CHANGEABLE))}); start a new run with another --out")
+        if changes:
+            from nbp.model.config import replace
+
+            tcfg = replace(tcfg, **changes)
+            config["train"] = tcfg.to_dict()
+            _write_json(out / "config.json", config)
         sim = SimConfig.from_dict(saved["sim"])
         scenes = saved["scenes"]
         state = json.loads(state_path.read_text())
@@ -206,6 +227,9 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         opt.load_state_dict(saved["opt"])
         sched.load_state_dict(saved["sched"])
         state = json.loads(saved["state"])
+    if resume and state["done"] and state["iteration"] <= tcfg.iterations and (
+            state["bad_iterations"] < tcfg.early_stop_patience):
+        state["done"] = False  # extended by resume_changes
     if resume:  # drop log rows written after the last save: they are redone
         _trim_csv(out / "steps.csv", lambda r: _step_done(r, state))
         _trim_csv(out / "log.csv", lambda r: int(r["iteration"]) < state["iteration"])
