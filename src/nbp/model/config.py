@@ -196,9 +196,10 @@ def _paper() -> tuple[ModelConfig, TrainConfig]:
 
 def _cpu() -> tuple[ModelConfig, TrainConfig]:
     return (ModelConfig(preset="cpu"),
-            # 26 iterations with bf16 training passes on the 2-core Intel (AMX) machine of
-            # 2026-12-15 (docs/nbp.md has the measured time); float32 passes took 85 min for 14.
-            TrainConfig(iterations=26, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
+            # 14 iterations: the shipped model (float32 passes, 85 min on the 2-core Intel machine
+            # of 2026-12-15). A longer run (bf16 passes, early-stopped at 19, 76 min) explored the
+            # validation maps best at iteration 14 and worse after it (docs/nbp.md).
+            TrainConfig(iterations=14, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
                         val_samples=600, max_train_samples=3000,
                         # The published code's 5% of pixels and 50k GT points; a quarter-size image
                         # keeps the same points per frame at a quarter of the rays.
