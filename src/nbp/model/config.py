@@ -48,7 +48,10 @@ class ModelConfig:
     input_transform: str = "log1p"  # applied to point counts / visit counts before the encoder
     value_scale: float = 100.0  # value-map labels are coverage gain (fraction) x this
     obstacle_threshold: float = 0.13  # predicted obstacle probability above which a cell blocks
-    observed_penalty: float = 0.0  # goal score -= this x (cell holds observed points near the camera height)
+    # Inference: goal score -= this where the goal's value-map cell already holds observed points (the
+    # published code's rule). 10 label units (0.10 coverage) is above the values the model predicts,
+    # so never-observed cells come first; chosen on the validation maps (docs/nbp.md).
+    observed_penalty: float = 10.0
 
     def __post_init__(self):
         if self.input_size <= 0 or self.extent <= 0:
@@ -96,6 +99,9 @@ class ModelConfig:
     def obstacle_ups(self) -> int:
         """Number of up-sampling blocks of the obstacle decoder."""
         return self._ups(self.obstacle_size)
+
+    #: Settings used only when deciding, not by the network or its training.
+    INFERENCE_ONLY = ("obstacle_threshold", "observed_penalty")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

@@ -179,7 +179,10 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     out.mkdir(parents=True, exist_ok=True)
     if resume:
         saved = json.loads((out / "config.json").read_text())
-        if saved["model"] != config["model"]:
+        def trained(d: dict) -> dict:
+            return {k: v for k, v in d.items() if k not in ModelConfig.INFERENCE_ONLY}
+
+        if trained(saved["model"]) != trained(config["model"]):
             raise NbpError(f"{out} was started with another model config (preset {saved['model'].get('preset')})")
         config = saved
         tcfg = TrainConfig.from_dict(saved["train"])
