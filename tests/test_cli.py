@@ -102,3 +102,29 @@ def test_no_traceback_from_the_console_script(tmp_path):
                            "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: ")
+
+
+def test_results_folder_notices_a_checkpoint_replaced_in_place(tmp_path):
+    from nbp.errors import NbpError
+    from nbp.eval.benchmark import _check_fingerprints
+
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"weights A")
+    out = tmp_path / "res"
+    episode = out / "episodes" / "scene" / "nbp__0.json"
+    episode.parent.mkdir(parents=True)
+    episode.write_text("{}")
+    kwargs = {"nbp": {"checkpoint": str(ckpt)}}
+    _check_fingerprints(out, ["random", "nbp"], kwargs, "error")
+    _check_fingerprints(out, ["random", "nbp"], kwargs, "error")  # unchanged: fine, episode kept
+    moved = tmp_path / "moved.pt"
+    ckpt.rename(moved)
+    _check_fingerprints(out, ["nbp"], {"nbp": {"checkpoint": str(moved)}}, "error")  # same content, new path
+    moved.write_bytes(b"weights B")
+    with pytest.raises(NbpError, match="another checkpoint"):
+        _check_fingerprints(out, ["nbp"], {"nbp": {"checkpoint": str(moved)}}, "error")
+    with pytest.raises(NbpError, match="other options"):
+        _check_fingerprints(out, ["nbp"], {"nbp": {"checkpoint": str(moved), "observed_penalty": "0"}}, "error")
+    assert episode.exists()
+    _check_fingerprints(out, ["nbp"], {"nbp": {"checkpoint": str(moved)}}, "redo")
+    assert not episode.exists()

@@ -58,7 +58,7 @@ def run_demo(out: Path, workers: int | None = None) -> int:
                                      "checkpoint": None if ckpt is None else str(ckpt)})
     print(f"demo: {len(scenes)} maps x {DEMO_TRAJECTORIES} start poses x {len(policies)} policies, 100 steps")
     results = evaluate(scenes, scenes_root, policies, DEMO_TRAJECTORIES, 0, out, sim, workers=workers,
-                       policy_kwargs=policy_kwargs)
+                       policy_kwargs=policy_kwargs, on_change="redo")  # a new checkpoint: rerun its episodes
     table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps)
     coverage_plot({p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
                    for p in policies}, out / "coverage.png", title="Simple test maps (demo)")

@@ -7,8 +7,12 @@ Layout of a results folder::
     episodes.csv / episodes.json          every finished episode, one row each
     summary.md / summary.csv / summary.json   mean +- std per policy (and per scene in the JSON)
     coverage.png             mean coverage over steps per policy
+    policies.json            what made each policy's episodes: its options and the SHA-256 of its
+                             checkpoint file
 
 A killed run started again with the same arguments keeps the finished episodes and runs the rest.
+Episodes of a policy whose options or checkpoint *content* changed since are not reused: an error
+(``on_change="error"``) or they are redone (``on_change="redo"``, the demo).
 """
 
 from __future__ import annotations
@@ -124,10 +128,51 @@ def _run_task_safe(args):
 
 
 # -- driver ----------------------------------------------------------------------------------
+def policy_fingerprint(name: str, kwargs: dict) -> dict:
+    """What decides a policy's episodes besides the simulator: its options (the checkpoint by the
+    SHA-256 of its content, so a file replaced in place is noticed and a moved one is not)."""
+    import hashlib
+
+    fp = {k: str(v) for k, v in sorted(kwargs.items()) if k != "checkpoint"}
+    ckpt = kwargs.get("checkpoint")
+    if ckpt is None and name.startswith("nbp"):
+        from nbp.policies.nbp import SHIPPED
+
+        ckpt = SHIPPED
+    if ckpt is not None and Path(ckpt).is_file():
+        h = hashlib.sha256()
+        with open(ckpt, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        fp["checkpoint_sha256"] = h.hexdigest()
+    return fp
+
+
+def _check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, on_change: str) -> None:
+    path = out / "policies.json"
+    try:
+        stored = json.loads(path.read_text()) if path.exists() else {}
+    except json.JSONDecodeError:
+        stored = {}
+    for name in policies:
+        fp = policy_fingerprint(name, policy_kwargs.get(name, {}))
+        old = stored.get(name)
+        if old is not None and old != fp:
+            if on_change == "error":
+                raise NbpError(f"{out} holds {name} episodes made with other options or another checkpoint; "
+                               "choose another --out")
+            for f in out.glob(f"episodes/*/{name}__*.json"):
+                f.unlink()
+        stored[name] = fp
+    atomic_write_text(path, json.dumps(stored, indent=1))
+
+
 def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: int, seed: int, out: Path,
              sim: SimConfig, workers: int | None = None, policy_kwargs: dict | None = None,
-             progress: bool = True) -> list[dict]:
-    """Run every (scene, start pose, policy) episode not already in ``out``; return all results."""
+             progress: bool = True, on_change: str = "error") -> list[dict]:
+    """Run every (scene, start pose, policy) episode not already in ``out``; return all results.
+    ``on_change``: what to do with a policy's episodes when its options or checkpoint changed
+    (``"error"`` or ``"redo"``)."""
     if trajectories <= 0:
         raise NbpError("--trajectories must be positive")
     out.mkdir(parents=True, exist_ok=True)
@@ -136,6 +181,7 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
         from nbp.policies.registry import make_policy
 
         make_policy(name, **policy_kwargs.get(name, {}))
+    _check_fingerprints(out, policies, policy_kwargs, on_change)
     tasks = [Task(str(p), scene_key(p, root), pol, k, seed) for p in scenes for k in range(trajectories)
              for pol in policies]
     names = [t.scene_name for t in tasks]
