@@ -162,9 +162,11 @@ def cmd_evaluate(args) -> int:
         if {k: v for k, v in old.items() if k not in volatile} != {k: v for k, v in run_config.items()
                                                                    if k not in volatile}:
             raise NbpError(f"{out} holds results of a different configuration; choose another --out")
+        # A learned policy's checkpoint is checked by content in evaluate() (policies.json); a folder
+        # written before that file existed has only the checkpoint's path to go by.
         learned = [p for p in policies if p.startswith("nbp")]
-        if learned and old.get("checkpoint") not in (None, args.checkpoint) and old.get("policies") and \
-                any(p in old["policies"] for p in learned):
+        if not (out / "policies.json").exists() and learned and old.get("checkpoint") not in (None, args.checkpoint) \
+                and any(p in old.get("policies", []) for p in learned):
             raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint {old['checkpoint']}; "
                            "choose another --out")
         run_config["policies"] = list(dict.fromkeys(old.get("policies", []) + policies))
