@@ -38,12 +38,6 @@ def register(subparsers) -> None:
     p.set_defaults(handler=run_train)
 
 
-def _train_overrides(tcfg, items: list[str]):
-    from nbp.model.config import replace
-
-    return replace(tcfg, **_parse_train_set(tcfg, items))
-
-
 def _parse_train_set(tcfg, items: list[str]) -> dict:
     """``--train-set KEY=VALUE`` items as a dict of typed settings."""
     changes = {}
@@ -73,7 +67,8 @@ def run_train(args) -> int:
         tcfg = replace(tcfg, workers=args.workers)
     if args.iterations is not None:
         tcfg = replace(tcfg, iterations=args.iterations)
-    tcfg = _train_overrides(tcfg, args.train_set)
+    train_set = _parse_train_set(tcfg, args.train_set)
+    tcfg = replace(tcfg, **train_set)
     if args.resume and not (Path(args.out) / "state.json").exists():
         raise NbpError(f"nothing to resume in {args.out} (no state.json)")
     root = Path(args.scenes)
@@ -85,7 +80,7 @@ def run_train(args) -> int:
     if not scenes and not args.resume:
         raise NbpError(f"no training scenes under {level_root}")
     changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers)) if v is not None}
-    changes.update(_parse_train_set(tcfg, args.train_set))
+    changes.update(train_set)
     state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume, device=args.device,
                   progress=not args.no_progress, resume_changes=changes if args.resume else None)
     print(f"iteration {state['iteration'] - 1} done; best validation loss {state['best_val']}; run folder {args.out}")

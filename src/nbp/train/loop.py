@@ -53,6 +53,11 @@ STEP_COLUMNS = ["iteration", "epoch", "opt_step", "loss", "mse", "bce", "lr"]
 RESUME_CHANGEABLE = {"iterations", "early_stop_patience", "workers", "threads", "save_every"}
 
 
+def _trained_settings(model_config: dict) -> dict:
+    """A model config dict without the settings used only when deciding (they may change on resume)."""
+    return {k: v for k, v in model_config.items() if k not in ModelConfig.INFERENCE_ONLY}
+
+
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=1))
@@ -179,10 +184,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     out.mkdir(parents=True, exist_ok=True)
     if resume:
         saved = json.loads((out / "config.json").read_text())
-        def trained(d: dict) -> dict:
-            return {k: v for k, v in d.items() if k not in ModelConfig.INFERENCE_ONLY}
-
-        if trained(saved["model"]) != trained(config["model"]):
+        if _trained_settings(saved["model"]) != _trained_settings(config["model"]):
             raise NbpError(f"{out} was started with another model config (preset {saved['model'].get('preset')})")
         config = saved
         tcfg = TrainConfig.from_dict(saved["train"])
