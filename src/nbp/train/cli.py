@@ -63,12 +63,10 @@ def run_train(args) -> int:
     from nbp.train.loop import train
 
     mcfg, tcfg = preset(args.preset)
-    if args.workers is not None:
-        tcfg = replace(tcfg, workers=args.workers)
-    if args.iterations is not None:
-        tcfg = replace(tcfg, iterations=args.iterations)
-    train_set = _parse_train_set(tcfg, args.train_set)
-    tcfg = replace(tcfg, **train_set)
+    # The settings given on the command line: they shape a new run, or change a resumed one.
+    changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers)) if v is not None}
+    changes.update(_parse_train_set(tcfg, args.train_set))
+    tcfg = replace(tcfg, **changes)
     if args.resume and not (Path(args.out) / "state.json").exists():
         raise NbpError(f"nothing to resume in {args.out} (no state.json)")
     root = Path(args.scenes)
@@ -79,8 +77,6 @@ def run_train(args) -> int:
         scenes = scenes[: args.max_scenes]
     if not scenes and not args.resume:
         raise NbpError(f"no training scenes under {level_root}")
-    changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers)) if v is not None}
-    changes.update(train_set)
     state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume, device=args.device,
                   progress=not args.no_progress, resume_changes=changes if args.resume else None)
     print(f"iteration {state['iteration'] - 1} done; best validation loss {state['best_val']}; run folder {args.out}")
