@@ -8,7 +8,7 @@ from nbp.errors import NbpError
 from nbp.mapping.projection import encode_inputs, window_centres, window_index
 from nbp.model import ModelConfig, NbpNet, UncertaintyLoss, load_checkpoint, preset, save_checkpoint
 from nbp.model.config import replace
-from nbp.model.planning import clear_segments, map_graph, plan_boltzmann, plan_greedy, window_lattice
+from nbp.model.planning import clear_segments, map_graph, path_is_clear, plan_boltzmann, plan_greedy, window_lattice
 
 
 def _tiny():
@@ -184,6 +184,8 @@ def test_planning_goes_around_an_obstacle():
             ij = window_index(a + t * (b - a), np.zeros(2), extent, 40)
             assert not blocked[ij[0], ij[1]]
     assert plan.positions[:, 1].max() >= 6.0  # went through the gap
+    assert path_is_clear(~blocked, np.zeros(2), extent, plan.positions)
+    assert not path_is_clear(~blocked, np.zeros(2), extent, np.array([[0.0, 0.0], [6.0, 0.0]]))
     assert len(plan.positions) - 1 > 4  # longer than the straight line
     # A move found blocked is avoided on the next plan.
     first = (lat.node_of(plan.positions[0]), lat.node_of(plan.positions[1]))

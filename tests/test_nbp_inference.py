@@ -9,7 +9,7 @@ from torch import nn
 
 from nbp.errors import NbpError
 from nbp.eval.episode import run_episode
-from nbp.mapping.projection import window_index
+from nbp.mapping.projection import window_centres, window_index
 from nbp.model import NbpNet, preset, save_checkpoint
 from nbp.model.planning import calibrate_threshold, map_graph, node_values, plan_greedy, window_lattice
 from nbp.policies.nbp import NBPPolicy, validation_threshold
@@ -49,6 +49,39 @@ def test_greedy_goal_skips_excluded_points_and_falls_back():
     # Everything excluded: the exclusion is dropped rather than leaving no goal.
     plan = plan_greedy(lat, graph, value, extent, exclude=np.ones(len(lat.xz), dtype=bool))
     assert np.allclose(plan.positions[-1], best)
+
+
+def test_risk_weighted_planning_prefers_likely_free_paths_and_goals():
+    extent, step = 20.0, 1.5
+    lat = window_lattice(np.zeros(2), step, extent)
+    c = window_centres(np.zeros(2), extent, 40)
+    risk = np.zeros((40, 40))
+    # A doubtful band (probability 0.8 of a wall) across x = 3 m, open (0.05) far north.
+    risk[(np.abs(c[..., 0] - 3.0) < 0.5) & (c[..., 1] < 6.0)] = 0.8
+    risk[(np.abs(c[..., 0] - 3.0) < 0.5) & (c[..., 1] >= 6.0)] = 0.05
+    clear = np.ones((40, 40), dtype=bool)
+    value = np.zeros((8, 10, 10), dtype=np.float32)
+    far, near = np.array([6.0, 0.0]), np.array([-4.5, 0.0])
+    for p, v in ((far, 10.0), (near, 5.0)):
+        ij = window_index(p, np.zeros(2), extent, 10)
+        value[1, ij[0], ij[1]] = v
+    graph = map_graph(lat, clear, extent, risk=risk)
+    # The lattice column x = 3 m lies inside the band: the two moves onto it and off it each cross it.
+    # 10 x P(reach) = 10 x 0.2^2 straight, 10 x 0.95^2 around (> 5).
+    def cell(p):
+        return tuple(window_index(p, np.zeros(2), extent, 10))
+
+    plan = plan_greedy(lat, graph, value, extent, reach_weighted=True)
+    assert cell(plan.positions[-1]) == cell(far)
+    assert plan.positions[:, 1].max() >= 6.0  # went around through the likely-free gap, not straight
+    assert plan.goal_value == pytest.approx(10.0 * 0.95**2, rel=0.03)  # ~20 m of path cost 2 % more
+    # A doubtful gap too (0.8 everywhere on the band): 10 x 0.2^2 < 5, the sure goal wins.
+    risk[np.abs(c[..., 0] - 3.0) < 0.5] = 0.8
+    plan = plan_greedy(lat, map_graph(lat, clear, extent, risk=risk), value, extent, reach_weighted=True)
+    assert cell(plan.positions[-1]) == cell(near)
+    # Unweighted, the same graph sends the agent to the larger value.
+    plan = plan_greedy(lat, map_graph(lat, clear, extent, risk=risk), value, extent)
+    assert cell(plan.positions[-1]) == cell(far)
 
 
 def _tiny_memory(root, model, n=6, seed=0):

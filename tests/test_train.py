@@ -134,6 +134,65 @@ def test_bf16_autocast_training_pass_matches_float32():
     assert losses[1] == pytest.approx(losses[0], rel=0.05)
 
 
+def test_obstacle_focus_weights_only_unseen_cells_near_the_agent():
+    import torch.nn.functional as F
+
+    from nbp.model import UncertaintyLoss
+    from nbp.train.loop import obstacle_weights
+
+    mcfg, tcfg = preset("tiny")  # 32 x 32 cells over 20 m
+    x = torch.zeros(2, mcfg.in_channels, mcfg.input_size, mcfg.input_size)
+    x[0, 1, 16, 16] = 3.0  # an observed point at the agent's cell of sample 0
+    x[:, mcfg.n_slices] = 1.0  # visit counts are not observations
+    assert obstacle_weights(x, mcfg, tcfg) is None  # focus 1: plain BCE
+    w = obstacle_weights(x, mcfg, replace(tcfg, obstacle_focus=4.0, obstacle_focus_radius=5.0))
+    assert w.shape == (2, 32, 32)
+    assert w[0, 16, 16] == 1.0 and w[1, 16, 16] == 4.0  # seen vs unseen, at the centre
+    assert w[1, 16, 23] == 4.0 and w[1, 16, 24] == 1.0  # 4.7 m vs 5.3 m from the agent (0.625 m cells)
+    assert w[1, 0, 0] == 1.0
+    with pytest.raises(NbpError, match="obstacle_focus"):
+        replace(tcfg, obstacle_focus=0.0)
+    # The weighted BCE is the weighted mean; weights of 1 give the plain one.
+    logits, target = torch.randn(2, 1, 32, 32), (torch.rand(2, 32, 32) < 0.5).float()
+    v = torch.zeros(2, mcfg.n_headings, mcfg.value_size, mcfg.value_size)
+    loss = UncertaintyLoss()
+    plain = loss(v, logits, v, v > 1, target)[1]["bce"]
+    assert loss(v, logits, v, v > 1, target, torch.ones(2, 32, 32))[1]["bce"] == pytest.approx(plain, rel=1e-6)
+    per_cell = F.binary_cross_entropy_with_logits(logits[:, 0], target, reduction="none")
+    expect = float((per_cell * w).sum() / w.sum())
+    assert loss(v, logits, v, v > 1, target, w)[1]["bce"] == pytest.approx(expect, rel=1e-5)
+
+
+def test_training_can_start_from_a_checkpoint(tmp_path, tiny_scenes):
+    from nbp.model import NbpNet, UncertaintyLoss, save_checkpoint
+    from nbp.model.checkpoint import load_checkpoint
+    from nbp.train.loop import train
+
+    sim = sim_preset("tiny")
+    mcfg, tcfg = _tiny_cfg(iterations=1)
+    torch.manual_seed(123)
+    init, init_loss = NbpNet(mcfg), UncertaintyLoss()
+    with torch.no_grad():
+        init_loss.log_sigma1.fill_(0.5)
+    save_checkpoint(tmp_path / "init.pt", init, init_loss)
+    # A bad path is a one-line error and leaves no run behind.
+    with pytest.raises(NbpError, match="missing.pt"):
+        train(tiny_scenes, tmp_path / "bad", mcfg, replace(tcfg, init_checkpoint=str(tmp_path / "missing.pt")),
+              sim, device="cpu", progress=False, max_iterations=0)
+    assert not (tmp_path / "bad").exists()
+    other = replace(mcfg, channels=(4, 8, 8))
+    with pytest.raises(NbpError):
+        train(tiny_scenes, tmp_path / "bad2", other, replace(tcfg, init_checkpoint=str(tmp_path / "init.pt")),
+              sim, device="cpu", progress=False, max_iterations=0)
+    run = tmp_path / "run"
+    train(tiny_scenes, run, mcfg, replace(tcfg, init_checkpoint=str(tmp_path / "init.pt")), sim, device="cpu",
+          progress=False, max_iterations=0)
+    start, payload = load_checkpoint(run / "model_iter0.pt", device="cpu")
+    for a, b in zip(start.state_dict().values(), init.state_dict().values()):
+        assert torch.equal(a, b)
+    assert float(payload["loss_state"]["log_sigma1"]) == pytest.approx(0.5)
+
+
 def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_scenes, monkeypatch):
     from nbp.model.loss import UncertaintyLoss
     from nbp.train.loop import train
@@ -228,7 +287,9 @@ def test_nbp_policies_run_an_episode_and_decide_fast_enough(tmp_path):
     mcfg = preset("tiny")[0]
     ckpt = tmp_path / "m.pt"
     save_checkpoint(ckpt, NbpNet(mcfg))
-    for name, kw in (("nbp", {}), ("nbp", {"redecide_every_step": True}), ("nbp-oracle-obstacles", {})):
+    for name, kw in (("nbp", {}), ("nbp", {"redecide_every_step": True}), ("nbp", {"replan_on_sight": True}),
+                     ("nbp", {"reach_weighting": True}), ("nbp-oracle-obstacles", {}),
+                     ("nbp-oracle-no-false-free", {}), ("nbp-oracle-no-missed-free", {})):
         policy = make_policy(name, checkpoint=str(ckpt), device="cpu", **kw)
         env = ExplorationEnv(scene, sim)
         res = run_episode(env, policy, scene.start_poses(1, 0)[0], seed=0, completeness_metrics=False)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from nbp import __version__
 from nbp.errors import NbpError
+from nbp.policies.registry import policy_names
 
 
 def _sim_config(args):
@@ -203,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run one episode and write trajectory.json, coverage.csv, "
                        "reconstruction.ply and topdown.png into --out.")
     p.add_argument("--scene", required=True, help="mesh file (OBJ/PLY/GLB/STL/OFF) or scene folder")
-    p.add_argument("--policy", default="fbe", help="random, fbe, nbp, nbp-oracle-obstacles [default: fbe]")
+    p.add_argument("--policy", default="fbe", help=f"{', '.join(policy_names())} [default: fbe]")
     p.add_argument("--seed", type=int, default=0, help="seed of the start pose and the policy [default: 0]")
     p.add_argument("--start-index", type=int, default=0, help="which of the seed's start poses [default: 0]")
     p.add_argument("--out", required=True, help="output folder")
@@ -217,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "rows and a summary table (mean ± std). Resumable: finished episodes are kept.")
     p.add_argument("--scenes", required=True, help="a scene, or a folder of scenes / a generated dataset")
     p.add_argument("--split", default=None, help="only scenes of this split (train/test) of a dataset")
-    p.add_argument("--policies", default="random,fbe", help="comma-separated names [default: random,fbe]")
+    p.add_argument("--policies", default="random,fbe",
+                   help=f"comma-separated names of {', '.join(policy_names())} [default: random,fbe]")
     p.add_argument("--trajectories", type=int, default=5, help="start poses per scene [default: 5]")
     p.add_argument("--seed", type=int, default=0, help="seed of the start poses [default: 0]")
     p.add_argument("--out", required=True, help="results folder")

@@ -161,6 +161,14 @@ class TrainConfig:
     # CUDA and on CPUs with native bf16 matrix units (Intel AMX), float32 elsewhere (there bf16 is
     # emulated and slower). Validation, calibration and inference always run in float32.
     autocast: str = "auto"
+    # Weights (and loss weights) to start from instead of random ones: a checkpoint of the same
+    # model config, e.g. the shipped one, to fine-tune. None = train from scratch (the paper).
+    init_checkpoint: str | None = None
+    # Weight of the obstacle BCE on the cells that matter when planning: no observed point in the
+    # input and within obstacle_focus_radius metres of the agent (1 = plain BCE over every cell, the
+    # paper). Elsewhere the weight is 1; the BCE is the weighted mean.
+    obstacle_focus: float = 1.0
+    obstacle_focus_radius: float = 12.0
     seed: int = 0
 
     def __post_init__(self):
@@ -170,6 +178,8 @@ class TrainConfig:
             raise NbpError("train: heading_random must be in [0, 1]")
         if self.beta <= 0:
             raise NbpError("train: beta must be positive")
+        if self.obstacle_focus <= 0 or self.obstacle_focus_radius < 0:
+            raise NbpError("train: obstacle_focus must be positive and obstacle_focus_radius >= 0")
         if self.autocast not in ("auto", "bf16", "off"):
             raise NbpError(f"train: autocast must be 'auto', 'bf16' or 'off', got {self.autocast!r}")
 

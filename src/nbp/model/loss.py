@@ -18,7 +18,8 @@ class UncertaintyLoss(nn.Module):
     Shapes: ``value`` / ``value_target`` / ``value_mask`` ``(B, N_c, V, V)`` (mask bool or 0/1),
     ``obstacle_logits`` / ``obstacle_target`` ``(B, 1, O, O)`` or ``(B, O, O)`` (target 0/1).
     Returns ``(total, parts)`` where ``parts`` holds detached floats ``mse``, ``bce``,
-    ``sigma1``, ``sigma2``. A batch without any value label contributes MSE 0.
+    ``sigma1``, ``sigma2``. A batch without any value label contributes MSE 0. ``obstacle_weight``
+    (optional, shaped like the obstacle target): per-cell weights, the BCE is then their weighted mean.
     """
 
     def __init__(self):
@@ -26,12 +27,17 @@ class UncertaintyLoss(nn.Module):
         self.log_sigma1 = nn.Parameter(torch.zeros(()))
         self.log_sigma2 = nn.Parameter(torch.zeros(()))
 
-    def forward(self, value, obstacle_logits, value_target, value_mask, obstacle_target):
+    def forward(self, value, obstacle_logits, value_target, value_mask, obstacle_target, obstacle_weight=None):
         mask = value_mask.to(value.dtype)
         n = mask.sum()
         mse = ((value - value_target) ** 2 * mask).sum() / n.clamp(min=1.0)
         logits = obstacle_logits.reshape(obstacle_target.shape)
-        bce = F.binary_cross_entropy_with_logits(logits, obstacle_target.to(logits.dtype))
+        if obstacle_weight is None:
+            bce = F.binary_cross_entropy_with_logits(logits, obstacle_target.to(logits.dtype))
+        else:
+            w = obstacle_weight.reshape(obstacle_target.shape).to(logits.dtype)
+            bce = (F.binary_cross_entropy_with_logits(logits, obstacle_target.to(logits.dtype), reduction="none")
+                   * w).sum() / w.sum().clamp(min=1e-12)
         s1, s2 = self.log_sigma1, self.log_sigma2
         total = 0.5 * torch.exp(-2 * s1) * mse + torch.exp(-2 * s2) * bce + s1 + s2
         parts = {"mse": float(mse.detach()), "bce": float(bce.detach()), "sigma1": float(torch.exp(s1).detach()),

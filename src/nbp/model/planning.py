@@ -38,9 +38,24 @@ def window_lattice(center_xz: np.ndarray, step: float, extent: float) -> Lattice
     return Lattice(center_xz, step, half)
 
 
-def map_graph(lat: Lattice, clear: np.ndarray, extent: float, blocked_edges: set | None = None):
-    """Graph of moves whose segment crosses only ``clear`` cells of a window map ``(O, O)`` bool."""
-    return lat.graph(clear, window_frame(lat.origin, extent, clear.shape[0]), blocked_edges)
+def map_graph(lat: Lattice, clear: np.ndarray, extent: float, blocked_edges: set | None = None,
+              risk: np.ndarray | None = None):
+    """Graph of moves whose segment crosses only ``clear`` cells of a window map ``(O, O)`` bool.
+
+    ``risk`` (``(O, O)`` float in [0, 1), optional): each cell's probability of being blocked. The
+    edge weight is then ``-log(1 - the largest risk on the segment)`` (+ ``RISK_LENGTH_WEIGHT`` per
+    metre, so that among risk-free paths the shortest wins): a shortest path is the path most
+    likely to be free, and ``exp(-distance)`` about its probability (see :func:`plan_greedy`)."""
+    frame = window_frame(lat.origin, extent, clear.shape[0])
+    if risk is None:
+        return lat.graph(clear, frame, blocked_edges)
+    cost = -np.log1p(-np.clip(np.asarray(risk, dtype=np.float64), 0.0, 0.999))
+    return lat.graph(clear, frame, blocked_edges, cell_cost=cost, length_weight=RISK_LENGTH_WEIGHT)
+
+
+#: Metres are worth this little in a risk-weighted graph (:func:`map_graph`): 20 m cost a factor of
+#: exp(-0.02) = 0.98 on a goal's probability of being reached.
+RISK_LENGTH_WEIGHT = 1e-3
 
 
 def freespace_graph(lat: Lattice, free):
@@ -48,18 +63,30 @@ def freespace_graph(lat: Lattice, free):
     return lat.graph(free.reachable, free.frame)
 
 
-def clear_segments(clear: np.ndarray, center_xz: np.ndarray, extent: float, a: np.ndarray, b: np.ndarray) -> None:
-    """Mark the cells of a window map on the segments ``a[i] -> b[i]`` (``(S, 2)`` world) clear, in place."""
-    size = clear.shape[0]
+def _segment_cells(center_xz: np.ndarray, extent: float, size: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(n, 2)`` indices of the window-map cells on the segments ``a[i] -> b[i]`` (``(S, 2)`` world)."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
     if not len(a):
-        return
+        return np.zeros((0, 2), dtype=np.int64)
     k = int(np.ceil(np.max(np.linalg.norm(b - a, axis=1), initial=0.0) / (0.5 * extent / size))) + 1
     t = np.linspace(0.0, 1.0, k)[None, :, None]
     idx = window_index(a[:, None] + t * (b - a)[:, None], center_xz, extent, size).reshape(-1, 2)
-    idx = idx[(idx >= 0).all(axis=1) & (idx < size).all(axis=1)]
+    return idx[(idx >= 0).all(axis=1) & (idx < size).all(axis=1)]
+
+
+def clear_segments(clear: np.ndarray, center_xz: np.ndarray, extent: float, a: np.ndarray, b: np.ndarray) -> None:
+    """Mark the cells of a window map on the segments ``a[i] -> b[i]`` (``(S, 2)`` world) clear, in place."""
+    idx = _segment_cells(center_xz, extent, clear.shape[0], a, b)
     clear[idx[:, 0], idx[:, 1]] = True
+
+
+def path_is_clear(clear: np.ndarray, center_xz: np.ndarray, extent: float, positions: np.ndarray) -> bool:
+    """Whether the polyline ``positions`` ``(m, 2)`` world crosses only ``clear`` cells of a window map
+    (the parts outside the window are not checked)."""
+    positions = np.asarray(positions, dtype=np.float64)
+    idx = _segment_cells(center_xz, extent, clear.shape[0], positions[:-1], positions[1:])
+    return bool(clear[idx[:, 0], idx[:, 1]].all())
 
 
 def node_values(lat: Lattice, value: np.ndarray, extent: float) -> np.ndarray:
@@ -87,25 +114,32 @@ def _softmax_sample(logits: np.ndarray, rng: np.random.Generator) -> int:
     return int(rng.choice(len(p), p=p))
 
 
-def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int]:
+def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     source = lat.node_of(lat.origin)
     dist, pred = shortest_paths(graph, source)
     ok = np.isfinite(dist)
     ok[source] = False
-    return ok, pred, source
+    return ok, pred, source, dist
 
 
 def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
-                penalty: np.ndarray | None = None, exclude: np.ndarray | None = None) -> Plan:
+                penalty: np.ndarray | None = None, exclude: np.ndarray | None = None,
+                reach_weighted: bool = False) -> Plan:
     """Inference: goal = reachable point and heading of maximum ``value`` ``(N_c, V, V)`` (minus
     ``penalty`` ``(V, V)`` if given); every point of the path gets its best heading.
+
+    ``reach_weighted``: the graph is a risk graph (:func:`map_graph` with ``risk``) and a goal's
+    value (its positive part) is multiplied by its probability of being reached, ``exp(-distance)``,
+    before the penalty: the expected gain of going there when a predicted-free cell may be a wall.
 
     ``exclude``: ``(n_nodes,)`` bool, points not to take as a goal (e.g. already visited: the
     value map is relative to the current pose, so without it two neighbours can each rate the
     other best and the agent shuttles between them); ignored when it excludes every reachable point."""
-    ok, pred, source = _reachable(lat, graph)
+    ok, pred, source, dist = _reachable(lat, graph)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)
+    if reach_weighted:
+        score = np.maximum(score, 0.0) * np.exp(-np.where(ok, dist, np.inf))
     if penalty is not None:
         score = score - node_values(lat, penalty[None], extent)[:, 0]
     if not ok.any():
@@ -125,7 +159,7 @@ def plan_boltzmann(lat: Lattice, graph, value: np.ndarray, extent: float, beta: 
                    rng: np.random.Generator, current_heading: int = 0) -> Plan:
     """Training: goal (point, heading) drawn by Boltzmann exploration (Eq. 1) over reachable
     points; intermediate headings from the value map (uniform with probability ``heading_random``)."""
-    ok, pred, source = _reachable(lat, graph)
+    ok, pred, source, _ = _reachable(lat, graph)
     vals = node_values(lat, value, extent)
     n_c = vals.shape[1]
     if not ok.any():

@@ -19,7 +19,9 @@ only its first move is taken (Table 10). A move that turns out blocked halts the
 decision is taken.
 
 ``nbp-oracle-obstacles`` plans on the ground-truth free space instead of the predicted map (it is
-a declared oracle: the runner hands it the scene).
+a declared oracle: the runner hands it the scene). Two diagnostic oracles split what the predicted
+map costs: ``nbp-oracle-no-false-free`` removes the cells it wrongly calls clear,
+``nbp-oracle-no-missed-free`` adds the truly free cells it misses.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ from nbp.errors import NbpError
 from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_index
 from nbp.model.checkpoint import default_device, load_checkpoint
-from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, plan_greedy,
-                                window_frame, window_lattice)
+from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, path_is_clear,
+                                plan_greedy, window_frame, window_lattice)
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.sim.motion import MOVES, move_between
 
@@ -57,10 +59,15 @@ class NBPPolicy(Policy):
     ``avoid_visited``: never take an already visited lattice point as the goal (while another
     reachable one exists); ``calibration_memory``: a replay-memory folder (``<run>/memory``) whose
     validation samples set the obstacle threshold (:func:`validation_threshold`, max IoU of the
-    clear cells), unless ``obstacle_threshold`` is given.
+    clear cells), unless ``obstacle_threshold`` is given. ``reach_weighting``: plan on the
+    predicted probabilities instead of a thresholded map: every cell of probability <=
+    ``risk_threshold`` may be crossed, an edge costs ``-log(1 - its largest probability)`` (0 on
+    cells known to be free), and a goal's value is weighted by its probability of being reached
+    (:func:`nbp.model.planning.plan_greedy`). ``replan_on_sight``: decide again as soon as the
+    observations show the rest of the current path blocked (not only when a move is refused).
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
-    ``path_moves`` (planned moves, summed), ``visited_goal`` (goals on visited points)."""
+    ``path_moves`` (planned moves, summed), ``visited_goal`` (goals on visited points), ``replans_on_sight``."""
 
     name = "nbp"
     oracle = False
@@ -69,7 +76,8 @@ class NBPPolicy(Policy):
                  redecide_every_step: bool = False, observed_penalty: float | None = None,
                  obstacle_threshold: float | None = None, device: str | None = None, model=None,
                  observed_free: bool = True, max_frame_points: int = 16000, avoid_visited: bool = True,
-                 calibration_memory: str | Path | None = None):
+                 calibration_memory: str | Path | None = None, reach_weighting: bool = False,
+                 risk_threshold: float = 0.9, replan_on_sight: bool = False):
         meta: dict = {}
         model_given = model is not None
         if model is None:
@@ -86,6 +94,9 @@ class NBPPolicy(Policy):
         self.max_frame_points = int(max_frame_points)
         self.penalty = self.cfg.observed_penalty if observed_penalty is None else float(observed_penalty)
         self.avoid_visited = bool(avoid_visited)
+        self.reach_weighting = bool(reach_weighting)
+        self.risk_threshold = float(risk_threshold)
+        self.replan_on_sight = bool(replan_on_sight)
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
         elif calibration_memory is not None:
@@ -120,7 +131,7 @@ class NBPPolicy(Policy):
         self.expected: np.ndarray | None = None  # where the last move should have taken us
         self.last_value = self.last_obstacle = None
         self.visited: set[tuple[int, int]] = set()  # lattice points stood on, in move_step units
-        self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0}
+        self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0, "replans_on_sight": 0}
         self.occupancy = OccupancyGrid(np.array([context.start.x, context.start.z]), context.start.y,
                                        below=agent.body_below, above=agent.body_above) if self.observed_free else None
 
@@ -143,6 +154,13 @@ class NBPPolicy(Policy):
                                       or not np.allclose(self.plan.positions[self.k - 1], here, atol=1e-3)):
             self.plan = None
         allowed = np.asarray(info.get("allowed_moves", np.ones(len(MOVES), dtype=bool)), dtype=bool)
+        if self.plan is not None and self.replan_on_sight:
+            # What the camera saw since the decision blocks the rest of the path: decide again now
+            # rather than walk up to the wall.
+            seen, _ = self._clear_map(pose, here, np.zeros((self.cfg.obstacle_size,) * 2, np.float32), allowed)
+            if not path_is_clear(seen, here, self.cfg.extent, self.plan.positions[self.k - 1:]):
+                self.plan = None
+                self.stats["replans_on_sight"] += 1
         for attempt in range(2):
             if self.plan is None:
                 self.plan = self._decide(pose, allowed)
@@ -179,18 +197,22 @@ class NBPPolicy(Policy):
         self.last_value, self.last_obstacle = v[0].float().cpu().numpy(), o[0].float().cpu().numpy()
         return self.last_value, self.last_obstacle
 
-    def _clear_map(self, pose, here: np.ndarray, prob: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    def _clear_map(self, pose, here: np.ndarray, prob: np.ndarray, allowed: np.ndarray,
+                   threshold: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(clear, known)`` ``(O, O)`` bool: where planning may go (predicted probability <=
+        ``threshold``, default the policy's, or known free), and where the agent knows the floor is
+        free (rays crossed the cell at body height, it walked there, the bump sensor allows it)."""
         cfg, size = self.cfg, prob.shape[0]
-        clear = prob <= self.threshold
+        clear = prob <= (self.threshold if threshold is None else threshold)
+        known = np.zeros((size, size), dtype=bool)
         if self.occupancy is not None:  # cells the rays crossed at body height
             from nbp.mapping.projection import window_centres
 
             occ = self.occupancy
             idx = occ.frame.to_index(window_centres(here, cfg.extent, size))
             inside = occ.frame.inside(idx)
-            seen_free = np.zeros((size, size), dtype=bool)
-            seen_free[inside] = occ.state[idx[inside][:, 0], idx[inside][:, 1]] == FREE
-            clear |= seen_free
+            known[inside] = occ.state[idx[inside][:, 0], idx[inside][:, 1]] == FREE
+        clear |= known
         pts = self._observed_points()
         if len(pts):
             band = (pts[:, 1] >= pose.y - self.agent.body_below) & (pts[:, 1] <= pose.y + self.agent.body_above)
@@ -203,13 +225,14 @@ class NBPPolicy(Policy):
                 yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
                 hit = ndimage.binary_dilation(hit, structure=(yy**2 + xx**2) <= r * r)
             clear &= ~hit
+            known &= ~hit
         traj = np.array(self.trajectory)
         if len(traj) > 1:
-            clear_segments(clear, here, cfg.extent, traj[:-1], traj[1:])
+            clear_segments(known, here, cfg.extent, traj[:-1], traj[1:])
         ok = [m for m in range(1, len(MOVES)) if allowed[m]]
-        clear_segments(clear, here, cfg.extent, np.repeat(here[None], len(ok) + 1, 0),
+        clear_segments(known, here, cfg.extent, np.repeat(here[None], len(ok) + 1, 0),
                        np.array([here] + [here + MOVES[m] * self.step for m in ok]))
-        return clear
+        return clear | known, known
 
     def _observed_points(self) -> np.ndarray:
         if self.voxels is not None:
@@ -230,8 +253,12 @@ class NBPPolicy(Policy):
         return out
 
     def _graph(self, lat, pose, here, prob, allowed):
-        clear = self._clear_map(pose, here, prob, allowed)
-        return map_graph(lat, clear, self.cfg.extent, self._blocked_edges(lat, allowed, here))
+        blocked = self._blocked_edges(lat, allowed, here)
+        if not self.reach_weighting:
+            clear, _ = self._clear_map(pose, here, prob, allowed)
+            return map_graph(lat, clear, self.cfg.extent, blocked)
+        clear, known = self._clear_map(pose, here, prob, allowed, self.risk_threshold)
+        return map_graph(lat, clear, self.cfg.extent, blocked, risk=np.where(known, 0.0, prob))
 
     def _penalty(self, here: np.ndarray) -> np.ndarray | None:
         if self.penalty <= 0:
@@ -253,7 +280,8 @@ class NBPPolicy(Policy):
         exclude = None
         if self.avoid_visited:
             exclude = np.fromiter((self._key(p) in self.visited for p in lat.xz), dtype=bool, count=len(lat.xz))
-        plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, self._penalty(here), exclude)
+        plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, self._penalty(here), exclude,
+                           reach_weighted=self.reach_weighting and not self.oracle)
         st = self.stats
         st["decisions"] += 1
         st["no_path"] += int(plan.reachable == 0)
@@ -270,10 +298,48 @@ class NBPOracleObstaclesPolicy(NBPPolicy):
     oracle = True
 
     def _graph(self, lat, pose, here, prob, allowed):
+        return freespace_graph(lat, self._scene().free)
+
+    def _scene(self):
         scene = getattr(self.context, "scene", None)
         if scene is None:
-            raise NbpError("nbp-oracle-obstacles needs the scene (it is an oracle policy)")
-        return freespace_graph(lat, scene.free)
+            raise NbpError(f"{self.name} needs the scene (it is an oracle policy)")
+        return scene
+
+    def _true_free(self, here: np.ndarray, size: int) -> np.ndarray:
+        """``(size, size)`` bool: the ground-truth free cells of the window around ``here``."""
+        from nbp.mapping.projection import window_centres
+
+        free = self._scene().free
+        idx = free.frame.to_index(window_centres(here, self.cfg.extent, size))
+        inside = free.frame.inside(idx)
+        out = np.zeros((size, size), dtype=bool)
+        out[inside] = free.reachable[idx[inside][:, 0], idx[inside][:, 1]]
+        return out
+
+
+class NBPOracleNoFalseFreePolicy(NBPOracleObstaclesPolicy):
+    """Diagnostic oracle: NBP's own traversability map with the cells it wrongly calls clear removed
+    (clear AND truly free). What the predicted map's false free cells cost."""
+
+    name = "nbp-oracle-no-false-free"
+
+    def _graph(self, lat, pose, here, prob, allowed):
+        clear, _ = self._clear_map(pose, here, prob, allowed)
+        clear &= self._true_free(here, clear.shape[0])
+        return map_graph(lat, clear, self.cfg.extent, self._blocked_edges(lat, allowed, here))
+
+
+class NBPOracleNoMissedFreePolicy(NBPOracleObstaclesPolicy):
+    """Diagnostic oracle: NBP's own traversability map plus every truly free cell it misses
+    (clear OR truly free). What the predicted map's missed free cells cost."""
+
+    name = "nbp-oracle-no-missed-free"
+
+    def _graph(self, lat, pose, here, prob, allowed):
+        clear, _ = self._clear_map(pose, here, prob, allowed)
+        clear |= self._true_free(here, clear.shape[0])
+        return map_graph(lat, clear, self.cfg.extent, self._blocked_edges(lat, allowed, here))
 
 
 def validation_threshold(model, memory_root: str | Path, max_samples: int = 600, metric: str = "iou",
@@ -314,4 +380,5 @@ def validation_threshold(model, memory_root: str | Path, max_samples: int = 600,
     return calibrate_threshold(np.concatenate(probs), np.concatenate(labels), metric=metric)
 
 
-__all__ = ["NBPPolicy", "NBPOracleObstaclesPolicy", "validation_threshold", "window_frame"]
+__all__ = ["NBPPolicy", "NBPOracleObstaclesPolicy", "NBPOracleNoFalseFreePolicy", "NBPOracleNoMissedFreePolicy",
+           "validation_threshold", "window_frame"]

@@ -31,14 +31,17 @@ class Lattice:
         a = int(np.clip(np.round((xz[1] - self.origin[1]) / self.step) + self.half, 0, self.side - 1))
         return a * self.side + b
 
-    def graph(self, clear: np.ndarray, frame: GridFrame, blocked_edges: set | None = None) -> csr_matrix:
+    def graph(self, clear: np.ndarray, frame: GridFrame, blocked_edges: set | None = None,
+              cell_cost: np.ndarray | None = None, length_weight: float = 1.0) -> csr_matrix:
         """4-connected graph whose edges are the moves whose straight segment crosses only
-        ``clear`` cells (``(nz, nx)`` bool on ``frame``). Edge weights are metres."""
+        ``clear`` cells (``(nz, nx)`` bool on ``frame``). Edge weights are metres, or with
+        ``cell_cost`` (``(nz, nx)`` float >= 0 on ``frame``): ``length_weight x metres + the
+        largest cost of a cell the segment crosses``."""
         side = self.side
         ids = np.arange(side * side).reshape(side, side)
         n_samples = max(2, int(np.ceil(self.step / (0.5 * frame.cell))) + 1)
         t = np.linspace(0.0, 1.0, n_samples)
-        rows, cols = [], []
+        rows, cols, costs = [], [], []
         x_min, x_max, z_min, z_max = frame.extent()
         node_in = ((self.xz[:, 0] >= x_min) & (self.xz[:, 0] < x_max) & (self.xz[:, 1] >= z_min)
                    & (self.xz[:, 1] < z_max))
@@ -55,13 +58,17 @@ class Lattice:
             ok = ok_cell.all(axis=1)
             rows.append(a_ids[ok])
             cols.append(b_ids[ok])
+            if cell_cost is not None:
+                cost = np.zeros(inside.shape)
+                cost[inside] = cell_cost[idx[inside][:, 0], idx[inside][:, 1]]
+                costs.append(cost[ok].max(axis=1, initial=0.0))
         r = np.concatenate(rows)
         c = np.concatenate(cols)
+        w = np.full(len(r), self.step) if cell_cost is None else length_weight * self.step + np.concatenate(costs)
         if blocked_edges:
             keep = np.array([(int(i), int(j)) not in blocked_edges and (int(j), int(i)) not in blocked_edges
                              for i, j in zip(r, c)], dtype=bool)
-            r, c = r[keep], c[keep]
-        w = np.full(len(r), self.step)
+            r, c, w = r[keep], c[keep], w[keep]
         n = side * side
         return csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
 

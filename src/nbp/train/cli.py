@@ -32,6 +32,9 @@ def register(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=None, help="number of iterations N [default: the preset's]")
     p.add_argument("--max-scenes", type=int, default=None, help="use only the first N scenes")
     p.add_argument("--device", default=None, help="torch device for training [default: cuda if present, else cpu]")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="start from this checkpoint's weights (same preset and model sizes) instead of random "
+                        "ones, to fine-tune, e.g. the shipped src/nbp/checkpoints/nbp_cpu_simple.pt")
     p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a training setting, e.g. --train-set batch_size=16 --train-set epochs=2")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -64,7 +67,8 @@ def run_train(args) -> int:
 
     mcfg, tcfg = preset(args.preset)
     # The settings given on the command line: they shape a new run, or change a resumed one.
-    changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers)) if v is not None}
+    changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers),
+                                 ("init_checkpoint", args.init)) if v is not None}
     changes.update(_parse_train_set(tcfg, args.train_set))
     tcfg = replace(tcfg, **changes)
     if args.resume and not (Path(args.out) / "state.json").exists():

@@ -58,6 +58,17 @@ def _trained_settings(model_config: dict) -> dict:
     return {k: v for k, v in model_config.items() if k not in ModelConfig.INFERENCE_ONLY}
 
 
+def read_init_checkpoint(path: str | Path, mcfg: ModelConfig) -> tuple[dict, dict]:
+    """``(model state, loss state)`` of checkpoint ``path`` (``TrainConfig.init_checkpoint``); its
+    trained settings must be those of ``mcfg``, or a one-line error."""
+    from nbp.model.checkpoint import load_checkpoint
+
+    init, payload = load_checkpoint(path, preset=mcfg.preset, device="cpu")
+    if _trained_settings(init.cfg.to_dict()) != _trained_settings(mcfg.to_dict()):
+        raise NbpError(f"init checkpoint {path} was trained with another model config than this run's")
+    return init.state_dict(), payload.get("loss_state") or {}
+
+
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=1))
@@ -113,6 +124,22 @@ def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device) -> tuple[tor
     return x.to(device), vt.to(device), vm.to(device), ot.to(device)
 
 
+def obstacle_weights(x: torch.Tensor, cfg: ModelConfig, tcfg: TrainConfig | None) -> torch.Tensor | None:
+    """``(B, O, O)`` weights of the obstacle BCE (``TrainConfig.obstacle_focus``) for inputs ``x``
+    ``(B, K+1, S, S)``: ``obstacle_focus`` on cells with no observed point in any slice and within
+    ``obstacle_focus_radius`` m of the agent (the cells planning takes from the prediction), 1
+    elsewhere. ``None`` when the focus is 1 (plain BCE)."""
+    if tcfg is None or tcfg.obstacle_focus == 1.0:
+        return None
+    size = cfg.obstacle_size
+    unseen = (x[:, :cfg.n_slices].sum(dim=1, keepdim=True) == 0).float()
+    if unseen.shape[-1] != size:
+        unseen = torch.nn.functional.interpolate(unseen, size=(size, size), mode="nearest")
+    c = (torch.arange(size, device=x.device, dtype=torch.float32) + 0.5) * (cfg.extent / size) - 0.5 * cfg.extent
+    near = (c[:, None] ** 2 + c[None, :] ** 2) <= tcfg.obstacle_focus_radius ** 2
+    return 1.0 + (tcfg.obstacle_focus - 1.0) * unseen[:, 0] * near
+
+
 def use_bf16(setting: str, device: torch.device) -> bool:
     """Whether training passes run under bf16 autocast (``TrainConfig.autocast``)."""
     if setting != "auto":
@@ -127,8 +154,10 @@ def use_bf16(setting: str, device: torch.device) -> bool:
     return False
 
 
-def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConfig, batch: int, device) -> dict:
-    """Mean loss parts over a gathered set (eval mode); MSE averaged over labelled cells."""
+def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConfig, batch: int, device,
+             tcfg: TrainConfig | None = None) -> dict:
+    """Mean loss parts over a gathered set (eval mode); MSE averaged over labelled cells; the BCE
+    weighted as in training when ``tcfg`` is given (:func:`obstacle_weights`)."""
     model.eval()
     n = len(data["step"])
     tot = se = n_lab = bce = correct = cells = 0.0
@@ -137,7 +166,7 @@ def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConf
             idx = np.arange(a, min(n, a + batch))
             x, vt, vm, ot = to_batch(data, idx, cfg, device)
             v, o = model(x)
-            total, parts = loss_fn(v, o, vt, vm, ot)
+            total, parts = loss_fn(v, o, vt, vm, ot, obstacle_weights(x, cfg, tcfg))
             k = len(idx)
             tot += float(total) * k
             bce += parts["bce"] * k
@@ -181,6 +210,11 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         raise NbpError(f"{out} already holds a training run: pass --resume to continue it or choose another --out")
     if resume and not state_path.exists():
         raise NbpError(f"nothing to resume in {out} (no state.json)")
+    init_state = None  # read before anything is written: a bad path leaves no half-made run
+    if not (out / "train_state.pt").exists():
+        init_cfg = tcfg if not resume else TrainConfig.from_dict(json.loads((out / "config.json").read_text())["train"])
+        if init_cfg.init_checkpoint:
+            init_state = read_init_checkpoint(init_cfg.init_checkpoint, mcfg)
     out.mkdir(parents=True, exist_ok=True)
     if resume:
         saved = json.loads((out / "config.json").read_text())
@@ -225,6 +259,10 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     # train_state.pt is the one source of truth: weights, optimiser, scheduler and the loop's
     # position are replaced together (state.json is a readable copy written after it).
     ckpt_state = out / "train_state.pt"
+    if init_state is not None and not ckpt_state.exists():
+        model.load_state_dict(init_state[0])
+        if init_state[1]:
+            loss_fn.load_state_dict(init_state[1])
     if ckpt_state.exists():
         saved = torch.load(ckpt_state, map_location=device, weights_only=True)
         model.load_state_dict(saved["model"])
@@ -316,7 +354,8 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                         x, vt, vm, ot = to_batch(data, idx, mcfg, device)
                         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                             v, o = model(x)
-                        total, parts = loss_fn(v.float(), o.float(), vt, vm, ot)  # the loss in float32
+                        # the loss in float32
+                        total, parts = loss_fn(v.float(), o.float(), vt, vm, ot, obstacle_weights(x, mcfg, tcfg))
                         (total * (len(idx) / len(chunk))).backward()
                         w = len(idx) / len(chunk)
                         parts_sum["loss"] += float(total.detach()) * w
@@ -345,7 +384,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
 
         # ---- 3. validate, schedule, stop early -------------------------------------------------
         if state["phase"] == "validate":
-            val = evaluate(model, loss_fn, memory.gather(memory.val_rows()), mcfg, tcfg.batch_size, device)
+            val = evaluate(model, loss_fn, memory.gather(memory.val_rows()), mcfg, tcfg.batch_size, device, tcfg)
             sched.step(val["loss"])
             improved = state["best_val"] is None or val["loss"] < state["best_val"]
             meta = {"iteration": n, "val": val, "config": config["train"]}
