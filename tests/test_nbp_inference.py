@@ -84,6 +84,42 @@ def test_risk_weighted_planning_prefers_likely_free_paths_and_goals():
     assert cell(plan.positions[-1]) == cell(far)
 
 
+def test_approach_plan_heads_for_the_best_goal_out_of_reach():
+    from nbp.model.planning import plan_approach
+
+    extent, step = 20.0, 1.5
+    lat = window_lattice(np.zeros(2), step, extent)
+    c = window_centres(np.zeros(2), extent, 40)
+    clear = ~(np.abs(c[..., 0] - 3.0) < 0.5)  # a wall across x = 3 m, no gap in the window
+    graph = map_graph(lat, clear, extent)
+    value = np.zeros((8, 10, 10), dtype=np.float32)
+    behind, here_side = np.array([6.0, 0.0]), np.array([-4.5, 0.0])
+    for p, v in ((behind, 10.0), (here_side, 5.0)):
+        ij = window_index(p, np.zeros(2), extent, 10)
+        value[1, ij[0], ij[1]] = v
+    plan, goal = plan_approach(lat, graph, value, extent)
+    assert abs(lat.xz[goal][0] - behind[0]) <= 1.5 and lat.xz[goal][0] > 3.0  # the best goal: behind the wall
+    end = plan.positions[-1]
+    assert end[0] < 3.0 and np.linalg.norm(end - lat.xz[goal]) <= 4.5  # the nearest point this side of it
+    assert plan.headings[-1] == 0  # facing the goal (+x)
+    assert path_ok(plan, clear, extent)
+    # Approached from there once (the wall was seen): that point is not used again for a goal.
+    used = np.zeros(len(lat.xz), dtype=bool)
+    used[lat.node_of(end)] = True
+    again = plan_approach(lat, graph, value, extent, used_targets=used)
+    assert again is None or not np.allclose(again[0].positions[-1], end)
+    # A reachable goal within the margin of the best: no approach (plan_greedy takes it).
+    assert plan_approach(lat, graph, value, extent, margin=6.0) is None
+    # The best goal reachable: no approach either.
+    assert plan_approach(lat, map_graph(lat, np.ones((40, 40), dtype=bool), extent), value, extent) is None
+
+
+def path_ok(plan, clear, extent):
+    from nbp.model.planning import path_is_clear
+
+    return path_is_clear(clear, np.zeros(2), extent, plan.positions)
+
+
 def _tiny_memory(root, model, n=6, seed=0):
     """A replay memory folder with one shard whose samples are all validation rows."""
     cfg = model.cfg

@@ -288,7 +288,8 @@ def test_nbp_policies_run_an_episode_and_decide_fast_enough(tmp_path):
     ckpt = tmp_path / "m.pt"
     save_checkpoint(ckpt, NbpNet(mcfg))
     for name, kw in (("nbp", {}), ("nbp", {"redecide_every_step": True}), ("nbp", {"replan_on_sight": True}),
-                     ("nbp", {"reach_weighting": True}), ("nbp-oracle-obstacles", {}),
+                     ("nbp", {"reach_weighting": True}), ("nbp", {"approach_unreachable": True}),
+                     ("nbp-oracle-obstacles", {}),
                      ("nbp-oracle-no-false-free", {}), ("nbp-oracle-no-missed-free", {})):
         policy = make_policy(name, checkpoint=str(ckpt), device="cpu", **kw)
         env = ExplorationEnv(scene, sim)

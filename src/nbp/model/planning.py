@@ -155,6 +155,47 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
     return Plan(lat.xz[nodes], headings, float(score[goal]), int(ok.sum()))
 
 
+def plan_approach(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
+                  penalty: np.ndarray | None = None, candidates: np.ndarray | None = None,
+                  used_targets: np.ndarray | None = None, margin: float = 0.0, max_gap: float | None = None,
+                  seen_clear: np.ndarray | None = None) -> tuple[Plan, int] | None:
+    """Inference, when the best goals are out of reach on the planning map: a path to the reachable
+    point nearest (straight-line distance) to the best such goal, ending facing it, so that the
+    camera looks at the unseen way there. Returns ``(plan, goal node)``, or ``None`` when no goal
+    out of reach scores more than ``margin`` above every reachable one.
+
+    ``candidates``: ``(n_nodes,)`` bool, the points that may be the goal (e.g. not visited, not
+    predicted surely blocked); ``used_targets``: ``(n_nodes,)`` bool, points not to approach from
+    again (a goal behind a wall seen from there is skipped for the next best); scores as in
+    :func:`plan_greedy`."""
+    ok, pred, source, _ = _reachable(lat, graph)
+    vals = node_values(lat, value, extent)
+    score = vals.max(axis=1)
+    if penalty is not None:
+        score = score - node_values(lat, penalty[None], extent)[:, 0]
+    cand = np.ones(len(score), dtype=bool) if candidates is None else candidates.copy()
+    cand[source] = False
+    reach = ok & cand
+    floor = score[reach].max() + margin if reach.any() else -np.inf
+    ids = np.flatnonzero(ok | (np.arange(len(ok)) == source))
+    for goal in np.flatnonzero(cand & ~ok & (score > floor))[np.argsort(-score[cand & ~ok & (score > floor)])]:
+        target = int(ids[np.argmin(np.linalg.norm(lat.xz[ids] - lat.xz[goal], axis=1))])
+        if target == source or (used_targets is not None and used_targets[target]):
+            continue
+        if max_gap is not None and np.linalg.norm(lat.xz[target] - lat.xz[goal]) > max_gap + 1e-6:
+            continue
+        if seen_clear is not None and not path_is_clear(seen_clear, lat.origin, extent, lat.xz[[target, goal]]):
+            continue
+        nodes = path_to(pred, source, target)
+        headings = vals[nodes].argmax(axis=1).astype(np.int64)
+        headings[0] = current_heading
+        n_c = vals.shape[1]
+        to_goal = lat.xz[goal] - lat.xz[target]
+        headings[-1] = int(np.round(np.arctan2(to_goal[1], to_goal[0]) / (2 * np.pi / n_c))) % n_c
+        return Plan(lat.xz[nodes], headings, float(score[goal]), int(ok.sum())), int(goal)
+    return None
+
+
 def plan_boltzmann(lat: Lattice, graph, value: np.ndarray, extent: float, beta: float, heading_random: float,
                    rng: np.random.Generator, current_heading: int = 0) -> Plan:
     """Training: goal (point, heading) drawn by Boltzmann exploration (Eq. 1) over reachable

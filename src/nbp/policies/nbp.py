@@ -36,8 +36,8 @@ from nbp.errors import NbpError
 from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_index
 from nbp.model.checkpoint import default_device, load_checkpoint
-from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, path_is_clear,
-                                plan_greedy, window_frame, window_lattice)
+from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, node_values,
+                                path_is_clear, plan_approach, plan_greedy, window_frame, window_lattice)
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.sim.motion import MOVES, move_between
 
@@ -77,7 +77,8 @@ class NBPPolicy(Policy):
                  obstacle_threshold: float | None = None, device: str | None = None, model=None,
                  observed_free: bool = True, max_frame_points: int = 16000, avoid_visited: bool = True,
                  calibration_memory: str | Path | None = None, reach_weighting: bool = False,
-                 risk_threshold: float = 0.9, replan_on_sight: bool = False):
+                 risk_threshold: float = 0.9, replan_on_sight: bool = False, approach_unreachable: bool = False,
+                 approach_max_obstacle: float = 0.9, approach_max_gap: float = 3.0):
         meta: dict = {}
         model_given = model is not None
         if model is None:
@@ -97,6 +98,9 @@ class NBPPolicy(Policy):
         self.reach_weighting = bool(reach_weighting)
         self.risk_threshold = float(risk_threshold)
         self.replan_on_sight = bool(replan_on_sight)
+        self.approach_unreachable = bool(approach_unreachable)
+        self.approach_max_obstacle = float(approach_max_obstacle)
+        self.approach_max_gap = float(approach_max_gap)
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
         elif calibration_memory is not None:
@@ -131,7 +135,9 @@ class NBPPolicy(Policy):
         self.expected: np.ndarray | None = None  # where the last move should have taken us
         self.last_value = self.last_obstacle = None
         self.visited: set[tuple[int, int]] = set()  # lattice points stood on, in move_step units
-        self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0, "replans_on_sight": 0}
+        self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0, "replans_on_sight": 0,
+                      "approaches": 0}
+        self.approached_from: set[tuple[int, int]] = set()  # approach_unreachable targets already used
         self.occupancy = OccupancyGrid(np.array([context.start.x, context.start.z]), context.start.y,
                                        below=agent.body_below, above=agent.body_above) if self.observed_free else None
 
@@ -280,8 +286,24 @@ class NBPPolicy(Policy):
         exclude = None
         if self.avoid_visited:
             exclude = np.fromiter((self._key(p) in self.visited for p in lat.xz), dtype=bool, count=len(lat.xz))
-        plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, self._penalty(here), exclude,
-                           reach_weighted=self.reach_weighting and not self.oracle)
+        penalty = self._penalty(here)
+        plan = None
+        if self.approach_unreachable:
+            cand = ~exclude if exclude is not None else np.ones(len(lat.xz), dtype=bool)
+            # Only where the model does not call the floor surely blocked: the value head is not
+            # trained on cells without a label (walls, outside the map).
+            cand &= node_values(lat, prob[None], self.cfg.extent)[:, 0] <= self.approach_max_obstacle
+            used = np.fromiter((self._key(p) in self.approached_from for p in lat.xz), dtype=bool, count=len(lat.xz))
+            seen, _ = self._clear_map(pose, here, np.zeros_like(prob), allowed)
+            found = plan_approach(lat, graph, value, self.cfg.extent, pose.heading, penalty, cand, used,
+                                  max_gap=self.approach_max_gap, seen_clear=seen)
+            if found is not None:
+                plan = found[0]
+                self.approached_from.add(self._key(plan.positions[-1]))
+                self.stats["approaches"] += 1
+        if plan is None:
+            plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, penalty, exclude,
+                               reach_weighted=self.reach_weighting and not self.oracle)
         st = self.stats
         st["decisions"] += 1
         st["no_path"] += int(plan.reachable == 0)
