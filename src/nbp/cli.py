@@ -176,7 +176,7 @@ def cmd_evaluate(args) -> int:
     print(f"{len(scenes)} scene(s) x {args.trajectories} start pose(s) x {len(policies)} polic(ies), "
           f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
     results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
-                       policy_kwargs=_policy_kwargs(args, policies))
+                       policy_kwargs=_policy_kwargs(args, policies), progress=not args.no_progress)
     table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps)
     curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
               for p in policies}
@@ -224,6 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the start poses [default: 0]")
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--workers", type=int, default=None, help="worker processes [default: all cores]")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
     _add_sim_options(p)
     p.set_defaults(handler=cmd_evaluate)
 

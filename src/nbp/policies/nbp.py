@@ -65,9 +65,15 @@ class NBPPolicy(Policy):
     cells known to be free), and a goal's value is weighted by its probability of being reached
     (:func:`nbp.model.planning.plan_greedy`). ``replan_on_sight``: decide again as soon as the
     observations show the rest of the current path blocked (not only when a move is refused).
+    ``approach_unreachable``: when the best goal is out of reach on the planning map, walk to the
+    reachable point nearest to it and face it (:func:`nbp.model.planning.plan_approach`; only goals
+    of predicted obstacle probability <= ``approach_max_obstacle``, at most ``approach_max_gap``
+    metres past that point with no seen obstacle between, each point approached from once).
+    These three are off by default: none explored better on validation maps (docs/nbp.md).
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
-    ``path_moves`` (planned moves, summed), ``visited_goal`` (goals on visited points), ``replans_on_sight``."""
+    ``path_moves`` (planned moves, summed), ``visited_goal`` (goals on visited points),
+    ``replans_on_sight``, ``approaches``."""
 
     name = "nbp"
     oracle = False
