@@ -204,3 +204,14 @@ def test_calibration_is_computed_once_per_checkpoint(tmp_path, monkeypatch):
     a = NBPPolicy(checkpoint=path, device="cpu", calibration_memory=tmp_path / "memory").threshold
     b = NBPPolicy(checkpoint=path, device="cpu", calibration_memory=tmp_path / "memory").threshold
     assert a == b and len(calls) == 1
+
+
+def test_yes_no_options_are_checked():
+    from nbp.policies.nbp import _flag
+
+    assert _flag("x", True) is True and _flag("x", 0) is False
+    assert _flag("x", "yes") is True and _flag("x", "Off") is False and _flag("x", "true") is True
+    with pytest.raises(NbpError, match="approach_unreachable"):
+        _flag("approach_unreachable", "maybe")
+    with pytest.raises(NbpError):
+        _flag("x", 2)

@@ -48,6 +48,16 @@ _CALIBRATED: dict = {}
 SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "nbp_cpu_simple.pt"
 
 
+def _flag(name: str, value) -> bool:
+    """A yes/no option as given in code (bool, 0/1) or on the command line (true/false, yes/no, on/off)."""
+    if isinstance(value, (bool, int)) and value in (0, 1):
+        return bool(value)
+    words = {"true": True, "yes": True, "on": True, "1": True, "false": False, "no": False, "off": False, "0": False}
+    if isinstance(value, str) and value.strip().lower() in words:
+        return words[value.strip().lower()]
+    raise NbpError(f"option {name} must be true or false, got {value!r}")
+
+
 class NBPPolicy(Policy):
     """``checkpoint``: path of a model checkpoint (default: the shipped one); ``preset``: refuse a
     checkpoint of another preset; ``redecide_every_step``: take only the first move of each plan;
@@ -96,15 +106,15 @@ class NBPPolicy(Policy):
         self.model = model.eval()
         self.cfg = model.cfg
         self.device = next(model.parameters()).device
-        self.redecide = bool(redecide_every_step)
-        self.observed_free = bool(observed_free)
+        self.redecide = _flag("redecide_every_step", redecide_every_step)
+        self.observed_free = _flag("observed_free", observed_free)
         self.max_frame_points = int(max_frame_points)
         self.penalty = self.cfg.observed_penalty if observed_penalty is None else float(observed_penalty)
-        self.avoid_visited = bool(avoid_visited)
-        self.reach_weighting = bool(reach_weighting)
+        self.avoid_visited = _flag("avoid_visited", avoid_visited)
+        self.reach_weighting = _flag("reach_weighting", reach_weighting)
         self.risk_threshold = float(risk_threshold)
-        self.replan_on_sight = bool(replan_on_sight)
-        self.approach_unreachable = bool(approach_unreachable)
+        self.replan_on_sight = _flag("replan_on_sight", replan_on_sight)
+        self.approach_unreachable = _flag("approach_unreachable", approach_unreachable)
         self.approach_max_obstacle = float(approach_max_obstacle)
         self.approach_max_gap = float(approach_max_gap)
         if obstacle_threshold is not None:
