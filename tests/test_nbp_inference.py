@@ -215,3 +215,14 @@ def test_yes_no_options_are_checked():
         _flag("approach_unreachable", "maybe")
     with pytest.raises(NbpError):
         _flag("x", 2)
+
+
+def test_bad_policy_option_values_are_one_line_errors(tmp_path):
+    from nbp.policies.registry import make_policy
+
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, NbpNet(preset("tiny")[0]))
+    with pytest.raises(NbpError, match="bad option value"):
+        make_policy("nbp", checkpoint=str(ckpt), device="cpu", risk_threshold="abc")
+    with pytest.raises(NbpError, match="no option"):
+        make_policy("nbp", checkpoint=str(ckpt), device="cpu", no_such_option=1)

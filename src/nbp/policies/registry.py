@@ -38,4 +38,7 @@ def make_policy(name: str, **kwargs):
         if unknown:
             raise NbpError(f"policy {name!r} has no option {', '.join(unknown)} "
                            f"(options: {', '.join(k for k in params if k != 'model') or 'none'})")
-    return factory(**kwargs)
+    try:
+        return factory(**kwargs)
+    except (TypeError, ValueError) as exc:  # e.g. --policy-option risk_threshold=abc
+        raise NbpError(f"policy {name!r}: bad option value ({exc})") from None
