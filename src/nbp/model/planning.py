@@ -178,7 +178,8 @@ def plan_approach(lat: Lattice, graph, value: np.ndarray, extent: float, current
     reach = ok & cand
     floor = score[reach].max() + margin if reach.any() else -np.inf
     ids = np.flatnonzero(ok | (np.arange(len(ok)) == source))
-    for goal in np.flatnonzero(cand & ~ok & (score > floor))[np.argsort(-score[cand & ~ok & (score > floor)])]:
+    out_of_reach = np.flatnonzero(cand & ~ok & (score > floor))
+    for goal in out_of_reach[np.argsort(-score[out_of_reach])]:
         target = int(ids[np.argmin(np.linalg.norm(lat.xz[ids] - lat.xz[goal], axis=1))])
         if target == source or (used_targets is not None and used_targets[target]):
             continue

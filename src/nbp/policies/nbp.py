@@ -356,28 +356,35 @@ class NBPOracleObstaclesPolicy(NBPPolicy):
         return out
 
 
-class NBPOracleNoFalseFreePolicy(NBPOracleObstaclesPolicy):
-    """Diagnostic oracle: NBP's own traversability map with the cells it wrongly calls clear removed
-    (clear AND truly free). What the predicted map's false free cells cost."""
+class _OwnMapOracle(NBPOracleObstaclesPolicy):
+    """Diagnostic oracle: the policy's own traversability map, one kind of its errors corrected
+    with the ground truth by ``_correct(clear, truly_free)``."""
+
+    def _correct(self, clear: np.ndarray, truly_free: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _graph(self, lat, pose, here, prob, allowed):
+        clear, _ = self._clear_map(pose, here, prob, allowed)
+        clear = self._correct(clear, self._true_free(here, clear.shape[0]))
+        return map_graph(lat, clear, self.cfg.extent, self._blocked_edges(lat, allowed, here))
+
+
+class NBPOracleNoFalseFreePolicy(_OwnMapOracle):
+    """NBP's map minus the cells it wrongly calls clear: what its false free cells cost."""
 
     name = "nbp-oracle-no-false-free"
 
-    def _graph(self, lat, pose, here, prob, allowed):
-        clear, _ = self._clear_map(pose, here, prob, allowed)
-        clear &= self._true_free(here, clear.shape[0])
-        return map_graph(lat, clear, self.cfg.extent, self._blocked_edges(lat, allowed, here))
+    def _correct(self, clear, truly_free):
+        return clear & truly_free
 
 
-class NBPOracleNoMissedFreePolicy(NBPOracleObstaclesPolicy):
-    """Diagnostic oracle: NBP's own traversability map plus every truly free cell it misses
-    (clear OR truly free). What the predicted map's missed free cells cost."""
+class NBPOracleNoMissedFreePolicy(_OwnMapOracle):
+    """NBP's map plus every truly free cell it calls blocked: what its missed free cells cost."""
 
     name = "nbp-oracle-no-missed-free"
 
-    def _graph(self, lat, pose, here, prob, allowed):
-        clear, _ = self._clear_map(pose, here, prob, allowed)
-        clear |= self._true_free(here, clear.shape[0])
-        return map_graph(lat, clear, self.cfg.extent, self._blocked_edges(lat, allowed, here))
+    def _correct(self, clear, truly_free):
+        return clear | truly_free
 
 
 def validation_threshold(model, memory_root: str | Path, max_samples: int = 600, metric: str = "iou",
