@@ -27,7 +27,7 @@ from nbp.eval.benchmark import discover_scenes
 from nbp.eval.episode import run_episode
 from nbp.mapping.projection import window_centres
 from nbp.model.checkpoint import load_checkpoint
-from nbp.policies.nbp import NBPPolicy
+from nbp.policies.nbp import NBPPolicy, true_free_window
 from nbp.scenes.scene import load_scene
 from nbp.sim.env import ExplorationEnv
 
@@ -46,11 +46,7 @@ class RecordingPolicy(NBPPolicy):
         clear, known = self._clear_map(pose, here, prob, allowed, threshold=np.inf)  # clear = not seen blocked
         size = prob.shape[0]
         centres = window_centres(here, self.cfg.extent, size)
-        free = self.context.scene.free
-        idx = free.frame.to_index(centres)
-        inside = free.frame.inside(idx)
-        truly_free = np.zeros((size, size), dtype=bool)
-        truly_free[inside] = free.reachable[idx[inside][:, 0], idx[inside][:, 1]]
+        truly_free = true_free_window(self.context.scene.free, here, self.cfg.extent, size)
         unseen = clear & ~known & (np.linalg.norm(centres - here, axis=-1) < self.radius)
         self.states.append((self._inputs(pose).astype(np.uint16), unseen, ~truly_free))
         return super()._graph(lat, pose, here, prob, allowed)

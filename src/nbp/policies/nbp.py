@@ -179,8 +179,8 @@ class NBPPolicy(Policy):
         if self.plan is not None and self.replan_on_sight:
             # What the camera saw since the decision blocks the rest of the path: decide again now
             # rather than walk up to the wall.
-            seen, _ = self._clear_map(pose, here, np.zeros((self.cfg.obstacle_size,) * 2, np.float32), allowed)
-            if not path_is_clear(seen, here, self.cfg.extent, self.plan.positions[self.k - 1:]):
+            if not path_is_clear(self._seen_clear(pose, here, allowed), here, self.cfg.extent,
+                                 self.plan.positions[self.k - 1:]):
                 self.plan = None
                 self.stats["replans_on_sight"] += 1
         for attempt in range(2):
@@ -256,6 +256,11 @@ class NBPPolicy(Policy):
                        np.array([here] + [here + MOVES[m] * self.step for m in ok]))
         return clear | known, known
 
+    def _seen_clear(self, pose, here: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        """``(O, O)`` bool: False only where the agent has seen an obstacle (no prediction used)."""
+        size = self.cfg.obstacle_size
+        return self._clear_map(pose, here, np.zeros((size, size), np.float32), allowed)[0]
+
     def _observed_points(self) -> np.ndarray:
         if self.voxels is not None:
             return self.voxels.points()
@@ -310,9 +315,8 @@ class NBPPolicy(Policy):
             # trained on cells without a label (walls, outside the map).
             cand &= node_values(lat, prob[None], self.cfg.extent)[:, 0] <= self.approach_max_obstacle
             used = np.fromiter((self._key(p) in self.approached_from for p in lat.xz), dtype=bool, count=len(lat.xz))
-            seen, _ = self._clear_map(pose, here, np.zeros_like(prob), allowed)
             found = plan_approach(lat, graph, value, self.cfg.extent, pose.heading, penalty, cand, used,
-                                  max_gap=self.approach_max_gap, seen_clear=seen)
+                                  max_gap=self.approach_max_gap, seen_clear=self._seen_clear(pose, here, allowed))
             if found is not None:
                 plan = found[0]
                 self.approached_from.add(self._key(plan.positions[-1]))
@@ -345,15 +349,7 @@ class NBPOracleObstaclesPolicy(NBPPolicy):
         return scene
 
     def _true_free(self, here: np.ndarray, size: int) -> np.ndarray:
-        """``(size, size)`` bool: the ground-truth free cells of the window around ``here``."""
-        from nbp.mapping.projection import window_centres
-
-        free = self._scene().free
-        idx = free.frame.to_index(window_centres(here, self.cfg.extent, size))
-        inside = free.frame.inside(idx)
-        out = np.zeros((size, size), dtype=bool)
-        out[inside] = free.reachable[idx[inside][:, 0], idx[inside][:, 1]]
-        return out
+        return true_free_window(self._scene().free, here, self.cfg.extent, size)
 
 
 class _OwnMapOracle(NBPOracleObstaclesPolicy):
@@ -385,6 +381,18 @@ class NBPOracleNoMissedFreePolicy(_OwnMapOracle):
 
     def _correct(self, clear, truly_free):
         return clear | truly_free
+
+
+def true_free_window(free, center_xz: np.ndarray, extent: float, size: int) -> np.ndarray:
+    """``(size, size)`` bool: the cells of the ``extent``-metre window around ``center_xz`` that lie in
+    a scene's ground-truth reachable free space ``free`` (outside its grid: not free)."""
+    from nbp.mapping.projection import window_centres
+
+    idx = free.frame.to_index(window_centres(center_xz, extent, size))
+    inside = free.frame.inside(idx)
+    out = np.zeros((size, size), dtype=bool)
+    out[inside] = free.reachable[idx[inside][:, 0], idx[inside][:, 1]]
+    return out
 
 
 def validation_threshold(model, memory_root: str | Path, max_samples: int = 600, metric: str = "iou",
@@ -426,4 +434,4 @@ def validation_threshold(model, memory_root: str | Path, max_samples: int = 600,
 
 
 __all__ = ["NBPPolicy", "NBPOracleObstaclesPolicy", "NBPOracleNoFalseFreePolicy", "NBPOracleNoMissedFreePolicy",
-           "validation_threshold", "window_frame"]
+           "true_free_window", "validation_threshold", "window_frame"]
