@@ -128,3 +128,31 @@ def test_results_folder_notices_a_checkpoint_replaced_in_place(tmp_path):
     assert episode.exists()
     _check_fingerprints(out, ["nbp"], {"nbp": {"checkpoint": str(moved)}}, "redo")
     assert not episode.exists()
+
+
+def test_train_model_set_changes_the_model_of_a_new_run_only(small_scene_dir, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    import nbp.train.loop as loop
+
+    shutil.copytree(small_scene_dir, tmp_path / "ds" / "simple" / "train" / "small")
+    seen = []
+    monkeypatch.setattr(loop, "train", lambda scenes, out, mcfg, tcfg, sim, **kw: seen.append(mcfg) or
+                        {"iteration": 1, "best_val": None})
+    base = ["train", "--preset", "tiny", "--scenes", str(tmp_path / "ds"), "--out", str(tmp_path / "run")]
+    assert main(base + ["--model-set", "channels=4,8,8", "--model-set", "norm=group"]) == 0
+    assert seen[-1].channels == (4, 8, 8) and seen[-1].norm == "group" and seen[-1].preset == "tiny"
+    assert main(base + ["--model-set", "channels=[4,8,16]"]) == 0 and seen[-1].channels == (4, 8, 16)
+    for bad, message in ((["--model-set", "chanels=4"], "unknown model setting 'chanels'"),
+                         (["--model-set", "channels"], "is not KEY=VALUE"),
+                         (["--model-set", "input_size=33"], "input_size 33")):
+        assert main(base + bad) != 0
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+    # A resumed run keeps the model it was started with.
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "state.json").write_text("{}")
+    (tmp_path / "run" / "config.json").write_text(json.dumps({"model": dict(seen[0].to_dict())}))
+    assert main(base + ["--resume"]) == 0 and seen[-1].channels == (4, 8, 8)
+    assert main(base + ["--resume", "--model-set", "channels=4,8,16"]) != 0
+    assert "cannot change the model" in capsys.readouterr().err

@@ -37,24 +37,32 @@ def register(subparsers) -> None:
                         "ones, to fine-tune, e.g. the shipped src/nbp/checkpoints/nbp_cpu_simple.pt")
     p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a training setting, e.g. --train-set batch_size=16 --train-set epochs=2")
+    p.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a model size of the preset for a new run, e.g. --model-set "
+                        "channels=[16,32,64,128,256] (see nbp.model.config.ModelConfig); a resumed run keeps its own")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(handler=run_train)
 
 
-def _parse_train_set(tcfg, items: list[str]) -> dict:
-    """``--train-set KEY=VALUE`` items as a dict of typed settings."""
+def _parse_settings(cfg, items: list[str], flag: str = "--train-set") -> dict:
+    """``KEY=VALUE`` items of ``flag`` as a dict of typed settings of the dataclass ``cfg``
+    (values read as JSON where they parse, lists as tuples)."""
     changes = {}
-    fields = {f.name: f for f in dataclasses.fields(tcfg)}
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
     for item in items:
         if "=" not in item:
-            raise NbpError(f"--train-set {item!r} is not KEY=VALUE")
+            raise NbpError(f"{flag} {item!r} is not KEY=VALUE")
         k, raw = (s.strip() for s in item.split("=", 1))
         if k not in fields:
-            raise NbpError(f"unknown training setting {k!r} (see nbp.model.config.TrainConfig)")
+            kind = "training setting" if flag == "--train-set" else "model setting"
+            raise NbpError(f"unknown {kind} {k!r} (see nbp.model.config.{type(cfg).__name__})")
         try:
             v = json.loads(raw)
         except json.JSONDecodeError:
-            v = raw
+            try:  # a bare comma list: channels=16,32,64
+                v = json.loads(f"[{raw}]") if "," in raw else raw
+            except json.JSONDecodeError:
+                v = raw
         changes[k] = tuple(v) if isinstance(v, list) else v
     return changes
 
@@ -62,17 +70,25 @@ def _parse_train_set(tcfg, items: list[str]) -> dict:
 def run_train(args) -> int:
     from nbp.config import sim_preset
     from nbp.eval.benchmark import discover_scenes
-    from nbp.model.config import preset, replace
+    from nbp.model.config import ModelConfig, preset, replace
     from nbp.train.loop import train
 
     mcfg, tcfg = preset(args.preset)
     # The settings given on the command line: they shape a new run, or change a resumed one.
     changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers),
                                  ("init_checkpoint", args.init)) if v is not None}
-    changes.update(_parse_train_set(tcfg, args.train_set))
+    changes.update(_parse_settings(tcfg, args.train_set))
     tcfg = replace(tcfg, **changes)
     if args.resume and not (Path(args.out) / "state.json").exists():
         raise NbpError(f"nothing to resume in {args.out} (no state.json)")
+    saved_config = Path(args.out) / "config.json"
+    if args.resume and saved_config.exists():
+        if args.model_set:
+            raise NbpError("--model-set cannot change the model of a run being resumed; start a new run with another "
+                           "--out")
+        mcfg = ModelConfig.from_dict(json.loads(saved_config.read_text())["model"])
+    elif args.model_set:
+        mcfg = replace(mcfg, **_parse_settings(mcfg, args.model_set, "--model-set"))
     root = Path(args.scenes)
     level_root = root / args.level if args.level and (root / args.level).is_dir() else root
     scenes = [str(p) for p in discover_scenes(level_root, args.split)] if not args.resume or not (
