@@ -109,3 +109,18 @@ def test_start_poses_deterministic_and_free(small_scene):
     c = small_scene.start_poses(5, seed=4)
     assert a == b and a != c
     assert all(small_scene.free.is_free(np.array([[p.x, p.z]]))[0] for p in a)
+
+
+def test_recorded_start_just_inside_the_body_margin_is_moved_onto_the_free_space():
+    from nbp.scenes.scene import START_SNAP
+
+    agent = AgentConfig(grid_cell=0.05)
+    r = agent.body_radius
+    meta = {"start": [3, 0, 2], "start_poses": [[3.0, 2.0, 1], [r - 0.05, 2.0, 2], [-2.0, 2.0, 3]]}
+    scene = build_scene(box_room(), agent, CoverageConfig(gt_spacing=0.5), meta=meta)
+    (x0, z0, h0), (x1, z1, h1), (x2, z2, h2) = scene.recorded_starts
+    assert (x0, z0, h0) == (3.0, 2.0, 1)  # a free start is kept exactly
+    assert scene.free.is_free(np.array([[x1, z1]]))[0] and h1 == 2
+    assert 0.05 <= np.hypot(x1 - (r - 0.05), z1 - 2.0) <= START_SNAP
+    assert (x2, z2, h2) == (-2.0, 2.0, 3)  # far outside: kept, and refused when an episode starts there
+    assert scene.free.nearest_free(np.array([-2.0, 2.0]), START_SNAP) is None

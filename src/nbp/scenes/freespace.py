@@ -80,6 +80,27 @@ class FreeSpace:
         t = np.linspace(0.0, 1.0, n)[:, None]
         return bool(np.all(self.is_free(a + t * (b - a))))
 
+    def nearest_free(self, xz: np.ndarray, max_distance: float) -> np.ndarray | None:
+        """The reachable cell centre nearest to the world point ``xz`` ``(2,)``, if one lies within
+        ``max_distance`` metres (``xz`` itself when it is free), else None."""
+        xz = np.asarray(xz, dtype=np.float64)
+        if self.is_free(xz[None])[0]:
+            return xz
+        r = int(np.ceil(max_distance / self.frame.cell)) + 1
+        iz, ix = self.frame.to_index(xz)
+        lo = np.maximum([iz - r, ix - r], 0)
+        hi = np.minimum([iz + r + 1, ix + r + 1], self.frame.shape)
+        if np.any(hi <= lo):
+            return None
+        window = self.reachable[lo[0]:hi[0], lo[1]:hi[1]]
+        if not window.any():
+            return None
+        cells = np.argwhere(window)
+        centres = self.frame.to_world(cells + lo)
+        d = np.linalg.norm(centres - xz, axis=1)
+        best = int(np.argmin(d))
+        return centres[best] if d[best] <= max_distance else None
+
     @property
     def area(self) -> float:
         """Reachable floor space in m^2."""

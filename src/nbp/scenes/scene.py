@@ -134,10 +134,25 @@ def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageCon
             _write_cache(cache_dir, key, gt_points, free)
     else:
         gt_points, free = cached
-    recorded = [(float(s[0]), float(s[1]), int(s[2])) for s in meta.get("start_poses", [])]
+    recorded = [_snap_start(free, (float(s[0]), float(s[1])), int(s[2])) for s in meta.get("start_poses", [])]
     return Scene(name=name, mesh=mesh, gt_points=gt_points, free=free, floor_y=floor_y, camera_y=camera_y,
                  recorded_starts=recorded, reference_start=None if start_xz is None else tuple(start_xz),
                  meta=meta, path=path)
+
+
+#: A recorded start that is not free in this scene's free space moves to the nearest free cell within this
+#: distance (metres). Starts are recorded on the generator's coarser check grid, so a start exactly one body
+#: radius from a wall can fall a cell inside the margin at a finer ``grid_cell``.
+START_SNAP = 0.15
+
+
+def _snap_start(free: FreeSpace, xz: tuple[float, float], heading: int) -> tuple[float, float, int]:
+    """A recorded start, moved onto the free space if it misses it by at most ``START_SNAP``;
+    a start farther off is kept and refused with a clear error when an episode starts there."""
+    snapped = free.nearest_free(np.asarray(xz), START_SNAP)
+    if snapped is None:
+        return (xz[0], xz[1], heading)
+    return (float(snapped[0]), float(snapped[1]), heading)
 
 
 def sample_surface_points(mesh: trimesh.Trimesh, spacing: float, max_points: int | None, seed: int) -> np.ndarray:
