@@ -40,7 +40,9 @@ class ModelConfig:
     slice_hi: float = 4.0
     density_sub: int = 2  # > 0: count occupied sub-voxels (sub x sub per cell, density_dy high), 0: raw point counts
     density_dy: float = 0.25
-    channels: tuple[int, ...] = (8, 16, 32, 64, 128)
+    # The cpu preset's: the brief's example sizes, trained with bf16 passes (docs/nbp.md). The first two
+    # shipped models used (8, 16, 32, 64, 128), which explored the validation maps less.
+    channels: tuple[int, ...] = (16, 32, 64, 128, 256)
     value_size: int = 32
     obstacle_size: int = 128
     n_headings: int = 8
@@ -212,9 +214,9 @@ def _paper() -> tuple[ModelConfig, TrainConfig]:
 
 def _cpu() -> tuple[ModelConfig, TrainConfig]:
     return (ModelConfig(preset="cpu"),
-            # 14 iterations: the shipped model (float32 passes, 85 min on the 2-core Intel machine
-            # of 2026-12-15). A longer run (bf16 passes, early-stopped at 19, 76 min) explored the
-            # validation maps best at iteration 14 and worse after it (docs/nbp.md).
+            # 14 iterations: the run of the shipped model (bf16 passes, 107 min on the 2-core Intel
+            # machine of 2026-12-16); the checkpoint shipped is the iteration that explored the
+            # validation maps best (9), not the lowest validation loss (docs/nbp.md).
             TrainConfig(iterations=14, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
                         val_samples=600, max_train_samples=3000,
                         # The published code's 5% of pixels and 50k GT points; a quarter-size image
