@@ -388,11 +388,7 @@ def true_free_window(free, center_xz: np.ndarray, extent: float, size: int) -> n
     a scene's ground-truth reachable free space ``free`` (outside its grid: not free)."""
     from nbp.mapping.projection import window_centres
 
-    idx = free.frame.to_index(window_centres(center_xz, extent, size))
-    inside = free.frame.inside(idx)
-    out = np.zeros((size, size), dtype=bool)
-    out[inside] = free.reachable[idx[inside][:, 0], idx[inside][:, 1]]
-    return out
+    return free.is_free(window_centres(center_xz, extent, size))
 
 
 def validation_threshold(model, memory_root: str | Path, max_samples: int = 600, metric: str = "iou",
