@@ -317,3 +317,20 @@ def test_log_rows_after_the_last_save_are_dropped_on_resume(tmp_path):
     assert len(kept) == 6 + 3 + 1 and tuple(kept[-1])[:3] == (2, 1, 1)
     assert _step_done({"iteration": 2, "epoch": 0, "opt_step": 3}, {"iteration": 2, "phase": "validate"})
     assert not _step_done({"iteration": 2, "epoch": 0, "opt_step": 1}, {"iteration": 2, "phase": "collect"})
+
+
+def test_dihedral_augmentation_trains_and_is_a_function_of_the_step(tmp_path, tiny_scenes):
+    from nbp.train.loop import train
+
+    sim = sim_preset("tiny")
+    mcfg, tcfg = _tiny_cfg(iterations=1)
+    with pytest.raises(NbpError, match="augment"):
+        replace(tcfg, augment="rotate")
+    runs = {}
+    for name, aug in (("plain", "none"), ("aug", "dihedral"), ("aug2", "dihedral")):
+        train(tiny_scenes, tmp_path / name, mcfg, replace(tcfg, augment=aug), sim, device="cpu", progress=False)
+        runs[name] = torch.load(tmp_path / name / "model_iter1.pt", weights_only=True)["state_dict"]
+    keys = [k for k in runs["aug"] if runs["aug"][k].is_floating_point()]
+    assert all(torch.allclose(runs["aug"][k], runs["aug2"][k], atol=5e-3) for k in keys)
+    assert max(float((runs["aug"][k] - runs["plain"][k]).abs().max()) for k in keys) > 1e-2
+    assert json.loads((tmp_path / "aug" / "config.json").read_text())["train"]["augment"] == "dihedral"

@@ -171,6 +171,9 @@ class TrainConfig:
     # paper). Elsewhere the weight is 1; the BCE is the weighted mean.
     obstacle_focus: float = 1.0
     obstacle_focus_radius: float = 12.0
+    # "dihedral": each training sample is turned by a random quarter turn and/or mirrored, with
+    # its value-map headings permuted to match (nbp.train.augment); "none": as collected (the paper).
+    augment: str = "none"
     seed: int = 0
 
     def __post_init__(self):
@@ -184,6 +187,8 @@ class TrainConfig:
             raise NbpError("train: obstacle_focus must be positive and obstacle_focus_radius >= 0")
         if self.autocast not in ("auto", "bf16", "off"):
             raise NbpError(f"train: autocast must be 'auto', 'bf16' or 'off', got {self.autocast!r}")
+        if self.augment not in ("none", "dihedral"):
+            raise NbpError(f"train: augment must be 'none' or 'dihedral', got {self.augment!r}")
 
     @property
     def effective_batch(self) -> int:

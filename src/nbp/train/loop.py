@@ -38,6 +38,7 @@ from nbp.model.config import ModelConfig, TrainConfig
 from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
 from nbp.train import collect
+from nbp.train.augment import N_TRANSFORMS, augment_batch, heading_permutation
 from nbp.train.labels import dense_value_target
 from nbp.train.memory import ReplayMemory
 
@@ -245,6 +246,8 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     if tcfg.threads > 0:
         torch.set_num_threads(tcfg.threads)
     bf16 = use_bf16(tcfg.autocast, device)
+    if tcfg.augment == "dihedral":
+        heading_permutation(N_TRANSFORMS - 1, mcfg.n_headings)  # fails now, not mid-run, on a heading count it cannot map
     memory = ReplayMemory(out / "memory", {"input_channels": mcfg.in_channels, "input_size": mcfg.input_size,
                                            "value_size": mcfg.value_size, "n_headings": mcfg.n_headings,
                                            "obstacle_size": mcfg.obstacle_size})
@@ -347,11 +350,16 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                 order = np.random.default_rng([tcfg.seed, n, 2, state["epoch"]]).permutation(n_train)
                 while state["opt_step"] < steps_per_epoch:
                     chunk = order[state["opt_step"] * eff:(state["opt_step"] + 1) * eff]
+                    # a pure function of the step, like the order: a resumed run draws the same
+                    transforms = np.random.default_rng([tcfg.seed, n, 3, state["epoch"], state["opt_step"]]).integers(
+                        0, N_TRANSFORMS, len(chunk)) if tcfg.augment == "dihedral" else None
                     opt.zero_grad(set_to_none=True)
                     parts_sum = {"loss": 0.0, "mse": 0.0, "bce": 0.0}
                     for a in range(0, len(chunk), tcfg.batch_size):
                         idx = chunk[a:a + tcfg.batch_size]
                         x, vt, vm, ot = to_batch(data, idx, mcfg, device)
+                        if transforms is not None:
+                            x, vt, vm, ot = augment_batch(transforms[a:a + tcfg.batch_size], x, vt, vm, ot)
                         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                             v, o = model(x)
                         # the loss in float32
