@@ -334,3 +334,27 @@ def test_dihedral_augmentation_trains_and_is_a_function_of_the_step(tmp_path, ti
     assert all(torch.allclose(runs["aug"][k], runs["aug2"][k], atol=5e-3) for k in keys)
     assert max(float((runs["aug"][k] - runs["plain"][k]).abs().max()) for k in keys) > 1e-2
     assert json.loads((tmp_path / "aug" / "config.json").read_text())["train"]["augment"] == "dihedral"
+
+
+def test_checkpoints_chosen_by_exploration_on_selection_scenes(tmp_path, tiny_scenes):
+    from nbp.model.checkpoint import read_checkpoint
+    from nbp.train.loop import train
+
+    sim = sim_preset("tiny")
+    mcfg, tcfg = _tiny_cfg(iterations=2, epochs=1)
+    train_on, select_on = tiny_scenes[:1], tiny_scenes[1:]
+    with pytest.raises(NbpError, match="training scenes"):
+        train(train_on, tmp_path / "bad", mcfg, replace(tcfg, select_scenes=tuple(train_on)), sim, device="cpu",
+              progress=False)
+    run = tmp_path / "run"
+    state = train(train_on, run, mcfg, replace(tcfg, select_scenes=tuple(select_on), select_trajectories=2), sim,
+                  device="cpu", progress=False)
+    log = np.genfromtxt(run / "log.csv", delimiter=",", names=True)
+    assert np.all((log["select_coverage"] > 0) & (log["select_coverage"] <= 1))
+    assert np.all((log["select_auc"] > 0) & (log["select_auc"] <= log["select_coverage"]))
+    best = state["best_select"]
+    assert best["iteration"] == int(log["iteration"][np.argmax(log["select_coverage"])]) and best["episodes"] == 2
+    assert len(list((run / "select" / "it001" / "episodes").glob("*/nbp__*.json"))) == 2
+    assert (run / "final.pt").read_bytes() == (run / "best_explore.pt").read_bytes()
+    meta = read_checkpoint(run / "final.pt")["meta"]
+    assert meta["iteration"] == best["iteration"] and meta["select"]["coverage"] == pytest.approx(best["coverage"])

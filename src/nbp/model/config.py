@@ -174,6 +174,14 @@ class TrainConfig:
     # "dihedral": each training sample is turned by a random quarter turn and/or mirrored, with
     # its value-map headings permuted to match (nbp.train.augment); "none": as collected (the paper).
     augment: str = "none"
+    # Checkpoint choice by exploration: after each iteration its model explores these validation
+    # scenes (paths; never the benchmark's test split) in inference mode from select_trajectories
+    # start poses each (seed select_seed), and the iteration of highest mean final coverage becomes
+    # best_explore.pt and final.pt. The validation loss does not rank checkpoints by how well they
+    # explore (docs/nbp.md). Empty = off (final.pt is best.pt, lowest validation loss).
+    select_scenes: tuple[str, ...] = ()
+    select_trajectories: int = 1
+    select_seed: int = 0
     seed: int = 0
 
     def __post_init__(self):
@@ -187,6 +195,8 @@ class TrainConfig:
             raise NbpError("train: obstacle_focus must be positive and obstacle_focus_radius >= 0")
         if self.autocast not in ("auto", "bf16", "off"):
             raise NbpError(f"train: autocast must be 'auto', 'bf16' or 'off', got {self.autocast!r}")
+        if self.select_trajectories < 1 or self.select_seed < 0:
+            raise NbpError("train: select_trajectories must be >= 1 and select_seed >= 0")
         if self.augment not in ("none", "dihedral"):
             raise NbpError(f"train: augment must be 'none' or 'dihedral', got {self.augment!r}")
 
@@ -197,13 +207,15 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["sim_overrides"] = list(self.sim_overrides)
+        d["select_scenes"] = list(self.select_scenes)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         d = dict(d)
-        if "sim_overrides" in d:
-            d["sim_overrides"] = tuple(d["sim_overrides"])
+        for key in ("sim_overrides", "select_scenes"):
+            if key in d:
+                d[key] = tuple(d[key])
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:

@@ -15,7 +15,8 @@ def register(subparsers) -> None:
         "train", help="train the next-best-path model online (Algorithm 1 of the paper)",
         description="Collect trajectories with the current model on every training scene, label them, mix them 1:1 "
                     "with the replay memory, train, validate; repeat. Writes OUT/config.json, state.json, log.csv, "
-                    "steps.csv, training.png, memory/, model_iter<N>.pt, best.pt and final.pt. Killed at any "
+                    "steps.csv, training.png, memory/, model_iter<N>.pt, best.pt (lowest validation loss), best_explore.pt "
+                    "(with --select-scenes) and final.pt. Killed at any "
                     "point, run again with --resume to continue from the last completed step.")
     p.add_argument("--level", default="simple", help="scenes DIR/<level>/<split> of a generated dataset "
                    "[default: simple]")
@@ -35,6 +36,13 @@ def register(subparsers) -> None:
     p.add_argument("--init", default=None, metavar="CHECKPOINT",
                    help="start from this checkpoint's weights (same preset and model sizes) instead of random "
                         "ones, to fine-tune, e.g. the shipped src/nbp/checkpoints/nbp_cpu_simple.pt")
+    p.add_argument("--select-scenes", default=None, metavar="DIR",
+                   help="validation scenes (a scene, a folder of scenes or a dataset; never the test split you "
+                        "report on): after each iteration the model explores them, and the iteration of highest "
+                        "mean final coverage becomes best_explore.pt and final.pt [default: none, final.pt is "
+                        "the lowest validation loss]")
+    p.add_argument("--select-trajectories", type=int, default=None, metavar="N",
+                   help="start poses per selection scene [default: 1]")
     p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a training setting, e.g. --train-set batch_size=16 --train-set epochs=2")
     p.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
@@ -78,6 +86,10 @@ def run_train(args) -> int:
     changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers),
                                  ("init_checkpoint", args.init)) if v is not None}
     changes.update(_parse_settings(tcfg, args.train_set))
+    if args.select_scenes is not None:
+        changes["select_scenes"] = tuple(str(p) for p in discover_scenes(args.select_scenes))
+    if args.select_trajectories is not None:
+        changes["select_trajectories"] = args.select_trajectories
     tcfg = replace(tcfg, **changes)
     if args.resume and not (Path(args.out) / "state.json").exists():
         raise NbpError(f"nothing to resume in {args.out} (no state.json)")
@@ -99,5 +111,9 @@ def run_train(args) -> int:
         raise NbpError(f"no training scenes under {level_root}")
     state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume, device=args.device,
                   progress=not args.no_progress, resume_changes=changes if args.resume else None)
-    print(f"iteration {state['iteration'] - 1} done; best validation loss {state['best_val']}; run folder {args.out}")
+    chosen = state.get("best_select")
+    explored = (f"; best exploration: iteration {chosen['iteration']}, final coverage {chosen['coverage']:.3f}"
+                if chosen else "")
+    print(f"iteration {state['iteration'] - 1} done; best validation loss {state['best_val']}{explored}; "
+          f"run folder {args.out}")
     return 0

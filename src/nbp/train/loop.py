@@ -9,7 +9,10 @@ Each iteration ``n = 1 .. N``:
 2. train: the iteration's new samples plus as many old ones drawn from the memory (1:1), ``E``
    epochs of AdamW with gradient accumulation to ``batch_size * accum_steps``.
 3. validate: the loss on the held-out samples; ReduceLROnPlateau (x ``lr_factor``) and early
-   stopping on it. The model is saved as ``model_iter<n>.pt`` (and ``best.pt``).
+   stopping on it. The model is saved as ``model_iter<n>.pt`` (and ``best.pt``). With
+   ``select_scenes``, the model then explores those validation scenes (episodes in
+   ``select/it<n>/``, a results folder of ``nbp evaluate``); the iteration of highest mean final
+   coverage is ``best_explore.pt``, and it, not ``best.pt``, becomes ``final.pt``.
 
 Everything lives in the run folder; ``state.json`` says where the run stands. Killed at any
 point and started again with ``resume=True``, the run redoes only the unfinished trajectory
@@ -45,7 +48,7 @@ from nbp.train.memory import ReplayMemory
 ITER_COLUMNS = ["iteration", "new_samples", "replay_samples", "opt_steps", "train_loss", "train_mse", "train_bce",
                 "val_loss", "val_mse", "val_bce", "val_obstacle_acc", "lr", "sigma1", "sigma2",
                 "collect_coverage_mean", "collect_coverage_std", "collect_seconds", "train_seconds", "memory_samples",
-                "memory_bytes"]
+                "memory_bytes", "select_coverage", "select_auc", "select_seconds"]
 STEP_COLUMNS = ["iteration", "epoch", "opt_step", "loss", "mse", "bce", "lr"]
 
 
@@ -204,8 +207,16 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     the new limits let it, with its memory, optimiser and scheduler as they were)."""
     out = Path(out)
     device = torch.device(device) if device else default_device()
+    # Selection episodes run like the benchmark's: the simulator as given, without the collection overrides.
+    select_sim = sim.replace(max_steps=tcfg.episode_steps)
     sim = parse_overrides(sim, list(tcfg.sim_overrides)).replace(max_steps=tcfg.episode_steps)
     config = {"model": mcfg.to_dict(), "train": tcfg.to_dict(), "sim": sim.to_dict(), "scenes": [str(s) for s in scenes]}
+    if tcfg.select_scenes:
+        overlap = {str(Path(p).resolve()) for p in tcfg.select_scenes} & {str(Path(p).resolve()) for p in scenes}
+        if overlap:
+            raise NbpError(f"{len(overlap)} selection scene(s) are training scenes, e.g. {sorted(overlap)[0]}: "
+                           "choose checkpoints on scenes the model never trains on")
+        config["select_sim"] = select_sim.to_dict()
     state_path = out / "state.json"
     if state_path.exists() and not resume:
         raise NbpError(f"{out} already holds a training run: pass --resume to continue it or choose another --out")
@@ -235,6 +246,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             config["train"] = tcfg.to_dict()
             _write_json(out / "config.json", config)
         sim = SimConfig.from_dict(saved["sim"])
+        select_sim = SimConfig.from_dict(saved["select_sim"]) if "select_sim" in saved else None
         scenes = saved["scenes"]
         state = json.loads(state_path.read_text())
     else:
@@ -410,6 +422,16 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                 save_checkpoint(out / "best.pt", model, loss_fn, meta=meta)
             else:
                 state["bad_iterations"] += 1
+            sel = {}
+            if tcfg.select_scenes:
+                t0 = time.perf_counter()
+                sel = exploration_score(out / f"model_iter{n}.pt", tcfg.select_scenes, tcfg.select_trajectories,
+                                        tcfg.select_seed, out / "select" / f"it{n:03d}", select_sim, tcfg.workers)
+                sel["seconds"] = round(time.perf_counter() - t0, 1)
+                best = state.get("best_select")
+                if best is None or (sel["coverage"], sel["auc"]) > (best["coverage"], best["auc"]):
+                    state["best_select"] = {"iteration": n, **sel}
+                    save_checkpoint(out / "best_explore.pt", model, loss_fn, meta={**meta, "select": sel})
             cov = [s["final_coverage"] for s in memory.index["shards"] if s["iteration"] == n and "final_coverage" in s]
             ts = state.get("train_summary", {})
             _append_csv(out / "log.csv", ITER_COLUMNS, [{
@@ -424,17 +446,34 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                 "collect_coverage_std": float(np.std(cov)) if cov else None,
                 "collect_seconds": round(timing.get(f"collect_{n}", 0.0), 1),
                 "train_seconds": round(timing.get(f"train_{n}", 0.0), 1),
-                "memory_samples": len(memory), "memory_bytes": memory.bytes_on_disk()}])
+                "memory_samples": len(memory), "memory_bytes": memory.bytes_on_disk(),
+                "select_coverage": sel.get("coverage"), "select_auc": sel.get("auc"),
+                "select_seconds": sel.get("seconds")}])
             _plot(out)
             stop = state["bad_iterations"] >= tcfg.early_stop_patience
             state.update(iteration=n + 1, phase="collect", epoch=0, opt_step=0, done=stop or n >= tcfg.iterations)
             save_state([])
             done_now += 1
     if state["done"]:
-        best = out / "best.pt"
+        best = out / ("best_explore.pt" if (out / "best_explore.pt").exists() else "best.pt")
         if best.exists():
             (out / "final.pt").write_bytes(best.read_bytes())
     return state
+
+
+def exploration_score(checkpoint: Path, scenes, trajectories: int, seed: int, out: Path, sim: SimConfig,
+                      workers: int) -> dict:
+    """Mean final coverage and AUC of the ``nbp`` policy with ``checkpoint`` over ``scenes`` x
+    ``trajectories`` start poses (seed ``seed``), its episodes kept in the results folder ``out``
+    (a killed selection resumes; episodes of another checkpoint content there are redone)."""
+    from nbp.eval.benchmark import evaluate as run_benchmark
+
+    paths = [Path(p) for p in scenes]
+    root = Path(os.path.commonpath([str(p) for p in paths])) if len(paths) > 1 else paths[0].parent
+    results = run_benchmark(paths, root, ["nbp"], trajectories, seed, out, sim, workers=max(1, workers),
+                            policy_kwargs={"nbp": {"checkpoint": str(checkpoint)}}, progress=False, on_change="redo")
+    return {"coverage": float(np.mean([r["final_coverage"] for r in results])),
+            "auc": float(np.mean([r["auc"] for r in results])), "episodes": len(results)}
 
 
 def _run_tasks(tasks: list[dict], workers: int, sim: SimConfig):
@@ -454,7 +493,8 @@ def _run_tasks(tasks: list[dict], workers: int, sim: SimConfig):
 
 
 def _plot(out: Path) -> None:
-    """``training.png``: losses per optimiser step, validation loss and collection coverage per iteration."""
+    """``training.png``: losses per optimiser step, validation loss, and the final coverage per
+    iteration while collecting (and on the selection scenes, with ``select_scenes``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -475,8 +515,13 @@ def _plot(out: Path) -> None:
     ax[1].plot(x, [float(r["train_loss"]) if r["train_loss"] else np.nan for r in it], "s--", label="train loss")
     ax[1].set(title="loss per iteration", xlabel="iteration")
     ax[1].legend()
-    ax[2].plot(x, [float(r["collect_coverage_mean"]) if r["collect_coverage_mean"] else np.nan for r in it], "o-")
-    ax[2].set(title="exploration coverage while collecting", xlabel="iteration", ylim=(0, 1))
+    ax[2].plot(x, [float(r["collect_coverage_mean"]) if r["collect_coverage_mean"] else np.nan for r in it], "o-",
+               label="collecting (training scenes)")
+    sel = [float(r["select_coverage"]) if r.get("select_coverage") else np.nan for r in it]
+    if not np.all(np.isnan(sel)):
+        ax[2].plot(x, sel, "s-", label="inference (selection scenes)")
+    ax[2].set(title="final coverage per iteration", xlabel="iteration", ylim=(0, 1))
+    ax[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "training.png", dpi=90)
     plt.close(fig)
