@@ -13,8 +13,9 @@ the move set is closed under these maps, so the labels stay exact.
 One inexactness: a map cell is found by flooring, so a point lying exactly on a cell boundary
 (lattice points are, where a multiple of ``move_step`` is a multiple of the cell size, e.g. on the
 agent's own row and column) belongs to the cell on its + side, and after a mirror of that axis
-its label lands in the neighbouring cell instead. With the shipped sizes those cells never hold a lattice point, so
-planning never reads them: such labels are lost to the read cell, not put where they mislead.
+its label lands in the neighbouring cell instead. With the shipped sizes those cells never hold a
+lattice point, so planning never reads them: such labels are lost to the read cell, not put where
+they mislead.
 """
 
 from __future__ import annotations

@@ -15,9 +15,9 @@ def register(subparsers) -> None:
         "train", help="train the next-best-path model online (Algorithm 1 of the paper)",
         description="Collect trajectories with the current model on every training scene, label them, mix them 1:1 "
                     "with the replay memory, train, validate; repeat. Writes OUT/config.json, state.json, log.csv, "
-                    "steps.csv, training.png, memory/, model_iter<N>.pt, best.pt (lowest validation loss), best_explore.pt "
-                    "(with --select-scenes) and final.pt. Killed at any "
-                    "point, run again with --resume to continue from the last completed step.")
+                    "steps.csv, training.png, memory/, model_iter<N>.pt, best.pt (lowest validation loss), "
+                    "best_explore.pt (with --select-scenes) and final.pt. Killed at any point, run again with "
+                    "--resume to continue from the last completed step.")
     p.add_argument("--level", default="simple", help="scenes DIR/<level>/<split> of a generated dataset "
                    "[default: simple]")
     p.add_argument("--scenes", default="data/aimdoom", help="dataset folder, or a folder of scenes "
