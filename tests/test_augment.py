@@ -58,7 +58,7 @@ def test_augmented_sample_is_the_sample_of_the_turned_scene(t):
     vt_t, vm_t = dense_value_target(lab_t, 8, vsize)
     obst = rng.uniform(size=(size, size)) > 0.5
 
-    batch = (torch.from_numpy(np.stack([x, x]))[None].reshape(2, n_slices + 1, size, size),
+    batch = (torch.from_numpy(np.stack([x, x])),
              torch.from_numpy(np.stack([vt, vt])), torch.from_numpy(np.stack([vm, vm])),
              torch.from_numpy(np.stack([obst, obst]).astype(np.float32)))
     ax, avt, avm, aot = augment_batch(np.array([0, t]), *batch)
