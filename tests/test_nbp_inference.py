@@ -226,3 +226,74 @@ def test_bad_policy_option_values_are_one_line_errors(tmp_path):
         make_policy("nbp", checkpoint=str(ckpt), device="cpu", risk_threshold="abc")
     with pytest.raises(NbpError, match="no option"):
         make_policy("nbp", checkpoint=str(ckpt), device="cpu", no_such_option=1)
+
+
+def test_frontier_fallback_without_a_limit_walks_like_fbe(tiny_sim):
+    """With an infinite threshold every decision hands over to the frontier rule: the hybrid takes
+    FBE's poses step for step until FBE first turns in place for want of a reachable frontier
+    (there the hybrid lets the model plan instead), and most of its moves are frontier moves."""
+    from nbp.policies.fbe import FrontierPolicy
+    from nbp.scenes.builtin import rooms_mesh
+    from nbp.scenes.scene import build_scene
+
+    sim = tiny_sim.replace(max_steps=30)
+    mesh, meta = rooms_mesh("demo")
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta=meta, name="demo")
+    env = ExplorationEnv(scene, sim)
+    longest = 0
+    for start in scene.start_poses(3, seed=0):
+        fbe = np.array(run_episode(env, FrontierPolicy(), start, seed=0).trajectory)
+        policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), frontier_fallback=float("inf"))
+        hybrid = np.array(run_episode(env, policy, start, seed=0).trajectory)
+        stays = np.flatnonzero(np.all(np.isclose(fbe[1:, :2], fbe[:-1, :2]), axis=1))
+        idle = int(stays[0]) + 1 if len(stays) else len(fbe)
+        assert np.allclose(fbe[:idle], hybrid[:idle])
+        assert policy.stats["fallback_moves"] >= 2 * sim.max_steps // 3
+        longest = max(longest, idle)
+    assert longest >= 6
+
+
+def test_frontier_fallback_below_the_values_changes_nothing(small_scene, tiny_sim):
+    """A threshold below every predicted score never triggers: the paper's policy, move for move."""
+    env = ExplorationEnv(small_scene, tiny_sim)
+    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
+    plain = run_episode(env, NBPPolicy(model=_NearFirst(preset("tiny")[0])), start, seed=0).trajectory
+    policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), frontier_fallback=-1e9)
+    hybrid = run_episode(env, policy, start, seed=0).trajectory
+    assert np.allclose(plain, hybrid)
+    assert policy.stats["fallbacks"] == 0 and policy.stats["decisions"] > 0
+
+
+class _Alternating(_NearFirst):
+    """``_NearFirst`` whose values drop by 5 at every other call: decisions of two score levels."""
+
+    calls = 0
+
+    def predict(self, x):
+        value, obstacle = super().predict(x)
+        self.calls += 1
+        return value - 5.0 * (self.calls % 2 == 0), obstacle
+
+
+def test_frontier_fallback_mixes_both_rules(small_scene, tiny_sim):
+    """A threshold between two score levels: the low decisions hand over to the frontier rule, the
+    others stay the model's, and no move the hybrid makes is refused."""
+    env = ExplorationEnv(small_scene, tiny_sim)
+    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
+    plain = NBPPolicy(model=_Alternating(preset("tiny")[0]))
+    scores, decide = [], plain._decide
+
+    def recording(*args):
+        plan = decide(*args)
+        scores.append(plan.goal_value)
+        return plan
+
+    plain._decide = recording
+    run_episode(env, plain, start, seed=0)
+    high, low = max(scores), min(scores)
+    assert high - low >= 4
+    policy = NBPPolicy(model=_Alternating(preset("tiny")[0]), frontier_fallback=(high + low) / 2)
+    result = run_episode(env, policy, start, seed=0)
+    st = policy.stats
+    assert 0 < st["fallbacks"] < st["decisions"] and 0 < st["fallback_moves"] < tiny_sim.max_steps
+    assert result.blocked_moves == 0

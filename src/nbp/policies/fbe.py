@@ -61,6 +61,13 @@ class FrontierPolicy(Policy):
 
     # -- the decision ---------------------------------------------------------------------
     def act(self, obs: dict, info: dict) -> tuple[int, int]:
+        self.observe(obs, info)
+        return self.choose(obs["pose"])
+
+    def observe(self, obs: dict, info: dict) -> None:
+        """Update the map with a step's frames and bump sensor (``act`` = ``observe`` + ``choose``;
+        a policy that moves the agent itself calls ``observe`` every step and ``moved_to`` after
+        each move it makes, so that the map stays whole and a refused move is blamed on its edge)."""
         for frame in obs["frames"]:
             self.grid.integrate(frame.cam_to_world[:3, 3], frame.points)
         pose = obs["pose"]
@@ -70,6 +77,21 @@ class FrontierPolicy(Policy):
         if info.get("blocked") and self._last_target is not None:
             self.blocked_edges.add((min(here, self._last_target), max(here, self._last_target)))
             self.path = []
+
+    def moved_to(self, target_xz: np.ndarray | None) -> None:
+        """Another policy sent the agent towards ``target_xz`` (world x, z; ``None``: stayed)."""
+        self._last_target = None if target_xz is None else self.lattice.node_of(np.asarray(target_xz))
+        self.path = []
+
+    def refuse(self, from_xz: np.ndarray, to_xz: np.ndarray) -> None:
+        """The move from ``from_xz`` to ``to_xz`` (world x, z) is blocked: never plan it again."""
+        a, b = self.lattice.node_of(np.asarray(from_xz)), self.lattice.node_of(np.asarray(to_xz))
+        self.blocked_edges.add((min(a, b), max(a, b)))
+        self.path = []
+
+    def choose(self, pose) -> tuple[int, int]:
+        """The action from the current map: the next move towards the goal, and a heading."""
+        here = self.lattice.node_of(pose.xz)
         self._set_window()
         frontier = self._frontier_clusters()
         goal_ok = self.goal is not None and self.goal != here and self._frontier_near(frontier, self.goal)

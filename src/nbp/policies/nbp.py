@@ -80,10 +80,15 @@ class NBPPolicy(Policy):
     of predicted obstacle probability <= ``approach_max_obstacle``, at most ``approach_max_gap``
     metres past that point with no seen obstacle between, each point approached from once).
     These three are off by default: none explored better on validation maps (docs/nbp.md).
+    ``frontier_fallback``: when the best goal's score (label units, coverage gain x ``value_scale``,
+    after the observed penalty) is below this, walk to the nearest frontier of the agent's whole map
+    instead (FBE's goal rule, :class:`nbp.policies.fbe.FrontierPolicy`), then decide again: the
+    model sees only its ``extent``-metre window, the frontier list has no such limit. ``None``
+    (default): off, the paper's policy.
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (planned moves, summed), ``visited_goal`` (goals on visited points),
-    ``replans_on_sight``, ``approaches``."""
+    ``replans_on_sight``, ``approaches``, ``fallbacks`` (frontier legs started), ``fallback_moves``."""
 
     name = "nbp"
     oracle = False
@@ -94,7 +99,8 @@ class NBPPolicy(Policy):
                  observed_free: bool = True, max_frame_points: int = 16000, avoid_visited: bool = True,
                  calibration_memory: str | Path | None = None, reach_weighting: bool = False,
                  risk_threshold: float = 0.9, replan_on_sight: bool = False, approach_unreachable: bool = False,
-                 approach_max_obstacle: float = 0.9, approach_max_gap: float = 3.0):
+                 approach_max_obstacle: float = 0.9, approach_max_gap: float = 3.0,
+                 frontier_fallback: float | None = None):
         meta: dict = {}
         model_given = model is not None
         if model is None:
@@ -117,6 +123,7 @@ class NBPPolicy(Policy):
         self.approach_unreachable = _flag("approach_unreachable", approach_unreachable)
         self.approach_max_obstacle = float(approach_max_obstacle)
         self.approach_max_gap = float(approach_max_gap)
+        self.frontier_fallback = None if frontier_fallback is None else float(frontier_fallback)
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
         elif calibration_memory is not None:
@@ -152,10 +159,17 @@ class NBPPolicy(Policy):
         self.last_value = self.last_obstacle = None
         self.visited: set[tuple[int, int]] = set()  # lattice points stood on, in move_step units
         self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0, "replans_on_sight": 0,
-                      "approaches": 0}
+                      "approaches": 0, "fallbacks": 0, "fallback_moves": 0}
         self.approached_from: set[tuple[int, int]] = set()  # approach_unreachable targets already used
         self.occupancy = OccupancyGrid(np.array([context.start.x, context.start.z]), context.start.y,
                                        below=agent.body_below, above=agent.body_above) if self.observed_free else None
+        self.frontier = None
+        self.leg_goal: int | None = None  # the frontier goal (FBE lattice node) being walked to
+        if self.frontier_fallback is not None:
+            from nbp.policies.fbe import FrontierPolicy
+
+            self.frontier = FrontierPolicy()
+            self.frontier.reset(context)
 
 
     def act(self, obs: dict, info: dict) -> tuple[int, int]:
@@ -172,10 +186,16 @@ class NBPPolicy(Policy):
         if info.get("blocked") and self.expected is not None:
             self.blocked.append((here.copy(), self.expected.copy()))
             self.plan = None
+        allowed = np.asarray(info.get("allowed_moves", np.ones(len(MOVES), dtype=bool)), dtype=bool)
+        if self.frontier is not None:
+            self.frontier.observe(obs, info)
+            if self.leg_goal is not None:
+                action = self._frontier_move(pose, here, allowed, keep_goal=True)
+                if action is not None:
+                    return action
         if self.plan is not None and (self.k >= len(self.plan.positions) or self.redecide
                                       or not np.allclose(self.plan.positions[self.k - 1], here, atol=1e-3)):
             self.plan = None
-        allowed = np.asarray(info.get("allowed_moves", np.ones(len(MOVES), dtype=bool)), dtype=bool)
         if self.plan is not None and self.replan_on_sight:
             # What the camera saw since the decision blocks the rest of the path: decide again now
             # rather than walk up to the wall.
@@ -187,6 +207,12 @@ class NBPPolicy(Policy):
             if self.plan is None:
                 self.plan = self._decide(pose, allowed)
                 self.k = 1
+                if self.frontier is not None and (self.plan.reachable == 0
+                                                  or self.plan.goal_value < self.frontier_fallback):
+                    action = self._frontier_move(pose, here, allowed, keep_goal=False)
+                    if action is not None:
+                        self.stats["fallbacks"] += 1
+                        return action
             target = self.plan.positions[self.k]
             move = move_between(here, target, self.step)
             if allowed[move]:
@@ -199,7 +225,28 @@ class NBPPolicy(Policy):
         heading = int(self.plan.headings[self.k]) if self.plan is not None else pose.heading
         self.expected = here + MOVES[move] * self.step
         self.k += 1
+        if self.frontier is not None:
+            self.frontier.moved_to(self.expected if move else None)
         return int(move), heading
+
+    def _frontier_move(self, pose, here: np.ndarray, allowed: np.ndarray, keep_goal: bool) -> tuple[int, int] | None:
+        """The frontier policy's next move (starting a leg, or continuing the one towards
+        ``leg_goal`` when ``keep_goal``), or ``None`` when it has no move to give: no reachable
+        frontier, the leg's goal reached or given up, or a move the bump sensor refuses."""
+        move, heading = self.frontier.choose(pose)
+        goal = self.frontier.goal
+        if move == 0 or not allowed[move] or (keep_goal and goal != self.leg_goal):
+            self.leg_goal = None
+            self.frontier.moved_to(None)
+            if move and not allowed[move]:
+                self.blocked.append((here.copy(), here + MOVES[move] * self.step))
+                self.frontier.refuse(here, here + MOVES[move] * self.step)
+            return None
+        self.leg_goal = goal
+        self.plan = None
+        self.stats["fallback_moves"] += 1
+        self.expected = here + MOVES[move] * self.step
+        return int(move), int(heading)
 
     def _key(self, xz: np.ndarray) -> tuple[int, int]:
         s = self.context.start
