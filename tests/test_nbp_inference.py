@@ -297,3 +297,4 @@ def test_frontier_fallback_mixes_both_rules(small_scene, tiny_sim):
     st = policy.stats
     assert 0 < st["fallbacks"] < st["decisions"] and 0 < st["fallback_moves"] < tiny_sim.max_steps
     assert result.blocked_moves == 0
+    assert result.to_dict()["policy_stats"] == st  # the counters reach the episode file

@@ -34,6 +34,7 @@ class EpisodeResult:
     start: dict
     coverage_curve: list = field(default_factory=list)
     trajectory: list = field(default_factory=list)
+    policy_stats: dict = field(default_factory=dict)  # the policy's own counters (e.g. NBP's decisions)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -44,6 +45,7 @@ class EpisodeResult:
         d.pop("coverage_curve")
         d.pop("trajectory")
         d.pop("start")
+        d.pop("policy_stats")
         return d
 
 
@@ -80,4 +82,5 @@ def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, tra
         seconds=time.perf_counter() - t0, start=start.to_dict(),
         coverage_curve=[float(c) for c in env.coverage_curve],
         trajectory=[[p.x, p.z, p.heading] for p in env.trajectory],
+        policy_stats={k: v.item() if hasattr(v, "item") else v for k, v in (getattr(policy, "stats", None) or {}).items()},
     )
