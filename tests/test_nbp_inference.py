@@ -298,3 +298,13 @@ def test_frontier_fallback_mixes_both_rules(small_scene, tiny_sim):
     assert 0 < st["fallbacks"] < st["decisions"] and 0 < st["fallback_moves"] < tiny_sim.max_steps
     assert result.blocked_moves == 0
     assert result.to_dict()["policy_stats"] == st  # the counters reach the episode file
+
+
+def test_nbp_frontier_is_nbp_with_the_fallback_on():
+    from nbp.policies.registry import make_policy
+
+    assert make_policy("nbp", device="cpu").frontier_fallback is None
+    assert make_policy("nbp-frontier", device="cpu").frontier_fallback == 10.0
+    assert make_policy("nbp-frontier", device="cpu", frontier_fallback=3).frontier_fallback == 3.0
+    with pytest.raises(NbpError, match="no option"):
+        make_policy("nbp-frontier", frontier_fallbak=3)

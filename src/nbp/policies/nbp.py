@@ -92,6 +92,7 @@ class NBPPolicy(Policy):
 
     name = "nbp"
     oracle = False
+    default_frontier_fallback: float | None = None
 
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None,
                  redecide_every_step: bool = False, observed_penalty: float | None = None,
@@ -123,6 +124,8 @@ class NBPPolicy(Policy):
         self.approach_unreachable = _flag("approach_unreachable", approach_unreachable)
         self.approach_max_obstacle = float(approach_max_obstacle)
         self.approach_max_gap = float(approach_max_gap)
+        if frontier_fallback is None:
+            frontier_fallback = self.default_frontier_fallback
         self.frontier_fallback = None if frontier_fallback is None else float(frontier_fallback)
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
@@ -379,6 +382,16 @@ class NBPPolicy(Policy):
         return plan
 
 
+class NBPFrontierPolicy(NBPPolicy):
+    """NBP with the frontier fallback on (``frontier_fallback`` = 10 label units, 0.10 coverage,
+    unless given): the model's goals while it expects a gain of at least that in its window, FBE's
+    nearest frontier otherwise. Not the paper's policy: our addition for the episode's late phase,
+    when what is left lies beyond the model's window (docs/nbp.md, "Frontier fallback")."""
+
+    name = "nbp-frontier"
+    default_frontier_fallback = 10.0
+
+
 class NBPOracleObstaclesPolicy(NBPPolicy):
     """NBP with the ground-truth obstacle map: predicted value map, planning on the scene's free
     space (an oracle: it needs the scene in its context)."""
@@ -476,5 +489,5 @@ def validation_threshold(model, memory_root: str | Path, max_samples: int = 600,
     return calibrate_threshold(np.concatenate(probs), np.concatenate(labels), metric=metric)
 
 
-__all__ = ["NBPPolicy", "NBPOracleObstaclesPolicy", "NBPOracleNoFalseFreePolicy", "NBPOracleNoMissedFreePolicy",
+__all__ = ["NBPPolicy", "NBPFrontierPolicy", "NBPOracleObstaclesPolicy", "NBPOracleNoFalseFreePolicy", "NBPOracleNoMissedFreePolicy",
            "true_free_window", "validation_threshold", "window_frame"]

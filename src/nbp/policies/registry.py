@@ -11,6 +11,7 @@ POLICIES = {
     "random": "nbp.policies.random_walk:RandomPolicy",
     "fbe": "nbp.policies.fbe:FrontierPolicy",
     "nbp": "nbp.policies.nbp:NBPPolicy",
+    "nbp-frontier": "nbp.policies.nbp:NBPFrontierPolicy",
     "nbp-oracle-obstacles": "nbp.policies.nbp:NBPOracleObstaclesPolicy",
     "nbp-oracle-no-false-free": "nbp.policies.nbp:NBPOracleNoFalseFreePolicy",
     "nbp-oracle-no-missed-free": "nbp.policies.nbp:NBPOracleNoMissedFreePolicy",
