@@ -87,7 +87,7 @@ class NBPPolicy(Policy):
     (default): off, the paper's policy.
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
-    ``path_moves`` (planned moves, summed), ``visited_goal`` (goals on visited points),
+    ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
     ``replans_on_sight``, ``approaches``, ``fallbacks`` (frontier legs started), ``fallback_moves``."""
 
     name = "nbp"
@@ -212,9 +212,11 @@ class NBPPolicy(Policy):
                 self.k = 1
                 if self.frontier is not None and (self.plan.reachable == 0
                                                   or self.plan.goal_value < self.frontier_fallback):
+                    dropped = self.plan
                     action = self._frontier_move(pose, here, allowed, keep_goal=False)
                     if action is not None:
                         self.stats["fallbacks"] += 1
+                        self.stats["path_moves"] -= int(dropped.reachable > 0) * (len(dropped.positions) - 1)
                         return action
             target = self.plan.positions[self.k]
             move = move_between(here, target, self.step)
