@@ -92,7 +92,7 @@ class NBPPolicy(Policy):
 
     name = "nbp"
     oracle = False
-    default_frontier_fallback: float | None = None
+    default_fallback_gain: float | None = None  # default frontier_fallback, as a coverage gain (fraction)
 
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None,
                  redecide_every_step: bool = False, observed_penalty: float | None = None,
@@ -124,8 +124,8 @@ class NBPPolicy(Policy):
         self.approach_unreachable = _flag("approach_unreachable", approach_unreachable)
         self.approach_max_obstacle = float(approach_max_obstacle)
         self.approach_max_gap = float(approach_max_gap)
-        if frontier_fallback is None:
-            frontier_fallback = self.default_frontier_fallback
+        if frontier_fallback is None and self.default_fallback_gain is not None:
+            frontier_fallback = self.default_fallback_gain * self.cfg.value_scale
         self.frontier_fallback = None if frontier_fallback is None else float(frontier_fallback)
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
@@ -385,13 +385,14 @@ class NBPPolicy(Policy):
 
 
 class NBPFrontierPolicy(NBPPolicy):
-    """NBP with the frontier fallback on (``frontier_fallback`` = 10 label units, 0.10 coverage,
-    unless given): the model's goals while it expects a gain of at least that in its window, FBE's
-    nearest frontier otherwise. Not the paper's policy: our addition for the episode's late phase,
-    when what is left lies beyond the model's window (docs/nbp.md, "Frontier fallback")."""
+    """NBP with the frontier fallback on (``frontier_fallback`` = a predicted coverage gain of 0.10,
+    10 label units at ``value_scale`` 100, unless given): the model's goals while it expects a gain
+    of at least that in its window, FBE's nearest frontier otherwise. Not the paper's policy: our
+    addition for the episode's late phase, when what is left lies beyond the model's window
+    (docs/nbp.md, "Frontier fallback"; the threshold was chosen on validation maps)."""
 
     name = "nbp-frontier"
-    default_frontier_fallback = 10.0
+    default_fallback_gain = 0.10
 
 
 class NBPOracleObstaclesPolicy(NBPPolicy):
