@@ -82,5 +82,6 @@ def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, tra
         seconds=time.perf_counter() - t0, start=start.to_dict(),
         coverage_curve=[float(c) for c in env.coverage_curve],
         trajectory=[[p.x, p.z, p.heading] for p in env.trajectory],
-        policy_stats={k: v.item() if hasattr(v, "item") else v for k, v in (getattr(policy, "stats", None) or {}).items()},
+        policy_stats={k: v.item() if hasattr(v, "item") else v
+                      for k, v in (getattr(policy, "stats", None) or {}).items()},
     )

@@ -492,5 +492,5 @@ def validation_threshold(model, memory_root: str | Path, max_samples: int = 600,
     return calibrate_threshold(np.concatenate(probs), np.concatenate(labels), metric=metric)
 
 
-__all__ = ["NBPPolicy", "NBPFrontierPolicy", "NBPOracleObstaclesPolicy", "NBPOracleNoFalseFreePolicy", "NBPOracleNoMissedFreePolicy",
-           "true_free_window", "validation_threshold", "window_frame"]
+__all__ = ["NBPPolicy", "NBPFrontierPolicy", "NBPOracleObstaclesPolicy", "NBPOracleNoFalseFreePolicy",
+           "NBPOracleNoMissedFreePolicy", "true_free_window", "validation_threshold", "window_frame"]
