@@ -144,6 +144,8 @@ def cmd_evaluate(args) -> int:
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not policies:
         raise NbpError("--policies is empty")
+    if args.reference is not None and args.reference not in policies:
+        raise NbpError(f"--reference {args.reference} is not one of --policies ({', '.join(policies)})")
     if args.seed < 0:
         raise NbpError("--seed must be non-negative")
     root = Path(args.scenes)
@@ -177,7 +179,7 @@ def cmd_evaluate(args) -> int:
           f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
     results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
                        policy_kwargs=_policy_kwargs(args, policies), progress=not args.no_progress)
-    table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps)
+    table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference)
     curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
               for p in policies}
     coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png",
@@ -215,7 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="benchmark policies on a folder of scenes",
                        description="Every policy from the same start poses on every scene; per-episode "
-                       "rows and a summary table (mean ± std). Resumable: finished episodes are kept.")
+                       "rows, a summary table (mean ± std) and the differences to a reference policy paired "
+                       "by scene and start pose. Resumable: finished episodes are kept.")
     p.add_argument("--scenes", required=True, help="a scene, or a folder of scenes / a generated dataset")
     p.add_argument("--split", default=None, help="only scenes of this split (train/test) of a dataset")
     p.add_argument("--policies", default="random,fbe",
@@ -223,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectories", type=int, default=5, help="start poses per scene [default: 5]")
     p.add_argument("--seed", type=int, default=0, help="seed of the start poses [default: 0]")
     p.add_argument("--out", required=True, help="results folder")
+    p.add_argument("--reference", default=None,
+                   help="policy the others are paired against [default: fbe if evaluated, else the first]")
     p.add_argument("--workers", type=int, default=None, help="worker processes [default: all cores]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
     _add_sim_options(p)

@@ -1,4 +1,5 @@
-"""Benchmark tables (Markdown, CSV, JSON) in the paper's form: ``mean +- std`` per policy."""
+"""Benchmark tables (Markdown, CSV, JSON): ``mean +- std`` per policy in the paper's form, and paired
+differences to a reference policy over the episodes both ran from the same scene and start pose."""
 
 from __future__ import annotations
 
@@ -28,8 +29,67 @@ def summarize(results: list[dict], policies: list[str]) -> list[dict]:
             vals = vals[np.isfinite(vals)]
             row[f"{key}_mean"] = float(vals.mean()) if len(vals) else None
             row[f"{key}_std"] = float(vals.std()) if len(vals) else None
+        counters = sorted({k for r in rs for k in (r.get("policy_stats") or {})})
+        if counters:  # the policy's own per-episode counters (e.g. NBP's decisions), as means
+            row["policy_stats_mean"] = {k: float(np.mean([(r.get("policy_stats") or {}).get(k, 0) for r in rs]))
+                                        for k in counters}
         rows.append(row)
     return rows
+
+
+def default_reference(policies: list[str]) -> str | None:
+    """The policy the others are paired against: FBE when it was evaluated (the baseline to beat),
+    else the first one; ``None`` for a single policy."""
+    if len(policies) < 2:
+        return None
+    return "fbe" if "fbe" in policies else policies[0]
+
+
+def paired_differences(results: list[dict], policies: list[str], reference: str) -> list[dict]:
+    """One row per policy other than ``reference``: over the (scene, start pose) pairs both ran, the mean
+    difference ``policy - reference`` of final coverage and AUC with its standard error (sample std /
+    sqrt(pairs); 0 for one pair), the episodes where the policy's final coverage is higher / lower, and
+    the scenes where its mean over the scene's starts is higher."""
+    def by_pair(pol):
+        return {(r["scene"], r["trajectory_index"]): r for r in results if r["policy"] == pol}
+
+    ref = by_pair(reference)
+    rows = []
+    for pol in policies:
+        if pol == reference:
+            continue
+        mine = by_pair(pol)
+        keys = sorted(set(mine) & set(ref))
+        if not keys:
+            continue
+        row = {"policy": pol, "reference": reference, "pairs": len(keys), "scenes": len({k[0] for k in keys})}
+        for key in ("final_coverage", "auc"):
+            d = np.array([mine[k][key] - ref[k][key] for k in keys], dtype=np.float64)
+            row[f"{key}_diff_mean"] = float(d.mean())
+            row[f"{key}_diff_se"] = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
+        d = np.array([mine[k]["final_coverage"] - ref[k]["final_coverage"] for k in keys])
+        row["episodes_higher"], row["episodes_lower"] = int((d > 0).sum()), int((d < 0).sum())
+        per_scene: dict[str, list[float]] = {}
+        for k, v in zip(keys, d):
+            per_scene.setdefault(k[0], []).append(float(v))
+        row["scenes_higher"] = int(sum(np.mean(v) > 0 for v in per_scene.values()))
+        rows.append(row)
+    return rows
+
+
+def paired_markdown(paired: list[dict]) -> str:
+    if not paired:
+        return ""
+    ref = paired[0]["reference"]
+    lines = [f"Paired against {ref} (same scene and start pose): mean difference (standard error); "
+             f"episodes and scenes where the policy's final coverage is higher than {ref}'s.", "",
+             "| Policy | Pairs | Final Cov. - ref | AUC - ref | Episodes higher / lower | Scenes higher |",
+             "|---|---|---|---|---|---|"]
+    for r in paired:
+        lines.append(f"| {r['policy']} | {r['pairs']} | {r['final_coverage_diff_mean']:+.3f} "
+                     f"({r['final_coverage_diff_se']:.3f}) | {r['auc_diff_mean']:+.3f} ({r['auc_diff_se']:.3f}) | "
+                     f"{r['episodes_higher']} / {r['episodes_lower']} | {r['scenes_higher']} of {r['scenes']} |")
+    return "\n".join(lines) + "\n"
 
 
 def markdown_table(summary: list[dict], epsilon: float, budget: int, title: str | None = None) -> str:
@@ -51,8 +111,11 @@ def markdown_table(summary: list[dict], epsilon: float, budget: int, title: str 
     return "\n".join(lines) + "\n"
 
 
-def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: float, budget: int) -> str:
-    """Write episodes.{csv,json} and summary.{md,csv,json}; return the Markdown table."""
+def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: float, budget: int,
+                  reference: str | None = None) -> str:
+    """Write episodes.{csv,json}, summary.{md,csv,json} and (two policies or more) paired.csv; return the
+    Markdown tables. ``reference``: the policy the others are paired against (default:
+    :func:`default_reference`)."""
     results = sorted(results, key=lambda r: (r["scene"], r["trajectory_index"], policies.index(r["policy"])
                                              if r["policy"] in policies else 99))
     buf = io.StringIO()
@@ -66,14 +129,24 @@ def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: 
     per_scene = {}
     for scene in sorted({r["scene"] for r in results}):
         per_scene[scene] = summarize([r for r in results if r["scene"] == scene], policies)
+    reference = reference or default_reference(policies)
+    paired = paired_differences(results, policies, reference) if reference else []
     write_json(out / "summary.json", {"epsilon": epsilon, "step_budget": budget, "policies": summary,
-                                      "per_scene": per_scene})
+                                      "paired": paired, "per_scene": per_scene})
+    if paired:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(paired[0]))
+        w.writeheader()
+        w.writerows(paired)
+        atomic_write_text(out / "paired.csv", buf.getvalue())
     buf = io.StringIO()
-    if summary:
-        w = csv.DictWriter(buf, fieldnames=list(summary[0]))
+    if summary:  # the flat columns; the policies' own counters are in summary.json
+        w = csv.DictWriter(buf, fieldnames=[k for k in summary[0] if k != "policy_stats_mean"], extrasaction="ignore")
         w.writeheader()
         w.writerows(summary)
     atomic_write_text(out / "summary.csv", buf.getvalue())
     table = markdown_table(summary, epsilon, budget)
+    if paired:
+        table += "\n" + paired_markdown(paired)
     atomic_write_text(out / "summary.md", table)
     return table

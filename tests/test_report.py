@@ -1,0 +1,47 @@
+import json
+
+import pytest
+
+from nbp.eval.report import default_reference, paired_differences, write_reports
+
+
+def _row(scene, k, policy, cov, auc, stats=None):
+    return {"scene": scene, "trajectory_index": k, "policy": policy, "final_coverage": cov, "auc": auc,
+            "seed": 0, "epsilon": 0.5, "steps": 10, "comp_ratio": None, "comp_distance_m": None,
+            "blocked_moves": 0, "seconds": 1.0, "policy_stats": stats or {}}
+
+
+def test_paired_differences_by_hand():
+    rows = [_row("a", 0, "fbe", 0.5, 0.3), _row("a", 0, "nbp", 0.7, 0.4),
+            _row("a", 1, "fbe", 0.6, 0.3), _row("a", 1, "nbp", 0.5, 0.3),
+            _row("b", 0, "fbe", 0.4, 0.2), _row("b", 0, "nbp", 0.5, 0.1),
+            _row("b", 1, "nbp", 0.9, 0.9)]  # no fbe episode from this start: not a pair
+    (r,) = paired_differences(rows, ["fbe", "nbp"], "fbe")
+    assert r["pairs"] == 3 and r["scenes"] == 2
+    # differences +0.2, -0.1, +0.1: mean 0.0667, sample std 0.1528, se 0.0882
+    assert r["final_coverage_diff_mean"] == pytest.approx(0.2 / 3)
+    assert r["final_coverage_diff_se"] == pytest.approx(0.15275252 / 3 ** 0.5)
+    assert r["auc_diff_mean"] == pytest.approx(0.0)
+    assert (r["episodes_higher"], r["episodes_lower"]) == (2, 1)
+    assert r["scenes_higher"] == 2  # a: mean +0.05, b: +0.1
+
+
+def test_default_reference():
+    assert default_reference(["random", "fbe", "nbp"]) == "fbe"
+    assert default_reference(["random", "nbp"]) == "random"
+    assert default_reference(["nbp"]) is None
+
+
+def test_reports_hold_the_paired_table_and_policy_counters(tmp_path):
+    rows = [_row("a", 0, "random", 0.2, 0.1), _row("a", 0, "fbe", 0.5, 0.3),
+            _row("a", 0, "nbp", 0.6, 0.35, {"decisions": 4}), _row("b", 0, "random", 0.3, 0.2),
+            _row("b", 0, "fbe", 0.4, 0.2), _row("b", 0, "nbp", 0.35, 0.25, {"decisions": 6})]
+    md = write_reports(tmp_path, rows, ["random", "fbe", "nbp"], 0.5, 10)
+    assert "Paired against fbe" in md and "| nbp | 2 | +0.025 (0.075) |" in md and "| random | 2 |" in md
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [p["policy"] for p in summary["paired"]] == ["random", "nbp"]
+    assert summary["policies"][2]["policy_stats_mean"] == {"decisions": 5.0}
+    assert (tmp_path / "paired.csv").read_text().startswith("policy,reference,pairs")
+    assert "policy_stats" not in (tmp_path / "summary.csv").read_text()
+    single = write_reports(tmp_path / "one", rows[:1], ["random"], 0.5, 10)
+    assert "Paired" not in single and not (tmp_path / "one" / "paired.csv").exists()
