@@ -86,6 +86,37 @@ def test_fbe_stops_when_nothing_is_left(small_scene, tiny_sim):
     assert len({(round(x, 3), round(z, 3)) for x, z, _ in tail}) == 1  # it stays once everything is seen
 
 
+@pytest.mark.parametrize("slack, moves", [(0.1, True), (0.0, False)])
+def test_fbe_leaves_a_cell_that_looks_too_close_to_a_wall(tiny_sim, slack, moves):
+    """A wall the body clears, binned into cells, can look closer than the body radius: the agent's
+    own cell then looks blocked. The last-resort plan (one cell less clearance) still leaves it;
+    without it the agent would stay for the rest of the episode."""
+    from nbp.policies.base import EpisodeContext
+    from nbp.policies.fbe import FBEConfig
+    from nbp.pose import Pose
+
+    sim = tiny_sim
+    start = Pose(0.0, sim.agent.camera_height, 0.0, 0, sim.agent.n_headings)
+    policy = FrontierPolicy(FBEConfig(clearance_slack=slack))
+    policy.reset(EpisodeContext(config=sim, start=start, seed=0, reconstruction=None, scene=None))
+    grid = policy.grid
+    iz, ix = grid.frame.to_index(np.array([0.0, 0.0]))
+    r = int(round(5.0 / grid.frame.cell))
+    grid.state[iz - r:iz + r, ix - r:ix + r] = FREE  # a free 10 m square, unknown around it: frontiers
+    # The start lies on a cell corner of the grid: take the agent's cell as the planner sees it.
+    policy._set_window()
+    iz, ix = policy.win_frame.to_index(start.xz) + [policy.win[0].start, policy.win[1].start]
+    # A diagonal wall whose nearest cell is k cells diagonally away: inside the body radius on the
+    # grid, outside it by less than one cell.
+    k = int(sim.agent.body_radius / (np.sqrt(2) * grid.frame.cell))
+    assert sim.agent.body_radius - 0.1 < k * np.sqrt(2) * grid.frame.cell <= sim.agent.body_radius
+    for j in range(-r + 2 * k + 2, r - 2):
+        grid.state[iz + j, ix + 2 * k - j] = OCCUPIED
+    move, _ = policy.choose(start)
+    assert (move != 0) is moves
+    assert policy.stats["relaxed_plans"] == int(moves)
+
+
 def test_unknown_policy_is_a_clear_error():
     with pytest.raises(NbpError, match="unknown policy"):
         make_policy("teleport")

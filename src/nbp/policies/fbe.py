@@ -4,10 +4,18 @@ The agent keeps a 2D occupancy grid of the moving plane from its own depth frame
 (:class:`nbp.mapping.occupancy.OccupancyGrid`). Frontiers are known-free cells next to unknown
 cells, grouped into 8-connected clusters (small ones dropped). The goal is the lattice point
 nearest along the path (scipy Dijkstra over moves whose sweep crosses only known-free cells
-clear of observed obstacles; if no frontier is reachable that way, also through unknown cells)
-that lies within ``goal_radius`` of a frontier cluster and was not visited before. Along the path, each pose faces the heading that sees most frontier cells.
-The goal is kept until reached, or until no frontier is left near it; a refused move removes
-that edge and replans. With no reachable frontier the agent turns in place once, then stays.
+clear of observed obstacles; if no frontier is reachable that way, also through unknown cells;
+if still none, with ``clearance_slack`` less clearance from the walls) that lies within
+``goal_radius`` of a frontier cluster and was not visited before. Along the path, each pose faces
+the heading that sees most frontier cells. The goal is kept until reached, or until no frontier is
+left near it; a refused move removes that edge and replans. With no reachable frontier the agent
+turns in place once, then stays.
+
+Why the last tier: wall hits are binned into cells, so a wall that the body clears by a few
+centimetres can look closer than ``body_radius`` on the grid. Next to a wall that is not aligned
+with the grid (common in Doom maps) the agent's own cell then looks blocked, every plan fails and
+the agent would stay there for the rest of the episode; the bump sensor makes a slightly
+optimistic plan safe (a refused move costs one step and removes that edge).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ class FBEConfig:
     min_cluster_cells: int = 8  # frontier clusters smaller than this are noise
     goal_radius: float = 1.2  # a lattice point this close to a frontier cell serves it
     view_radius: float = 8.0  # frontier cells counted for choosing headings
+    clearance_slack: float = 0.1  # wall clearance (m) the last-resort plan gives up: one cell
 
 
 class FrontierPolicy(Policy):
@@ -58,6 +67,8 @@ class FrontierPolicy(Policy):
         self.idle_turns = 0
         self._last_target: int | None = None
         self._heading_offsets = self._sector_offsets()
+        # per episode: plans made, and those that needed the last tier (reduced wall clearance)
+        self.stats = {"plans": 0, "relaxed_plans": 0}
 
     # -- the decision ---------------------------------------------------------------------
     def act(self, obs: dict, info: dict) -> tuple[int, int]:
@@ -157,16 +168,23 @@ class FrontierPolicy(Policy):
     def _replan(self, here: int, frontier: np.ndarray) -> None:
         """Nearest unvisited lattice node serving a frontier, first over known-free cells only; if
         none is reachable that way, optimistically through unknown cells too (a refused move then
-        removes the edge), so that a frontier seen through a doorway is still pursued."""
+        removes the edge), so that a frontier seen through a doorway is still pursued; if still
+        none, with ``clearance_slack`` less wall clearance (module docstring)."""
         state = self.grid.state[self.win]
         occupied = state == OCCUPIED
-        far_from_walls = np.ones(state.shape, dtype=bool)
+        wall_distance = np.full(state.shape, np.inf)
         if occupied.any():
-            far_from_walls = ndimage.distance_transform_edt(~occupied) * self.win_frame.cell > self.radius
+            wall_distance = ndimage.distance_transform_edt(~occupied) * self.win_frame.cell
+        far_from_walls = wall_distance > self.radius
         near = self._near_frontier(frontier)
         if self.visited:
             near[list(self.visited)] = False
-        for clear in ((state == FREE) & far_from_walls, (state != OCCUPIED) & far_from_walls):
+        tiers = ((state == FREE) & far_from_walls, (state != OCCUPIED) & far_from_walls,
+                 (state != OCCUPIED) & (wall_distance > self.radius - self.cfg.clearance_slack))
+        self.stats["plans"] += 1
+        for tier, clear in enumerate(tiers):
+            if not near.any():
+                break
             graph = self.lattice.graph(clear, self.win_frame, self.blocked_edges)
             dist, pred = shortest_paths(graph, here)
             candidates = near & np.isfinite(dist)
@@ -174,6 +192,7 @@ class FrontierPolicy(Policy):
                 ids = np.flatnonzero(candidates)
                 self.goal = int(ids[np.argmin(dist[ids])])
                 self.path = path_to(pred, here, self.goal)
+                self.stats["relaxed_plans"] += int(tier == 2)
                 return
         self.goal, self.path = None, []
 
