@@ -63,11 +63,12 @@ def paired_differences(results: list[dict], policies: list[str], reference: str)
         if not keys:
             continue
         row = {"policy": pol, "reference": reference, "pairs": len(keys), "scenes": len({k[0] for k in keys})}
-        for key in ("final_coverage", "auc"):
-            d = np.array([mine[k][key] - ref[k][key] for k in keys], dtype=np.float64)
+        diffs = {key: np.array([mine[k][key] - ref[k][key] for k in keys], dtype=np.float64)
+                 for key in ("final_coverage", "auc")}
+        for key, d in diffs.items():
             row[f"{key}_diff_mean"] = float(d.mean())
             row[f"{key}_diff_se"] = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
-        d = np.array([mine[k]["final_coverage"] - ref[k]["final_coverage"] for k in keys])
+        d = diffs["final_coverage"]
         row["episodes_higher"], row["episodes_lower"] = int((d > 0).sum()), int((d < 0).sum())
         per_scene: dict[str, list[float]] = {}
         for k, v in zip(keys, d):
