@@ -112,6 +112,15 @@ def markdown_table(summary: list[dict], epsilon: float, budget: int, title: str 
     return "\n".join(lines) + "\n"
 
 
+def _csv_text(rows: list[dict], fields: list[str]) -> str:
+    """``rows`` as CSV with a header of ``fields`` (other keys left out)."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue()
+
+
 def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: float, budget: int,
                   reference: str | None = None) -> str:
     """Write episodes.{csv,json}, summary.{md,csv,json} and (two policies or more) paired.csv; return the
@@ -119,12 +128,7 @@ def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: 
     :func:`default_reference`)."""
     results = sorted(results, key=lambda r: (r["scene"], r["trajectory_index"], policies.index(r["policy"])
                                              if r["policy"] in policies else 99))
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=ROW_FIELDS, extrasaction="ignore")
-    w.writeheader()
-    for r in results:
-        w.writerow(r)
-    atomic_write_text(out / "episodes.csv", buf.getvalue())
+    atomic_write_text(out / "episodes.csv", _csv_text(results, ROW_FIELDS))
     atomic_write_text(out / "episodes.json", json.dumps([{k: r.get(k) for k in ROW_FIELDS} for r in results]))
     summary = summarize(results, policies)
     per_scene = {}
@@ -135,17 +139,10 @@ def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: 
     write_json(out / "summary.json", {"epsilon": epsilon, "step_budget": budget, "policies": summary,
                                       "paired": paired, "per_scene": per_scene})
     if paired:
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=list(paired[0]))
-        w.writeheader()
-        w.writerows(paired)
-        atomic_write_text(out / "paired.csv", buf.getvalue())
-    buf = io.StringIO()
-    if summary:  # the flat columns; the policies' own counters are in summary.json
-        w = csv.DictWriter(buf, fieldnames=[k for k in summary[0] if k != "policy_stats_mean"], extrasaction="ignore")
-        w.writeheader()
-        w.writerows(summary)
-    atomic_write_text(out / "summary.csv", buf.getvalue())
+        atomic_write_text(out / "paired.csv", _csv_text(paired, list(paired[0])))
+    # the flat columns; the policies' own counters are in summary.json
+    atomic_write_text(out / "summary.csv", _csv_text(summary, [k for k in summary[0] if k != "policy_stats_mean"])
+                      if summary else "")
     table = markdown_table(summary, epsilon, budget)
     if paired:
         table += "\n" + paired_markdown(paired)

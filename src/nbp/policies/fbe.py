@@ -182,9 +182,7 @@ class FrontierPolicy(Policy):
         tiers = ((state == FREE) & far_from_walls, (state != OCCUPIED) & far_from_walls,
                  (state != OCCUPIED) & (wall_distance > self.radius - self.cfg.clearance_slack))
         self.stats["plans"] += 1
-        for tier, clear in enumerate(tiers):
-            if not near.any():
-                break
+        for tier, clear in enumerate(tiers if near.any() else ()):
             graph = self.lattice.graph(clear, self.win_frame, self.blocked_edges)
             dist, pred = shortest_paths(graph, here)
             candidates = near & np.isfinite(dist)
