@@ -308,3 +308,44 @@ def test_nbp_frontier_is_nbp_with_the_fallback_on():
     assert make_policy("nbp-frontier", device="cpu", frontier_fallback=3).frontier_fallback == 3.0
     with pytest.raises(NbpError, match="no option"):
         make_policy("nbp-frontier", frontier_fallbak=3)
+
+
+class _WallsEverywhere(_NearFirst):
+    """``_NearFirst`` that calls every cell blocked: planning sees only what the agent knows."""
+
+    def predict(self, x):
+        value, obstacle = super().predict(x)
+        return value, torch.ones_like(obstacle)
+
+
+@pytest.mark.parametrize("remember", [True, False])
+def test_moves_the_bump_sensor_allowed_stay_open(tiny_sim, remember):
+    """A move allowed where the agent stood stays known free after it walked on (a doorway the
+    model calls a wall), unless ``remember_allowed`` is off; a refused move never opens."""
+    from nbp.model.planning import path_is_clear
+    from nbp.policies.base import EpisodeContext
+    from nbp.pose import Pose
+    from nbp.sim.motion import MOVES
+
+    cfg = preset("tiny")[0]
+    n_h, step = tiny_sim.agent.n_headings, tiny_sim.agent.move_step
+    policy = NBPPolicy(model=_WallsEverywhere(cfg), observed_free=False, remember_allowed=remember)
+    start = Pose(0.0, 1.0, 0.0, 0, n_h)
+    policy.reset(EpisodeContext(config=tiny_sim, start=start, seed=0))
+    west = next(m for m in range(1, len(MOVES)) if MOVES[m][0] < 0)
+    east = next(m for m in range(1, len(MOVES)) if MOVES[m][0] > 0)
+    along_z = [m for m in range(1, len(MOVES)) if MOVES[m][1] != 0]
+    allowed = np.ones(len(MOVES), dtype=bool)
+    allowed[west] = False
+    policy.act({"pose": start, "frames": []}, {"allowed_moves": allowed, "blocked": False})
+    there = MOVES[east] * step  # the agent walked east; there only the way back is allowed
+    policy.trajectory.append(there)
+    back = np.zeros(len(MOVES), dtype=bool)
+    back[[0, west]] = True
+    prob = np.ones((cfg.obstacle_size, cfg.obstacle_size), np.float32)
+    clear, _ = policy._clear_map(Pose(float(there[0]), 1.0, float(there[1]), 0, n_h), there, prob, back)
+    origin = np.zeros(2)
+    assert path_is_clear(clear, there, cfg.extent, np.array([origin, there]))  # walked
+    for m in along_z:
+        assert path_is_clear(clear, there, cfg.extent, np.array([origin, MOVES[m] * step])) == remember
+    assert not path_is_clear(clear, there, cfg.extent, np.array([origin, MOVES[west] * step]))

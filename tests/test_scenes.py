@@ -124,3 +124,20 @@ def test_recorded_start_just_inside_the_body_margin_is_moved_onto_the_free_space
     assert 0.05 <= np.hypot(x1 - (r - 0.05), z1 - 2.0) <= START_SNAP
     assert (x2, z2, h2) == (-2.0, 2.0, 3)  # far outside: kept, and refused when an episode starts there
     assert scene.free.nearest_free(np.array([-2.0, 2.0]), START_SNAP) is None
+
+
+def test_a_recorded_start_with_no_room_to_move_is_skipped(monkeypatch):
+    """A closet start (free, but no 1.5 m move fits) gives way to a sampled start; the others keep
+    their order."""
+    from nbp.scenes.scene import Scene
+
+    closet = build_scene(box_room(1.6, 1.6), AgentConfig(grid_cell=0.05), CoverageConfig(gt_spacing=0.5))
+    assert closet.free.is_free(np.array([[0.8, 0.8]]))[0] and not closet.has_room(np.array([0.8, 0.8]))
+    meta = {"start": [3, 0, 2], "start_poses": [[3.0, 2.0, 1], [1.0, 1.0, 2], [5.0, 3.0, 3]]}
+    scene = build_scene(box_room(), AgentConfig(grid_cell=0.05), CoverageConfig(gt_spacing=0.5), meta=meta)
+    assert [(p.x, p.z) for p in scene.start_poses(3, seed=0)] == [(3.0, 2.0), (1.0, 1.0), (5.0, 3.0)]
+    real = Scene.has_room
+    monkeypatch.setattr(Scene, "has_room", lambda self, xz, step=1.5: not np.allclose(xz, [1.0, 1.0]) and real(self, xz, step))
+    poses = scene.start_poses(3, seed=0)
+    assert [(p.x, p.z) for p in poses[:2]] == [(3.0, 2.0), (5.0, 3.0)]
+    assert (poses[2].x, poses[2].z) != (1.0, 1.0) and scene.free.is_free(np.array([[poses[2].x, poses[2].z]]))[0]

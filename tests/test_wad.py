@@ -422,6 +422,22 @@ def test_cli_exit_status(tmp_path):
     assert sorted(os.listdir(tmp_path / "o5")) == ["MAP02"]
 
 
+def test_cli_prints_the_reader_warnings(tmp_path, capsys):
+    import argparse
+
+    from nbp.scenes.wad.cli import register
+
+    m = tiny_map()
+    m.linedefs.append(Linedef(vx_a=0, vx_b=1, front=0xFFFF, back=0xFFFF))  # a line with no side at all
+    path = write_wad(tmp_path / "odd.wad", {"MAP01": m})
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["import-wad", str(path), "--out", str(tmp_path / "o"), "--no-analysis"])
+    assert args.handler(args) == 0
+    err = capsys.readouterr().err
+    assert "warning: " in err and "MAP01: 1 linedefs have no sidedef (ignored)" in err
+
+
 # --- fuzz ----------------------------------------------------------------------------------
 
 def _corrupt(data: bytes, rng: np.random.Generator) -> bytes:

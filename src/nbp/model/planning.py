@@ -124,7 +124,7 @@ def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int, np.nda
 
 def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
                 penalty: np.ndarray | None = None, exclude: np.ndarray | None = None,
-                reach_weighted: bool = False) -> Plan:
+                reach_weighted: bool = False, rate_offset: float | None = None) -> Plan:
     """Inference: goal = reachable point and heading of maximum ``value`` ``(N_c, V, V)`` (minus
     ``penalty`` ``(V, V)`` if given); every point of the path gets its best heading.
 
@@ -134,7 +134,10 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
 
     ``exclude``: ``(n_nodes,)`` bool, points not to take as a goal (e.g. already visited: the
     value map is relative to the current pose, so without it two neighbours can each rate the
-    other best and the agent shuttles between them); ignored when it excludes every reachable point."""
+    other best and the agent shuttles between them); ignored when it excludes every reachable point.
+
+    ``rate_offset`` (moves): rank the goals of positive score by gain per move instead,
+    ``score / (moves to the goal + rate_offset)``; goals of score <= 0 only when no other is left."""
     ok, pred, source, dist = _reachable(lat, graph)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)
@@ -148,7 +151,11 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
     cand = ok
     if exclude is not None and (ok & ~exclude).any():
         cand = ok & ~exclude
-    goal = int(np.flatnonzero(cand)[np.argmax(score[cand])])
+    rank = score
+    if rate_offset is not None and (score[cand] > 0).any():
+        moves = np.where(ok, dist, np.inf) / lat.step
+        rank = np.where(score > 0, score / (moves + rate_offset), -np.inf)
+    goal = int(np.flatnonzero(cand)[np.argmax(rank[cand])])
     nodes = path_to(pred, source, goal)
     headings = vals[nodes].argmax(axis=1).astype(np.int64)
     headings[0] = current_heading

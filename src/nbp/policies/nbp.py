@@ -86,6 +86,11 @@ class NBPPolicy(Policy):
     model sees only its ``extent``-metre window, the frontier list has no such limit. ``None``
     (default): off, the paper's policy.
 
+    ``remember_allowed`` (default on): the moves the bump sensor allowed at every point the agent
+    stood on stay known free for the episode, as the moves it refused stay blocked (without it only
+    the current point's count, and a doorway the model calls a wall closes again once the agent
+    has walked past it).
+
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
     ``replans_on_sight``, ``approaches``, ``fallbacks`` (frontier legs started), ``fallback_moves``."""
@@ -101,7 +106,8 @@ class NBPPolicy(Policy):
                  calibration_memory: str | Path | None = None, reach_weighting: bool = False,
                  risk_threshold: float = 0.9, replan_on_sight: bool = False, approach_unreachable: bool = False,
                  approach_max_obstacle: float = 0.9, approach_max_gap: float = 3.0,
-                 frontier_fallback: float | None = None):
+                 frontier_fallback: float | None = None, remember_allowed: bool = True,
+                 rate_offset: float | None = None):
         meta: dict = {}
         model_given = model is not None
         if model is None:
@@ -127,6 +133,8 @@ class NBPPolicy(Policy):
         if frontier_fallback is None and self.default_fallback_gain is not None:
             frontier_fallback = self.default_fallback_gain * self.cfg.value_scale
         self.frontier_fallback = None if frontier_fallback is None else float(frontier_fallback)
+        self.remember_allowed = _flag("remember_allowed", remember_allowed)
+        self.rate_offset = None if rate_offset is None else float(rate_offset)
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
         elif calibration_memory is not None:
@@ -161,6 +169,7 @@ class NBPPolicy(Policy):
         self.expected: np.ndarray | None = None  # where the last move should have taken us
         self.last_value = self.last_obstacle = None
         self.visited: set[tuple[int, int]] = set()  # lattice points stood on, in move_step units
+        self.allowed_from: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # point -> (xz, allowed moves)
         self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0, "replans_on_sight": 0,
                       "approaches": 0, "fallbacks": 0, "fallback_moves": 0}
         self.approached_from: set[tuple[int, int]] = set()  # approach_unreachable targets already used
@@ -190,6 +199,8 @@ class NBPPolicy(Policy):
             self.blocked.append((here.copy(), self.expected.copy()))
             self.plan = None
         allowed = np.asarray(info.get("allowed_moves", np.ones(len(MOVES), dtype=bool)), dtype=bool)
+        if self.remember_allowed and "allowed_moves" in info:
+            self.allowed_from[self._key(here)] = (here.copy(), allowed.copy())
         if self.frontier is not None:
             self.frontier.observe(obs, info)
             if self.leg_goal is not None:
@@ -303,9 +314,16 @@ class NBPPolicy(Policy):
         traj = np.array(self.trajectory)
         if len(traj) > 1:
             clear_segments(known, here, cfg.extent, traj[:-1], traj[1:])
-        ok = [m for m in range(1, len(MOVES)) if allowed[m]]
-        clear_segments(known, here, cfg.extent, np.repeat(here[None], len(ok) + 1, 0),
-                       np.array([here] + [here + MOVES[m] * self.step for m in ok]))
+        # The moves the bump sensor allows here, and (remember_allowed) those it allowed wherever the
+        # agent stood: a doorway the model calls a wall stays open once the agent stood next to it.
+        starts, ends = [here], [here]
+        sensed = list(self.allowed_from.values()) if self.remember_allowed else []
+        for xz, ok in [(here, allowed)] + sensed:
+            for m in range(1, len(MOVES)):
+                if ok[m]:
+                    starts.append(xz)
+                    ends.append(xz + MOVES[m] * self.step)
+        clear_segments(known, here, cfg.extent, np.array(starts), np.array(ends))
         return clear | known, known
 
     def _seen_clear(self, pose, here: np.ndarray, allowed: np.ndarray) -> np.ndarray:
@@ -375,7 +393,7 @@ class NBPPolicy(Policy):
                 self.stats["approaches"] += 1
         if plan is None:
             plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, penalty, exclude,
-                               reach_weighted=self.reach_weighting and not self.oracle)
+                               reach_weighted=self.reach_weighting and not self.oracle, rate_offset=self.rate_offset)
         st = self.stats
         st["decisions"] += 1
         st["no_path"] += int(plan.reachable == 0)

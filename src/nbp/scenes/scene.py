@@ -48,23 +48,34 @@ class Scene:
 
     def start_poses(self, n: int, seed: int, n_headings: int = 8, move_step: float = 1.5) -> list[Pose]:
         """``n`` start poses: the recorded ones first, then ones sampled on reachable cells with
-        ``seed``. Every sampled start has at least one allowed move. Same seed, same poses."""
-        poses = [Pose(x, self.camera_y, z, int(h) % n_headings, n_headings) for x, z, h in self.recorded_starts[:n]]
+        ``seed``. Every sampled start has at least one allowed move. A recorded start on the free
+        space without one (a closet, a teleporter box of a Doom map) is skipped and a sampled one
+        takes its place; one off the free space is kept, and refused when an episode starts there
+        (a mistake in the scene's data, not a property of the map). Same seed, same poses."""
+        poses = []
+        for x, z, h in self.recorded_starts:
+            xz = np.array([x, z])
+            if len(poses) < n and (self.has_room(xz, move_step) or not self.free.is_free(xz[None])[0]):
+                poses.append(Pose(x, self.camera_y, z, int(h) % n_headings, n_headings))
         rng = np.random.default_rng(seed)
         cells = np.argwhere(self.free.reachable)
         if len(cells) == 0:
             raise NbpError(f"scene {self.name} has no reachable free space")
         order = rng.permutation(len(cells))
-        steps = np.array([[move_step, 0], [-move_step, 0], [0, move_step], [0, -move_step]])
         for i in order:
             if len(poses) >= n:
                 break
             xz = self.free.frame.to_world(cells[i])
-            if any(self.free.segment_free(xz, xz + d) for d in steps):
+            if self.has_room(xz, move_step):
                 poses.append(Pose(float(xz[0]), self.camera_y, float(xz[1]), int(rng.integers(n_headings)), n_headings))
         if len(poses) < n:
             raise NbpError(f"scene {self.name}: no start pose with room to move found")
         return poses
+
+    def has_room(self, xz: np.ndarray, move_step: float = 1.5) -> bool:
+        """Whether the body at world ``xz`` ``(2,)`` can make at least one move of ``move_step`` metres."""
+        steps = np.array([[move_step, 0], [-move_step, 0], [0, move_step], [0, -move_step]])
+        return any(self.free.segment_free(xz, xz + d) for d in steps)
 
 
 def find_mesh(path: Path) -> Path:

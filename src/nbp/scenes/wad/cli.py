@@ -41,8 +41,9 @@ def run_import_wad(args) -> int:
         if bar is not None:
             bar.set_postfix_str(result.name)
             bar.update(1)
-        if not result.ok:
-            msg = f"error: {args.wad} {result.name}: {result.message}"
+        msgs = [f"error: {args.wad} {result.name}: {result.message}"] if not result.ok else []
+        msgs += [f"warning: {args.wad} {result.name}: {w}" for w in (result.meta or {}).get("warnings", [])]
+        for msg in msgs:
             (bar.write(msg, file=sys.stderr) if bar is not None else print(msg, file=sys.stderr))
 
     try:
