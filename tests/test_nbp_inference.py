@@ -51,6 +51,24 @@ def test_greedy_goal_skips_excluded_points_and_falls_back():
     assert np.allclose(plan.positions[-1], best)
 
 
+def test_gain_per_move_prefers_a_near_goal_to_a_far_better_one():
+    extent, step = 20.0, 1.5
+    lat = window_lattice(np.zeros(2), step, extent)
+    graph = map_graph(lat, np.ones((40, 40), dtype=bool), extent)
+    value = np.full((8, 10, 10), -1.0, dtype=np.float32)
+    near, far = np.array([1.5, 0.0]), np.array([-7.5, 0.0])  # 1 move / 5 moves, each alone in its cell
+    for p, v in ((near, 4.0), (far, 8.0)):
+        ij = window_index(p, np.zeros(2), extent, 10)
+        value[2, ij[0], ij[1]] = v
+    assert np.allclose(plan_greedy(lat, graph, value, extent).positions[-1], far)  # the paper's rule: the max
+    plan = plan_greedy(lat, graph, value, extent, rate_offset=1.0)  # 4 / (1 + 1) against 8 / (5 + 1)
+    assert np.allclose(plan.positions[-1], near) and plan.goal_value == pytest.approx(4.0)
+    assert np.allclose(plan_greedy(lat, graph, value, extent, rate_offset=20.0).positions[-1], far)
+    # Nothing positive left: the plain maximum.
+    plan = plan_greedy(lat, graph, value - 10.0, extent, rate_offset=1.0)
+    assert np.allclose(plan.positions[-1], far)
+
+
 def test_risk_weighted_planning_prefers_likely_free_paths_and_goals():
     extent, step = 20.0, 1.5
     lat = window_lattice(np.zeros(2), step, extent)

@@ -10,8 +10,8 @@ model once, and plans on the pose lattice around it:
   checkpoint's calibrated ``meta["obstacle_threshold"]`` if it has one, else the config's; or
   calibrated on the validation samples of a replay memory: ``calibration_memory``), merged with
   what the agent knows: cells holding observed points in the body's height band (dilated by the
-  body radius) block, the segments it has travelled and the moves its bump sensor allows now
-  (``info["allowed_moves"]``) are free, moves found blocked stay blocked;
+  body radius) block, the segments it has travelled and the moves its bump sensor allowed at any
+  point it stood on (``info["allowed_moves"]``) are free, moves found blocked stay blocked;
 - path = scipy Dijkstra on that lattice graph, each point's heading the best of the value map.
 
 The path is followed to its end (the paper's original strategy) or, with ``redecide_every_step``,
@@ -89,7 +89,9 @@ class NBPPolicy(Policy):
     ``remember_allowed`` (default on): the moves the bump sensor allowed at every point the agent
     stood on stay known free for the episode, as the moves it refused stay blocked (without it only
     the current point's count, and a doorway the model calls a wall closes again once the agent
-    has walked past it).
+    has walked past it). ``rate_offset`` (moves; ``None``, the paper's rule, by default; 3 in
+    ``nbp-rate``): rank the goals by score per move, ``score / (moves to the goal + rate_offset)``
+    (:func:`nbp.model.planning.plan_greedy`), so that a near goal can beat a better one far away.
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
@@ -98,6 +100,7 @@ class NBPPolicy(Policy):
     name = "nbp"
     oracle = False
     default_fallback_gain: float | None = None  # default frontier_fallback, as a coverage gain (fraction)
+    default_rate_offset: float | None = None  # default rate_offset (moves)
 
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None,
                  redecide_every_step: bool = False, observed_penalty: float | None = None,
@@ -134,6 +137,8 @@ class NBPPolicy(Policy):
             frontier_fallback = self.default_fallback_gain * self.cfg.value_scale
         self.frontier_fallback = None if frontier_fallback is None else float(frontier_fallback)
         self.remember_allowed = _flag("remember_allowed", remember_allowed)
+        if rate_offset is None:
+            rate_offset = self.default_rate_offset
         self.rate_offset = None if rate_offset is None else float(rate_offset)
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
@@ -413,6 +418,17 @@ class NBPFrontierPolicy(NBPPolicy):
     default_fallback_gain = 0.10
 
 
+class NBPRatePolicy(NBPPolicy):
+    """NBP that ranks the goals by predicted gain per move, ``value / (moves to the goal +
+    rate_offset)`` with ``rate_offset`` = 3 moves unless given, instead of by the value alone: the
+    same model and planning, a goal a few moves away wins over a slightly better one across the map.
+    Not the paper's rule (the maximum): our addition for a fixed step budget (docs/nbp.md, "Gain per
+    move"; the offset was chosen on validation maps)."""
+
+    name = "nbp-rate"
+    default_rate_offset = 3.0
+
+
 class NBPOracleObstaclesPolicy(NBPPolicy):
     """NBP with the ground-truth obstacle map: predicted value map, planning on the scene's free
     space (an oracle: it needs the scene in its context)."""
@@ -510,5 +526,5 @@ def validation_threshold(model, memory_root: str | Path, max_samples: int = 600,
     return calibrate_threshold(np.concatenate(probs), np.concatenate(labels), metric=metric)
 
 
-__all__ = ["NBPPolicy", "NBPFrontierPolicy", "NBPOracleObstaclesPolicy", "NBPOracleNoFalseFreePolicy",
+__all__ = ["NBPPolicy", "NBPFrontierPolicy", "NBPRatePolicy", "NBPOracleObstaclesPolicy", "NBPOracleNoFalseFreePolicy",
            "NBPOracleNoMissedFreePolicy", "true_free_window", "validation_threshold", "window_frame"]

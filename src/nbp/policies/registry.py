@@ -12,6 +12,7 @@ POLICIES = {
     "fbe": "nbp.policies.fbe:FrontierPolicy",
     "nbp": "nbp.policies.nbp:NBPPolicy",
     "nbp-frontier": "nbp.policies.nbp:NBPFrontierPolicy",
+    "nbp-rate": "nbp.policies.nbp:NBPRatePolicy",
     "nbp-oracle-obstacles": "nbp.policies.nbp:NBPOracleObstaclesPolicy",
     "nbp-oracle-no-false-free": "nbp.policies.nbp:NBPOracleNoFalseFreePolicy",
     "nbp-oracle-no-missed-free": "nbp.policies.nbp:NBPOracleNoMissedFreePolicy",
