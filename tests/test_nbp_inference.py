@@ -326,6 +326,9 @@ def test_nbp_frontier_is_nbp_with_the_fallback_on():
     assert make_policy("nbp-frontier", device="cpu", frontier_fallback=3).frontier_fallback == 3.0
     with pytest.raises(NbpError, match="no option"):
         make_policy("nbp-frontier", frontier_fallbak=3)
+    assert make_policy("nbp", device="cpu").rate_offset is None
+    assert make_policy("nbp-rate", device="cpu").rate_offset == 3.0
+    assert make_policy("nbp-rate", device="cpu", rate_offset=1).rate_offset == 1.0
 
 
 class _WallsEverywhere(_NearFirst):

@@ -468,7 +468,7 @@ def _corrupt(data: bytes, rng: np.random.Generator) -> bytes:
 def _fuzz(data: bytes, n: int, seed: int, budget_s: float) -> dict:
     rng = np.random.default_rng(seed)
     outcome = {"ok": 0, "error": 0}
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU time: a hang spends it, a loaded machine does not
     for _ in range(n):
         blob = _corrupt(data, rng)
         try:
@@ -481,7 +481,7 @@ def _fuzz(data: bytes, n: int, seed: int, budget_s: float) -> dict:
                     outcome["error"] += 1
         except NbpError:
             outcome["error"] += 1
-        assert time.perf_counter() - t0 < budget_s, "fuzzing took too long (a hang?)"
+        assert time.process_time() - t0 < budget_s, "fuzzing took too long (a hang?)"
     return outcome
 
 
