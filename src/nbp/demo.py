@@ -4,8 +4,9 @@ It generates the first two maps of the Simple *test* split of the standard datas
 (``nbp dataset generate --level simple --count 100 --seed 0``: maps ``simple_000070`` and
 ``simple_000071``, which the shipped model never trained on), then benchmarks ``random``, ``fbe``
 and, when the shipped checkpoint is present, ``nbp``, ``nbp-rate`` (goals ranked by gain per move)
-and ``nbp-frontier`` (NBP with the frontier fallback) on them from the same start poses (100 steps, the paper's Simple budget), and writes the
-table, the coverage curves and one top-down picture per policy.
+and ``nbp-frontier`` (NBP with the frontier fallback) on them from the same start poses (100 steps,
+the paper's Simple budget), and writes the table, the coverage curves and one top-down picture per
+policy.
 """
 
 from __future__ import annotations
