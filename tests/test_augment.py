@@ -73,3 +73,43 @@ def _rot(a, t):
     if t >= 4:
         a = a[:, ::-1]
     return np.rot90(a, t % 4)
+
+
+@pytest.mark.parametrize("t", range(N_TRANSFORMS))
+def test_value_gather_reads_the_turned_scene_labels_on_cell_boundaries(t):
+    """The shipped sizes (32 value cells over 40 m, 1.5 m moves) put lattice points on cell
+    boundaries (the agent's own row and column, every 7.5 m): the turned scene labels them in other
+    cells than the array map says, and `value_gather` must read those."""
+    from nbp.train.augment import undo_map, value_gather
+
+    vsize, vextent, step = 32, 40.0, 1.5
+    rng = np.random.default_rng(10 + t)
+    center = np.array([0.0, 0.0])
+    steps = np.array([[1.5, 0], [0, 1.5], [-1.5, 0], [-1.5, 0], [0, -1.5], [0, -1.5], [1.5, 1.5], [1.5, 0]])
+    path = center + np.vstack([[0, 0], np.cumsum(steps, axis=0)])  # passes dx = 0 and dz = 0 often
+    heads = rng.integers(0, 8, len(path))
+    gains = np.triu(rng.uniform(0.1, 1, (len(path), len(path))), 1)
+    vt, vm = dense_value_target(value_labels(path, heads, gains, vextent, vsize, 100.0)[0], 8, vsize)
+    path_t = np.array([np.add(center, transform_offset(t, *(p - center))) for p in path])
+    vt_t, vm_t = dense_value_target(value_labels(path_t, heading_permutation(t, 8)[heads], gains, vextent,
+                                                 vsize, 100.0)[0], 8, vsize)
+    rows, cols = value_gather(t, vsize, vextent, step)
+    perm = heading_permutation(t, 8)
+    back, back_mask = vt_t[perm][:, rows, cols], vm_t[perm][:, rows, cols]
+    assert vm.sum() >= 8 and np.array_equal(back_mask[vm > 0], vm[vm > 0]) and np.allclose(back[vm > 0], vt[vm > 0])
+    if t not in (0, 5):  # the plain array map puts the boundary labels one cell off (5 swaps x and z: exact)
+        naive = undo_map(torch.from_numpy(vt_t[perm]), t).numpy()
+        assert not np.allclose(naive[vm > 0], vt[vm > 0])
+
+
+def test_transform_points_matches_the_offsets():
+    from nbp.train.augment import transform_points
+
+    pts = np.array([[1.0, 0.5, 2.0], [-3.0, 1.0, 0.25]])
+    c = np.array([0.5, -1.0])
+    for t in range(N_TRANSFORMS):
+        out = transform_points(t, pts, c)
+        assert np.allclose(out[:, 1], pts[:, 1])
+        for p, q in zip(pts, out):
+            assert np.allclose(q[[0, 2]] - c, transform_offset(t, p[0] - c[0], p[2] - c[1]))
+        assert np.allclose(transform_points(t, pts[:, [0, 2]], c), out[:, [0, 2]])

@@ -370,3 +370,22 @@ def test_moves_the_bump_sensor_allowed_stay_open(tiny_sim, remember):
     for m in along_z:
         assert path_is_clear(clear, there, cfg.extent, np.array([origin, MOVES[m] * step])) == remember
     assert not path_is_clear(clear, there, cfg.extent, np.array([origin, MOVES[west] * step]))
+
+
+def test_test_time_augmentation_runs_eight_passes_a_decision(small_scene, tiny_sim):
+    env = ExplorationEnv(small_scene, tiny_sim)
+    torch.manual_seed(0)
+    model = NbpNet(preset("tiny")[0]).eval()
+    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
+    policy = NBPPolicy(model=model, tta=True)
+    batches = []
+    forward = model.forward
+    model.forward = lambda x: (batches.append(x.shape[0]), forward(x))[1]
+    run_episode(env, policy, start, seed=0)
+    assert policy.stats["decisions"] > 0 and set(batches) == {8}
+    cfg = model.cfg
+    assert policy.last_value.shape == (cfg.n_headings, cfg.value_size, cfg.value_size)
+    assert policy.last_obstacle.shape == (cfg.obstacle_size, cfg.obstacle_size)
+    assert 0 <= policy.last_obstacle.min() and policy.last_obstacle.max() <= 1
+    with pytest.raises(NbpError, match="tta"):
+        NBPPolicy(model=model, tta="maybe")

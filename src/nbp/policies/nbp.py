@@ -40,6 +40,7 @@ from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_g
                                 path_is_clear, plan_approach, plan_greedy, window_frame, window_lattice)
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.sim.motion import MOVES, move_between
+from nbp.train.augment import N_TRANSFORMS, heading_permutation, transform_points, undo_map, value_gather
 
 #: Thresholds already calibrated in this process: (memory, its index stamp, checkpoint) -> threshold.
 _CALIBRATED: dict = {}
@@ -92,6 +93,9 @@ class NBPPolicy(Policy):
     has walked past it). ``rate_offset`` (moves; ``None``, the paper's rule, by default; 3 in
     ``nbp-rate``): rank the goals by score per move, ``score / (moves to the goal + rate_offset)``
     (:func:`nbp.model.planning.plan_greedy`), so that a near goal can beat a better one far away.
+    ``tta`` (test-time augmentation, off by default): run the model on the 8 quarter turns and
+    mirrors of the scene about the agent (:mod:`nbp.train.augment`) and plan on the means of the
+    value and obstacle maps mapped back: 8 forward passes a decision.
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
@@ -110,7 +114,7 @@ class NBPPolicy(Policy):
                  risk_threshold: float = 0.9, replan_on_sight: bool = False, approach_unreachable: bool = False,
                  approach_max_obstacle: float = 0.9, approach_max_gap: float = 3.0,
                  frontier_fallback: float | None = None, remember_allowed: bool = True,
-                 rate_offset: float | None = None):
+                 rate_offset: float | None = None, tta: bool = False):
         meta: dict = {}
         model_given = model is not None
         if model is None:
@@ -140,6 +144,7 @@ class NBPPolicy(Policy):
         if rate_offset is None:
             rate_offset = self.default_rate_offset
         self.rate_offset = None if rate_offset is None else float(rate_offset)
+        self.tta = _flag("tta", tta)
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
         elif calibration_memory is not None:
@@ -281,10 +286,31 @@ class NBPPolicy(Policy):
         return encode_state(self.context.reconstruction.points, traj, pose.y, self.agent.camera_height, self.cfg)
 
     def predict(self, pose) -> tuple[np.ndarray, np.ndarray]:
-        """``(value (N_c, V, V), obstacle probability (O, O))`` for the current observations."""
-        x = torch.from_numpy(self._inputs(pose)[None]).to(self.device)
-        v, o = self.model.predict(x)
-        self.last_value, self.last_obstacle = v[0].float().cpu().numpy(), o[0].float().cpu().numpy()
+        """``(value (N_c, V, V), obstacle probability (O, O))`` for the current observations; with
+        ``tta``, the means over the 8 turned and mirrored scenes, mapped back."""
+        if not self.tta:
+            x = torch.from_numpy(self._inputs(pose)[None]).to(self.device)
+            v, o = self.model.predict(x)
+            self.last_value, self.last_obstacle = v[0].float().cpu().numpy(), o[0].float().cpu().numpy()
+            return self.last_value, self.last_obstacle
+        here = np.array([pose.x, pose.z])
+        points = self.voxels.points() if self.voxels is not None else self.context.reconstruction.points
+        traj = np.array(self.trajectory)
+        raw = self.voxels is not None
+        x = np.stack([encode_state(transform_points(t, points, here), transform_points(t, traj, here), pose.y,
+                                   self.agent.camera_height, self.cfg, raw=raw) for t in range(N_TRANSFORMS)])
+        v, o = self.model.predict(torch.from_numpy(x).to(self.device))
+        v, o = v.float().cpu(), o.float().cpu()
+        cfg = self.cfg
+        value = np.zeros(v.shape[1:], dtype=np.float64)
+        prob = np.zeros(o.shape[1:], dtype=np.float64)
+        for t in range(N_TRANSFORMS):
+            rows, cols = value_gather(t, cfg.value_size, cfg.extent, self.step)
+            perm = heading_permutation(t, v.shape[1])
+            value += v[t].numpy()[perm][:, rows, cols]
+            prob += undo_map(o[t], t).numpy()
+        self.last_value = (value / N_TRANSFORMS).astype(np.float32)
+        self.last_obstacle = (prob / N_TRANSFORMS).astype(np.float32)
         return self.last_value, self.last_obstacle
 
     def _clear_map(self, pose, here: np.ndarray, prob: np.ndarray, allowed: np.ndarray,

@@ -84,3 +84,44 @@ def augment_batch(transforms: np.ndarray, x: torch.Tensor, value_target: torch.T
         vm[idx] = _apply(vm[idx][:, inverse], t)
         ot[idx] = _apply(ot[idx], t)
     return x, vt, vm, ot
+
+
+def transform_points(t: int, points: np.ndarray, center_xz: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` world points (or ``(N, 2)`` (x, z)) turned by transform ``t`` about ``center_xz``:
+    the scene whose encoder input is ``_apply(input, t)``. Heights are kept."""
+    points = np.asarray(points, dtype=np.float64)
+    out = points.copy()
+    xi, zi = (0, 2) if points.shape[-1] == 3 else (0, 1)
+    dx, dz = transform_offset(t, points[..., xi] - center_xz[0], points[..., zi] - center_xz[1])
+    out[..., xi], out[..., zi] = center_xz[0] + dx, center_xz[1] + dz
+    return out
+
+
+def undo_map(a: torch.Tensor, t: int) -> torch.Tensor:
+    """The inverse of the array map of transform ``t`` over the last two axes: a window map of the
+    turned scene (e.g. an obstacle map, cells covering the same region) back in the scene's frame."""
+    if t % 4:
+        a = torch.rot90(a, -(t % 4), dims=(-2, -1))
+    return torch.flip(a, dims=(-1,)) if t >= 4 else a
+
+
+def value_gather(t: int, size: int, extent: float, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, cols)`` ``(size, size)`` int64: cell ``[i, j]`` of a value map of the scene is read at
+    ``[rows[i, j], cols[i, j]]`` of the value map of the scene turned by ``t`` (heading channels
+    apart: channel ``h`` there is ``heading_permutation(t)[h]``).
+
+    A lattice point (offsets from the agent that are multiples of ``step``) is labelled in the cell
+    holding it by flooring; one lying on a cell boundary is therefore labelled, in the turned scene,
+    in another cell than the array map would put it (see the module docstring). So each cell is
+    represented by the lattice point it holds (cells narrower than ``step`` hold at most one) or by
+    its centre, that offset is turned, and the cell of the turned offset is the one read.
+    """
+    cell = extent / size
+    lo = np.arange(size) * cell - 0.5 * extent
+    k = np.ceil(lo / step - 1e-9)
+    rep = np.where(k * step < lo + cell - 1e-9, k * step, lo + 0.5 * cell)  # per-axis offset of a cell
+    dz, dx = np.meshgrid(rep, rep, indexing="ij")
+    tx, tz = transform_offset(t, dx, dz)
+    cols = np.floor((tx + 0.5 * extent) / cell + 1e-9).astype(np.int64)
+    rows = np.floor((tz + 0.5 * extent) / cell + 1e-9).astype(np.int64)
+    return np.clip(rows, 0, size - 1), np.clip(cols, 0, size - 1)
