@@ -68,14 +68,16 @@ def decision_time(name: str, scene, sim, device: str, repeats: int) -> dict:
             for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2)):
                 parts[k].append(dt)
     # Test-time augmentation (``tta``): encoding and forward pass of the 8 turned scenes, mapped back.
-    policy.tta, tta = True, []
+    policy.tta, tta, tta_cpu = True, [], []
     for i in range(repeats + 2):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         policy.predict(env.pose)
         if i >= 2:
             tta.append(time.perf_counter() - t0)
+            tta_cpu.append(time.process_time() - c0)
     return {"preset": name, "device": device, "decision_ms_median": 1000 * float(np.median(times)),
             "tta_encode_forward_ms": 1000 * float(np.median(tta)),
+            "tta_encode_forward_cpu_ms": 1000 * float(np.median(tta_cpu)),
             "decision_cpu_ms_median": 1000 * float(np.median(cpu)),
             **{f"{k}_ms": 1000 * float(np.median(v)) for k, v in parts.items()},
             "params": sum(p.numel() for p in model.parameters()), "points": int(len(env.reconstruction.points)),
