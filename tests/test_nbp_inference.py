@@ -387,5 +387,6 @@ def test_test_time_augmentation_runs_eight_passes_a_decision(small_scene, tiny_s
     assert policy.last_value.shape == (cfg.n_headings, cfg.value_size, cfg.value_size)
     assert policy.last_obstacle.shape == (cfg.obstacle_size, cfg.obstacle_size)
     assert 0 <= policy.last_obstacle.min() and policy.last_obstacle.max() <= 1
+    assert np.array_equal(policy._inputs(env.pose, (0,))[0], policy._inputs(env.pose))  # transform 0: the plain input
     with pytest.raises(NbpError, match="tta"):
         NBPPolicy(model=model, tta="maybe")

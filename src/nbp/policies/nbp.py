@@ -279,11 +279,17 @@ class NBPPolicy(Policy):
         return (int(np.round((xz[0] - s.x) / self.step)), int(np.round((xz[1] - s.z) / self.step)))
 
     # -- one decision -------------------------------------------------------------------------
-    def _inputs(self, pose) -> np.ndarray:
+    def _inputs(self, pose, transforms: tuple[int, ...] | None = None) -> np.ndarray:
+        """The encoder input ``(K+1, S, S)``, or with ``transforms`` a stack ``(len, K+1, S, S)``, one
+        per scene turned by those transforms about the agent (:mod:`nbp.train.augment`)."""
         traj = np.array(self.trajectory)
-        if self.voxels is not None:
-            return encode_state(self.voxels.points(), traj, pose.y, self.agent.camera_height, self.cfg, raw=True)
-        return encode_state(self.context.reconstruction.points, traj, pose.y, self.agent.camera_height, self.cfg)
+        raw = self.voxels is not None
+        points = self.voxels.points() if raw else self.context.reconstruction.points
+        if transforms is None:
+            return encode_state(points, traj, pose.y, self.agent.camera_height, self.cfg, raw=raw)
+        here = np.array([pose.x, pose.z])
+        return np.stack([encode_state(transform_points(t, points, here), transform_points(t, traj, here), pose.y,
+                                      self.agent.camera_height, self.cfg, raw=raw) for t in transforms])
 
     def predict(self, pose) -> tuple[np.ndarray, np.ndarray]:
         """``(value (N_c, V, V), obstacle probability (O, O))`` for the current observations; with
@@ -293,12 +299,7 @@ class NBPPolicy(Policy):
             v, o = self.model.predict(x)
             self.last_value, self.last_obstacle = v[0].float().cpu().numpy(), o[0].float().cpu().numpy()
             return self.last_value, self.last_obstacle
-        here = np.array([pose.x, pose.z])
-        points = self.voxels.points() if self.voxels is not None else self.context.reconstruction.points
-        traj = np.array(self.trajectory)
-        raw = self.voxels is not None
-        x = np.stack([encode_state(transform_points(t, points, here), transform_points(t, traj, here), pose.y,
-                                   self.agent.camera_height, self.cfg, raw=raw) for t in range(N_TRANSFORMS)])
+        x = self._inputs(pose, tuple(range(N_TRANSFORMS)))
         v, o = self.model.predict(torch.from_numpy(x).to(self.device))
         v, o = v.float().cpu(), o.float().cpu()
         cfg = self.cfg
