@@ -6,7 +6,8 @@ import torch
 
 from nbp.errors import NbpError
 from nbp.mapping.projection import encode_inputs
-from nbp.train.augment import N_TRANSFORMS, augment_batch, heading_permutation, transform_offset
+from nbp.train.augment import (N_TRANSFORMS, augment_batch, heading_permutation, transform_offset, transform_points,
+                               undo_map, value_gather)
 from nbp.train.labels import dense_value_target, value_labels
 
 
@@ -22,14 +23,6 @@ def test_heading_permutation_by_hand():
     assert heading_permutation(4, 6).tolist() == [3, 2, 1, 0, 5, 4]
 
 
-def _transform_points(t, pts, center):
-    out = pts.copy()
-    for i, (x, z) in enumerate(pts[:, [0, 2]] - center):
-        dx, dz = transform_offset(t, x, z)
-        out[i, 0], out[i, 2] = center[0] + dx, center[1] + dz
-    return out
-
-
 @pytest.mark.parametrize("t", range(1, N_TRANSFORMS))
 def test_augmented_sample_is_the_sample_of_the_turned_scene(t):
     rng = np.random.default_rng(t)
@@ -43,8 +36,8 @@ def test_augmented_sample_is_the_sample_of_the_turned_scene(t):
     pts = np.column_stack([center[0] + cells[:, 0], rng.uniform(0.1, 3.9, 400), center[1] + cells[:, 1]])
     past = center + rng.integers(-8, 8, (12, 2)) + 0.5
     x = encode_inputs(pts, past, center, (0.0, 4.0), n_slices, size, extent)
-    past_t = _transform_points(t, np.column_stack([past[:, 0], np.zeros(12), past[:, 1]]), center)[:, [0, 2]]
-    x_turned = encode_inputs(_transform_points(t, pts, center), past_t, center, (0.0, 4.0), n_slices, size, extent)
+    past_t = transform_points(t, past, center)
+    x_turned = encode_inputs(transform_points(t, pts, center), past_t, center, (0.0, 4.0), n_slices, size, extent)
 
     # A path of lattice moves with headings, its value labels, and the same path turned.
     steps = np.array([[1.5, 0], [0, 1.5], [1.5, 0], [0, -1.5], [-1.5, 0]])
@@ -80,8 +73,6 @@ def test_value_gather_reads_the_turned_scene_labels_on_cell_boundaries(t):
     """The shipped sizes (32 value cells over 40 m, 1.5 m moves) put lattice points on cell
     boundaries (the agent's own row and column, every 7.5 m): the turned scene labels them in other
     cells than the array map says, and `value_gather` must read those."""
-    from nbp.train.augment import undo_map, value_gather
-
     vsize, vextent, step = 32, 40.0, 1.5
     rng = np.random.default_rng(10 + t)
     center = np.array([0.0, 0.0])
@@ -103,8 +94,6 @@ def test_value_gather_reads_the_turned_scene_labels_on_cell_boundaries(t):
 
 
 def test_transform_points_matches_the_offsets():
-    from nbp.train.augment import transform_points
-
     pts = np.array([[1.0, 0.5, 2.0], [-3.0, 1.0, 0.25]])
     c = np.array([0.5, -1.0])
     for t in range(N_TRANSFORMS):

@@ -186,6 +186,7 @@ class NBPPolicy(Policy):
         self.occupancy = OccupancyGrid(np.array([context.start.x, context.start.z]), context.start.y,
                                        below=agent.body_below, above=agent.body_above) if self.observed_free else None
         self.frontier = None
+        self._tta_reads = None  # per transform: (heading permutation, value rows, value cols)
         self.leg_goal: int | None = None  # the frontier goal (FBE lattice node) being walked to
         if self.frontier_fallback is not None:
             from nbp.policies.fbe import FrontierPolicy
@@ -302,12 +303,13 @@ class NBPPolicy(Policy):
         x = self._inputs(pose, tuple(range(N_TRANSFORMS)))
         v, o = self.model.predict(torch.from_numpy(x).to(self.device))
         v, o = v.float().cpu(), o.float().cpu()
-        cfg = self.cfg
+        if self._tta_reads is None:  # fixed by the model's sizes and the move step
+            self._tta_reads = [(heading_permutation(t, v.shape[1]),
+                                *value_gather(t, self.cfg.value_size, self.cfg.extent, self.step))
+                               for t in range(N_TRANSFORMS)]
         value = np.zeros(v.shape[1:], dtype=np.float64)
         prob = np.zeros(o.shape[1:], dtype=np.float64)
-        for t in range(N_TRANSFORMS):
-            rows, cols = value_gather(t, cfg.value_size, cfg.extent, self.step)
-            perm = heading_permutation(t, v.shape[1])
+        for t, (perm, rows, cols) in enumerate(self._tta_reads):
             value += v[t].numpy()[perm][:, rows, cols]
             prob += undo_map(o[t], t).numpy()
         self.last_value = (value / N_TRANSFORMS).astype(np.float32)
