@@ -8,8 +8,8 @@ from nbp.config import AgentConfig, CoverageConfig
 from nbp.errors import NbpError
 from nbp.scenes.builtin import rooms_mesh
 from nbp.scenes.freespace import compute_free_space
-from nbp.scenes.mesh import load_mesh
-from nbp.scenes.scene import build_scene, load_scene
+from nbp.scenes.mesh import load_mesh, mesh_from_arrays
+from nbp.scenes.scene import build_scene, floor_height, load_scene
 
 
 def box_room(w=6.0, d=4.0, h=3.0):
@@ -47,6 +47,63 @@ def test_bad_meshes_give_one_line_errors(tmp_path, content, message):
         load_mesh(f)
     assert re.search(message, str(err.value))
     assert "\n" not in str(err.value)
+
+
+def test_mesh_cleaning_drops_repeated_triangles_and_unused_bad_vertices():
+    room = box_room()
+    v, f = np.asarray(room.vertices), np.asarray(room.faces)
+    # three faces again, one with the other winding, and a NaN vertex no triangle uses
+    vertices = np.vstack([v, [[np.nan, 0.0, 0.0]]])
+    faces = np.vstack([f, f[:2], f[2:3, ::-1]])
+    clean = mesh_from_arrays(vertices, faces)
+    assert len(clean.faces) == len(f)
+    assert clean.area == pytest.approx(room.area)
+    with pytest.raises(NbpError, match="NaN"):  # a NaN corner of a triangle is refused
+        mesh_from_arrays(vertices, np.vstack([f, [[0, 1, len(v)]]]))
+
+
+def test_floor_height_ignores_a_speck_below_the_floor():
+    room = box_room()
+    speck = trimesh.Trimesh([[1, -5, 1], [1.01, -5, 1], [1, -5, 1.01]], [[0, 1, 2]])
+    both = trimesh.util.concatenate([room, speck])
+    assert floor_height(room) == pytest.approx(0.0)
+    assert floor_height(both) == pytest.approx(0.0)
+    scene = build_scene(both, AgentConfig(grid_cell=0.1), CoverageConfig(gt_spacing=0.3))
+    assert scene.camera_y == pytest.approx(1.65)
+
+
+def test_meshes_the_simulator_cannot_take_are_refused_before_any_work(tmp_path):
+    room = box_room()
+    in_mm = room.copy().apply_scale(1000.0)
+    with pytest.raises(NbpError, match=r"millimetres.*--scale"):
+        build_scene(in_mm, AgentConfig(), CoverageConfig())  # 5e10 points: refused, not allocated
+    far = room.copy().apply_translation([500_000.0, 0.0, 0.0])
+    with pytest.raises(NbpError, match="from the origin"):
+        build_scene(far, AgentConfig(grid_cell=0.1), CoverageConfig(gt_spacing=0.3))
+    f = tmp_path / "room.ply"
+    room.export(f)
+    with pytest.raises(NbpError, match="--scale must be a positive number"):
+        load_scene(f, scale=0.0)
+    empty = tmp_path / "empty.glb"
+    empty.write_bytes(b"")
+    with pytest.raises(NbpError, match="empty"):
+        load_mesh(empty)
+
+
+@pytest.mark.parametrize("meta, message", [
+    ([1, 2], "JSON object"),
+    ({"scale": "abc"}, "'scale' must be a positive number"),
+    ({"scale": 0}, "'scale' must be a positive number"),
+    ({"up": "Z"}, "'up' must be"),
+    ({"start": ["a", "b", "c"]}, "'start' must be"),
+    ({"start_poses": [[1, 2]]}, "'start_poses' must be"),
+])
+def test_bad_meta_json_gives_one_line_errors(tmp_path, meta, message):
+    box_room().export(tmp_path / "mesh.ply")
+    (tmp_path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(NbpError, match=message) as err:
+        load_scene(tmp_path)
+    assert "meta.json" in str(err.value) and "\n" not in str(err.value)
 
 
 def test_free_space_of_a_box_room():

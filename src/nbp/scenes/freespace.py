@@ -223,7 +223,8 @@ def compute_free_space(mesh: trimesh.Trimesh, plane_y: float, body_radius: float
         sizes[border] = 0
         if sizes.max() == 0:
             raise NbpError(f"the scene has no enclosed free space at the agent's height (y = {plane_y:.2f} m): "
-                           "give a start in meta.json, or check --up and --scale")
+                           "the space there reaches the edge of the mesh (an open or outdoor scene, which is not "
+                           "supported), or the height is wrong: check --up and --scale")
         keep = int(np.argmax(sizes))
     reachable = labels == keep
     return FreeSpace(frame=frame, plane_y=float(plane_y), geometry_free=geometry_free, reachable=reachable,

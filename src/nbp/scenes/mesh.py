@@ -29,10 +29,12 @@ def load_mesh(path: str | Path, up: str = "y", scale: float = 1.0) -> trimesh.Tr
         raise NbpError(f"--up must be 'y' or 'z', got {up!r}")
     if not np.isfinite(scale) or scale <= 0:
         raise NbpError(f"--scale must be a positive number, got {scale}")
+    if path.stat().st_size == 0:
+        raise NbpError(f"cannot read mesh {path}: the file is empty")
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for broken files
-        raise NbpError(f"cannot read mesh {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+        raise NbpError(f"cannot read mesh {path}: {_read_error(exc)}") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise NbpError(f"mesh {path} has no triangles")
     vertices = np.asarray(loaded.vertices, dtype=np.float64)
@@ -49,10 +51,15 @@ def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray, up: str = "y", sca
         raise NbpError(f"{name}: vertices must be (V, 3) and faces (F, 3)")
     if len(faces) == 0:
         raise NbpError(f"{name} has no triangles")
-    if not np.all(np.isfinite(vertices)):
-        raise NbpError(f"{name} has NaN or infinite vertex coordinates")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise NbpError(f"{name} has faces that reference missing vertices")
+    if not np.all(np.isfinite(vertices)):
+        # Scans often carry junk vertices that no triangle uses: only the used ones must be finite.
+        used = np.unique(faces)
+        if not np.all(np.isfinite(vertices[used])):
+            raise NbpError(f"{name} has triangles with NaN or infinite vertex coordinates")
+        faces = np.searchsorted(used, faces)
+        vertices = vertices[used]
     if up == "z":
         vertices = np.stack([vertices[:, 0], vertices[:, 2], -vertices[:, 1]], axis=1)
     vertices = vertices * scale
@@ -61,10 +68,30 @@ def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray, up: str = "y", sca
     area = mesh.area_faces
     if not np.any(area > 0):
         raise NbpError(f"{name} has only zero-area triangles")
-    if np.any(area <= 0):
-        mesh.update_faces(area > 0)
+    keep = area > 0
+    # A triangle given twice (same corners, either winding) is one surface: counted twice it would
+    # weigh double in the ground truth.
+    _, corner = np.unique(mesh.vertices.round(9) + 0.0, axis=0, return_inverse=True)  # + 0.0: no -0.0
+    _, first = np.unique(np.sort(corner.reshape(-1)[mesh.faces], axis=1), axis=0, return_index=True)
+    unique = np.zeros(len(faces), dtype=bool)
+    unique[first] = True
+    keep &= unique
+    if not np.all(keep):
+        mesh.update_faces(keep)
         mesh.remove_unreferenced_vertices()
     return mesh
+
+
+def _read_error(exc: Exception) -> str:
+    """What a reader's exception says about the file, in one line."""
+    if isinstance(exc, KeyError):  # trimesh's glTF reader: a buffer or accessor it cannot find
+        return f"a part the file refers to is missing ({exc.args[0] if exc.args else exc})"
+    if isinstance(exc, FileNotFoundError):
+        return f"a file it refers to is missing ({exc.filename or exc})"
+    if isinstance(exc, IndexError):
+        return f"the file is malformed or truncated (a face or accessor points past its data: {exc})"
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return text or type(exc).__name__
 
 
 def mesh_digest(mesh: trimesh.Trimesh) -> str:

@@ -94,13 +94,34 @@ def find_mesh(path: Path) -> Path:
 
 
 def read_meta(mesh_path: Path) -> dict:
+    """``meta.json`` beside the mesh (``{}`` without one), with the keys read here checked."""
     meta_path = mesh_path.parent / "meta.json"
     if not meta_path.exists():
         return {}
     try:
-        return json.loads(meta_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise NbpError(f"cannot read {meta_path}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise NbpError(f"{meta_path} must hold a JSON object, got a {type(meta).__name__}")
+
+    def bad(key: str, what: str):
+        return NbpError(f"{meta_path}: {key!r} must be {what}, got {meta[key]!r}")
+
+    def numbers(value, n: int) -> bool:
+        return (isinstance(value, (list, tuple)) and len(value) == n
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in value))
+
+    if "scale" in meta and not (numbers([meta["scale"]], 1) and meta["scale"] > 0):
+        raise bad("scale", "a positive number")
+    if "up" in meta and meta["up"] not in ("y", "z"):
+        raise bad("up", "'y' or 'z'")
+    if meta.get("start") is not None and not numbers(meta["start"], 3):
+        raise bad("start", "[x, floor_y, z] in metres")
+    if "start_poses" in meta and not (isinstance(meta["start_poses"], list)
+                                      and all(numbers(s, 3) for s in meta["start_poses"])):
+        raise bad("start_poses", "a list of [x, z, heading]")
+    return meta
 
 
 def load_scene(path: str | Path, agent: AgentConfig | None = None, coverage: CoverageConfig | None = None,
@@ -110,7 +131,8 @@ def load_scene(path: str | Path, agent: AgentConfig | None = None, coverage: Cov
     coverage = coverage or CoverageConfig()
     mesh_path = find_mesh(Path(path))
     meta = read_meta(mesh_path)
-    mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"), scale=scale or float(meta.get("scale", 1.0)))
+    mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"),
+                     scale=float(meta.get("scale", 1.0)) if scale is None else scale)
     return build_scene(mesh, agent, coverage, meta=meta, name=mesh_path.parent.name if mesh_path.stem == "mesh"
                        else mesh_path.stem, cache_dir=_cache_dir(mesh_path) if use_cache else None, path=mesh_path)
 
@@ -126,8 +148,9 @@ def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageCon
         floor_y = float(start[1])
         start_xz = np.array([start[0], start[2]], dtype=np.float64)
     else:
-        floor_y = float(mesh.bounds[0][1])
+        floor_y = floor_height(mesh)
         start_xz = None
+    check_size(mesh, coverage, name)
     camera_y = floor_y + agent.camera_height
     settings = {
         "v": CACHE_VERSION, "mesh": mesh_digest(mesh), "gt_spacing": coverage.gt_spacing,
@@ -139,8 +162,14 @@ def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageCon
     cached = _read_cache(cache_dir, key) if cache_dir else None
     if cached is None:
         gt_points = sample_surface_points(mesh, coverage.gt_spacing, coverage.gt_max_points, coverage.gt_seed)
-        free = compute_free_space(mesh, camera_y, agent.body_radius, agent.body_below, agent.body_above,
-                                  agent.grid_cell, start_xz)
+        try:
+            free = compute_free_space(mesh, camera_y, agent.body_radius, agent.body_below, agent.body_above,
+                                      agent.grid_cell, start_xz)
+        except NbpError as exc:
+            if start_xz is not None:
+                raise
+            raise NbpError(f"{exc} (floor taken at y = {floor_y:.2f} m, the mesh's lowest surface; a 'start' "
+                           "[x, floor_y, z] in meta.json sets it)") from None
         if cache_dir:
             _write_cache(cache_dir, key, gt_points, free)
     else:
@@ -164,6 +193,45 @@ def _snap_start(free: FreeSpace, xz: tuple[float, float], heading: int) -> tuple
     if snapped is None:
         return (xz[0], xz[1], heading)
     return (float(snapped[0]), float(snapped[1]), heading)
+
+
+#: The floor of a mesh without a recorded start: the lowest height below which at least this share
+#: of the surface area lies (each triangle counted at its lowest corner), so that a speck of scan
+#: noise under the floor does not put the agent below the scene. Small enough to keep the lowest
+#: real floor: of 116 generated and Freedoom maps, one moves (by 0.25 m, a pit of 0.01 % of the area).
+FLOOR_AREA_SHARE = 1e-4
+
+#: More ground-truth points than this is a mistake (a mesh in millimetres read as metres), not a scene.
+MAX_GT_POINTS = 50_000_000
+
+
+def floor_height(mesh: trimesh.Trimesh) -> float:
+    """The floor height (metres, world y) of a mesh without a recorded start (``FLOOR_AREA_SHARE``)."""
+    low = mesh.vertices[:, 1][mesh.faces].min(axis=1)
+    order = np.argsort(low, kind="stable")
+    area = np.cumsum(mesh.area_faces[order])
+    i = int(np.searchsorted(area, FLOOR_AREA_SHARE * area[-1]))
+    return float(low[order[min(i, len(order) - 1)]])
+
+
+def check_size(mesh: trimesh.Trimesh, coverage: CoverageConfig, name: str) -> None:
+    """Refuse, before any work, a mesh whose size or place the simulator cannot handle."""
+    from nbp.mapping.reconstruction import _LIMIT
+
+    reach = float(np.abs(mesh.bounds).max())
+    limit = _LIMIT * coverage.recon_voxel
+    if reach > limit:
+        raise NbpError(f"scene {name}: the mesh reaches {reach:.0f} m from the origin, beyond the +-{limit:.0f} m "
+                       f"the reconstruction indexes at coverage.recon_voxel = {coverage.recon_voxel} m: move it "
+                       "near the origin first (e.g. trimesh's mesh.apply_translation(-mesh.bounds.mean(axis=0)))")
+    count = mesh.area / coverage.gt_spacing**2
+    if coverage.gt_max_points is not None:
+        count = min(count, coverage.gt_max_points)
+    if count > MAX_GT_POINTS:
+        raise NbpError(f"scene {name}: {mesh.area:.3g} m^2 of surface ({np.ptp(mesh.bounds, axis=0).max():.3g} m "
+                       f"across) needs {count:.2g} ground-truth points at coverage.gt_spacing = "
+                       f"{coverage.gt_spacing} m (at most {MAX_GT_POINTS:.0e}): is the mesh in millimetres or "
+                       "centimetres (--scale 0.001 or 0.01)? Otherwise set coverage.gt_max_points")
 
 
 def sample_surface_points(mesh: trimesh.Trimesh, spacing: float, max_points: int | None, seed: int) -> np.ndarray:
