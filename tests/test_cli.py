@@ -71,6 +71,15 @@ def test_evaluate_refuses_a_different_config_in_the_same_folder(small_scene_dir,
     (["--preset", "huge"], "unknown simulator preset"),
     (["--set", "camera.nope=3"], "unknown setting"),
     (["--seed", "-1"], "--seed must be non-negative"),
+    (["--start-index", "-1"], "--start-index must be >= 0"),
+    (["--set", "camera.width=64.5"], "camera.width must be an integer"),
+    (["--set", "coverage.completeness=maybe"], "must be true or false"),
+    (["--set", "camera.max_range=-1"], "max_range must be positive"),
+    (["--scale", "0"], "--scale must be a positive number"),
+    (["--checkpoint", "model.pt"], "none is run"),
+    (["--policy", "nbp", "--policy-option", "device=nowhere"], "unknown torch device"),
+    (["--policy", "nbp", "--policy-option", "obstacle_threshold=3"], "probability in [0, 1]"),
+    (["--out", "/proc/nbp-cannot-write-here"], "cannot create folder"),
 ])
 def test_explore_bad_input_is_one_line(small_scene_dir, tmp_path, capsys, extra, message):
     args = ["explore", "--scene", str(small_scene_dir), "--out", str(tmp_path / "x"), "--preset", "tiny"]
@@ -78,6 +87,37 @@ def test_explore_bad_input_is_one_line(small_scene_dir, tmp_path, capsys, extra,
     assert main(args + extra) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
+
+
+def test_evaluate_checks_its_arguments_before_writing_anything(small_scene_dir, tmp_path, capsys):
+    out = tmp_path / "res"
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--out", str(out), "--workers", "1", "--preset", "tiny"]
+    for extra, message in ((["--trajectories", "0"], "--trajectories must be positive"),
+                           (["--policies", "fbe,fbe"], "more than once"),
+                           (["--policies", "fbe,teleport"], "unknown policy"),
+                           (["--workers", "-2"], "--workers must be >= 0")):
+        assert main(base + extra) == 2
+        assert message in capsys.readouterr().err
+        assert not out.exists()  # a typo does not lock the folder to a configuration
+    (tmp_path / "file").write_text("")
+    assert main(base[:3] + ["--out", str(tmp_path / "file"), "--preset", "tiny"]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+def test_explore_replays_an_evaluate_episode_and_set_max_steps_is_the_budget(small_scene_dir, tmp_path):
+    res = tmp_path / "res"
+    assert main(["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "2",
+                 "--seed", "3", "--out", str(res), "--workers", "1", "--no-progress", "--preset", "tiny",
+                 "--set", "max_steps=5"]) == 0
+    episode = next(json.loads(f.read_text()) for f in (res / "episodes").rglob("*.json")
+                   if json.loads(f.read_text())["trajectory_index"] == 1)
+    assert episode["steps"] == 5
+    out = tmp_path / "x"
+    assert main(["explore", "--scene", str(small_scene_dir), "--policy", "random", "--seed", "3",
+                 "--start-index", "1", "--out", str(out), "--preset", "tiny", "--set", "max_steps=5"]) == 0
+    replay = json.loads((out / "trajectory.json").read_text())
+    assert replay["poses"] == episode["trajectory"]
+    assert replay["final_coverage"] == pytest.approx(episode["final_coverage"])
 
 
 def test_bad_mesh_and_start_inside_geometry(tmp_path, capsys):
@@ -150,7 +190,7 @@ def test_train_model_set_changes_the_model_of_a_new_run_only(small_scene_dir, tm
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
     # A resumed run keeps the model it was started with.
-    (tmp_path / "run").mkdir()
+    (tmp_path / "run").mkdir(exist_ok=True)
     (tmp_path / "run" / "state.json").write_text("{}")
     (tmp_path / "run" / "config.json").write_text(json.dumps({"model": dict(seen[0].to_dict())}))
     assert main(base + ["--resume"]) == 0 and seen[-1].channels == (4, 8, 8)

@@ -17,16 +17,18 @@ from nbp.policies.registry import policy_names
 def _sim_config(args):
     from nbp.config import STEP_BUDGETS, parse_overrides, sim_preset
 
+    # The step budget, weakest first: the preset's, the scene's level (_level_budget), --level,
+    # --set max_steps=N, --steps.
     cfg = sim_preset(args.preset)
-    if getattr(args, "set", None):
-        cfg = parse_overrides(cfg, args.set)
-    if getattr(args, "backend", None):
-        cfg = cfg.replace(backend=args.backend)
     level = getattr(args, "level", None)
     if level:
         if level not in STEP_BUDGETS:
             raise NbpError(f"unknown level {level!r} (choose from {', '.join(STEP_BUDGETS)})")
         cfg = cfg.replace(max_steps=STEP_BUDGETS[level])
+    if getattr(args, "set", None):
+        cfg = parse_overrides(cfg, args.set)
+    if getattr(args, "backend", None):
+        cfg = cfg.replace(backend=args.backend)
     if getattr(args, "steps", None) is not None:
         if args.steps <= 0:
             raise NbpError(f"--steps must be positive, got {args.steps}")
@@ -39,10 +41,13 @@ def _sim_config(args):
 
 
 def _level_budget(sim, args, levels: set):
-    """With neither --steps nor --level, scenes that all share one level get that level's budget."""
+    """With no step budget given (--steps, --level, --set max_steps), scenes that all share one level
+    get that level's budget."""
     from nbp.config import STEP_BUDGETS
 
-    if args.steps is None and args.level is None and len(levels) == 1 and next(iter(levels)) in STEP_BUDGETS:
+    explicit = args.steps is not None or args.level is not None or any(
+        item.split("=", 1)[0].strip() == "max_steps" for item in getattr(args, "set", None) or [])
+    if not explicit and len(levels) == 1 and next(iter(levels)) in STEP_BUDGETS:
         return sim.replace(max_steps=STEP_BUDGETS[next(iter(levels))])
     return sim
 
@@ -58,6 +63,8 @@ def _policy_kwargs(args, policies: list[str]) -> dict:
             options[key.strip()] = json.loads(raw)
         except json.JSONDecodeError:
             options[key.strip()] = raw
+    if (options or getattr(args, "checkpoint", None)) and not any(p.startswith("nbp") for p in policies):
+        raise NbpError("--checkpoint and --policy-option set the nbp policies, and none is run")
     kwargs = {}
     for name in policies:
         if name.startswith("nbp"):
@@ -70,7 +77,8 @@ def _policy_kwargs(args, policies: list[str]) -> dict:
 def _add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="aimdoom", help="simulator preset: aimdoom (456x256, vFOV 60), mp3d "
                    "(256x256, hFOV 90), tiny (tests) [default: aimdoom]")
-    p.add_argument("--steps", type=int, default=None, help="step budget (default: the level's, else 100)")
+    p.add_argument("--steps", type=int, default=None, help="step budget [default: the scenes' level's (simple "
+                   "100, normal 200, hard 400, insane 500), else the preset's (aimdoom 100, mp3d 1000, tiny 20)]")
     p.add_argument("--level", default=None, help="take the paper's step budget of this level "
                    "(simple 100, normal 200, hard 400, insane 500)")
     p.add_argument("--epsilon", type=float, default=None, help="coverage threshold in metres "
@@ -86,8 +94,9 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
 
 # -- commands --------------------------------------------------------------------------------
 def cmd_explore(args) -> int:
+    from nbp.eval.benchmark import episode_seed
     from nbp.eval.episode import run_episode
-    from nbp.io import atomic_write_text, write_json
+    from nbp.io import atomic_write_text, output_folder, write_json
     from nbp.policies.registry import make_policy
     from nbp.scenes.scene import load_scene
     from nbp.sim.env import ExplorationEnv
@@ -97,13 +106,14 @@ def cmd_explore(args) -> int:
     policy = make_policy(args.policy, **_policy_kwargs(args, [args.policy]).get(args.policy, {}))
     if args.seed < 0:
         raise NbpError("--seed must be non-negative")
+    if args.start_index < 0:
+        raise NbpError(f"--start-index must be >= 0, got {args.start_index}")
+    out = output_folder(args.out)
     scene = load_scene(args.scene, sim.agent, sim.coverage, up=args.up, scale=args.scale)
     sim = _level_budget(sim, args, {scene.meta.get("level")})
     env = ExplorationEnv(scene, sim)
     start = scene.start_poses(args.start_index + 1, args.seed, sim.agent.n_headings, sim.agent.move_step)[args.start_index]
-    result = run_episode(env, policy, start, seed=args.seed, progress=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    result = run_episode(env, policy, start, seed=episode_seed(args.seed, args.start_index), progress=True)
     write_json(out / "config.json", {"sim": sim.to_dict(), "scene": str(args.scene), "policy": args.policy,
                                      "seed": args.seed, "start_index": args.start_index})
     write_json(out / "trajectory.json", {"scene": scene.name, "policy": args.policy, "start": result.start,
@@ -134,9 +144,9 @@ def _write_ply(path: Path, points) -> None:
 
 
 def cmd_evaluate(args) -> int:
-    from nbp.eval.benchmark import discover_scenes, evaluate
+    from nbp.eval.benchmark import check_run, discover_scenes, evaluate
     from nbp.eval.report import write_reports
-    from nbp.io import write_json
+    from nbp.io import output_folder, write_json
     from nbp.eval.metrics import padded_curve
     from nbp.scenes.scene import find_mesh, read_meta
     from nbp.viz.topdown import coverage_plot
@@ -152,8 +162,8 @@ def cmd_evaluate(args) -> int:
     scenes = discover_scenes(root, args.split)
     sim = _sim_config(args)
     sim = _level_budget(sim, args, {read_meta(find_mesh(p)).get("level") for p in scenes})
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies))
+    out = output_folder(args.out)
     run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": args.split, "policies": policies,
                   "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint,
                   "policy_options": sorted(args.policy_option)}
@@ -192,7 +202,9 @@ def cmd_evaluate(args) -> int:
 def cmd_demo(args) -> int:
     from nbp.demo import run_demo
 
-    return run_demo(Path(args.out), workers=args.workers)
+    from nbp.io import output_folder
+
+    return run_demo(output_folder(args.out), workers=args.workers)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -207,13 +219,14 @@ def build_parser() -> argparse.ArgumentParser:
                        "reconstruction.ply and topdown.png into --out.")
     p.add_argument("--scene", required=True, help="mesh file (OBJ/PLY/GLB/STL/OFF) or scene folder")
     p.add_argument("--policy", default="fbe", help=f"{', '.join(policy_names())} [default: fbe]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the start pose and the policy [default: 0]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start pose and the policy [default: 0]; "
+                   "--seed S --start-index K replays episode K of `nbp evaluate --seed S` on the scene")
     p.add_argument("--start-index", type=int, default=0, help="which of the seed's start poses [default: 0]")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--up", choices=["y", "z"], default=None, help="gravity axis of the mesh file [default: y]")
     p.add_argument("--scale", type=float, default=None, help="multiply mesh coordinates into metres [default: 1]")
     _add_sim_options(p)
-    p.set_defaults(handler=cmd_explore)
+    p.set_defaults(handler=cmd_explore, on_interrupt="nothing was written")
 
     p = sub.add_parser("evaluate", help="benchmark policies on a folder of scenes",
                        description="Every policy from the same start poses on every scene; per-episode "
@@ -228,10 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--reference", default=None,
                    help="policy the others are paired against [default: fbe if evaluated, else the first]")
-    p.add_argument("--workers", type=int, default=None, help="worker processes [default: all cores]")
+    p.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
     _add_sim_options(p)
-    p.set_defaults(handler=cmd_evaluate)
+    p.set_defaults(handler=cmd_evaluate, on_interrupt="finished episodes are kept; run the same command again "
+                   "to resume")
 
     p = sub.add_parser("dataset", help="generate, import, inspect scene datasets")
     dsub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")
@@ -250,10 +264,14 @@ def build_parser() -> argparse.ArgumentParser:
         pass
 
     p = sub.add_parser("demo", help="the main job on a built-in default: baselines (and NBP) on a few "
-                       "generated Simple maps, with tables and pictures")
+                       "generated Simple maps, with tables and pictures",
+                       description="Generate the first two maps of the Simple test split (never trained on), run "
+                       "random, fbe and the shipped checkpoint's nbp, nbp-rate and nbp-frontier on them from the "
+                       "same 2 start poses each (100 steps), and write the summary table, per-episode rows, "
+                       "coverage curves and one top-down picture per policy into --out. Resumable.")
     p.add_argument("--out", default="results/demo", help="results folder [default: results/demo]")
     p.add_argument("--workers", type=int, default=None, help="worker processes [default: all cores]")
-    p.set_defaults(handler=cmd_demo)
+    p.set_defaults(handler=cmd_demo, on_interrupt="finished episodes are kept; run it again to resume")
     return parser
 
 
@@ -272,8 +290,11 @@ def main(argv: list[str] | None = None) -> int:
     except NbpError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a disk or permission problem met during the work: one line, not a traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print("interrupted: finished work is kept; run the same command again to resume", file=sys.stderr)
+        print(f"interrupted: {getattr(args, 'on_interrupt', 'stopped')}", file=sys.stderr)
         return 130
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,6 +33,8 @@ class CameraConfig:
         fov = self.vfov_deg if self.vfov_deg is not None else self.hfov_deg
         if not 1.0 <= fov < 179.0:
             raise NbpError(f"camera: field of view must be in [1, 179) degrees, got {fov}")
+        if not self.max_range > 0:
+            raise NbpError(f"camera: max_range must be positive, got {self.max_range}")
 
 
 @dataclass(frozen=True)
@@ -55,8 +58,11 @@ class AgentConfig:
 
     def __post_init__(self):
         for name in ("camera_height", "move_step", "body_radius", "grid_cell"):
-            if getattr(self, name) <= 0:
+            if not getattr(self, name) > 0:  # also refuses NaN
                 raise NbpError(f"agent: {name} must be positive, got {getattr(self, name)}")
+        for name in ("body_below", "body_above"):
+            if not getattr(self, name) >= 0:
+                raise NbpError(f"agent: {name} must be >= 0, got {getattr(self, name)}")
         if self.n_headings < 1 or self.interp_frames < 0:
             raise NbpError("agent: n_headings must be >= 1 and interp_frames >= 0")
 
@@ -75,10 +81,12 @@ class CoverageConfig:
     completeness: bool = False  # also report the MP3D pair Comp.(%) / Comp.(cm) per episode (costs a k-d tree query)
 
     def __post_init__(self):
-        if self.epsilon <= 0 or self.gt_spacing <= 0 or self.recon_voxel <= 0:
+        if not (self.epsilon > 0 and self.gt_spacing > 0 and self.recon_voxel > 0):  # also refuses NaN
             raise NbpError("coverage: epsilon, gt_spacing and recon_voxel must be positive")
         if self.pixel_stride < 1:
             raise NbpError("coverage: pixel_stride must be >= 1")
+        if self.gt_max_points is not None and self.gt_max_points < 1:
+            raise NbpError(f"coverage: gt_max_points must be >= 1 or null, got {self.gt_max_points}")
 
 
 @dataclass(frozen=True)
@@ -181,8 +189,33 @@ def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        target[parts[-1]] = value
+        section = {"camera": CameraConfig, "agent": AgentConfig, "coverage": CoverageConfig}.get(parts[0], SimConfig)
+        target[parts[-1]] = _typed(section, parts[-1], value, key.strip())
     try:
         return SimConfig.from_dict(d)
     except TypeError as exc:
         raise NbpError(f"bad override: {exc}") from None
+
+
+def _typed(cls, name: str, value, key: str):
+    """``value`` as the type of field ``name`` of dataclass ``cls`` declares, or a one-line error."""
+    hint = str(typing.get_type_hints(cls)[name])
+    optional = "None" in hint
+    if value is None and optional:
+        return None
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if "bool" in hint:
+        if isinstance(value, bool):
+            return value
+        raise NbpError(f"{key} must be true or false, got {value!r}")
+    if "int" in hint:
+        if is_number and float(value).is_integer():
+            return int(value)
+        raise NbpError(f"{key} must be an integer{' or null' if optional else ''}, got {value!r}")
+    if "float" in hint:
+        if is_number:
+            return float(value)
+        raise NbpError(f"{key} must be a number{' or null' if optional else ''}, got {value!r}")
+    if "str" in hint and not isinstance(value, str):
+        raise NbpError(f"{key} must be a string, got {value!r}")
+    return value

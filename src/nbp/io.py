@@ -7,6 +7,36 @@ import os
 import tempfile
 from pathlib import Path
 
+from nbp.errors import NbpError
+
+# Files written here get the usual mode (0666 less the umask), not mkstemp's private 0600.
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+def output_folder(path: str | Path) -> Path:
+    """``path`` as a folder to write into, created with its parents; a one-line :class:`NbpError`
+    when that is not possible. Commands call it before any work, not after it."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NbpError(f"cannot write into {path}: it is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise NbpError(f"cannot create folder {path}: {exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise NbpError(f"cannot write into folder {path}: permission denied")
+    return path
+
+
+def output_file(path: str | Path) -> Path:
+    """``path`` as a file to write (its folder created, see :func:`output_folder`)."""
+    path = Path(path)
+    if path.is_dir():
+        raise NbpError(f"cannot write {path}: it is a folder")
+    output_folder(path.parent if str(path.parent) else ".")
+    return path
+
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``."""
@@ -14,6 +44,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -53,7 +53,7 @@ def discover_scenes(root: str | Path, split: str | None = None) -> list[Path]:
     found = sorted({Path(d) for d, _, files in os.walk(root, followlinks=True) if ".nbpcache" not in Path(d).parts
                     and any(f.startswith("mesh.") and Path(f).suffix.lower() in
                             (".obj", ".ply", ".glb", ".gltf", ".stl", ".off") for f in files)})
-    if split is not None:
+    if split is not None and root.name != split:  # a split's own folder is that split
         found = [p for p in found if split in p.relative_to(root).parts]
     if not found:
         loose = sorted(p for p in root.iterdir() if p.suffix.lower() in (".obj", ".ply", ".glb", ".stl", ".off"))
@@ -101,6 +101,13 @@ def _env_for(scene_path: str):
     return cache[scene_path]
 
 
+def episode_seed(seed: int, trajectory_index: int) -> int:
+    """The seed of the episode from start pose ``trajectory_index`` of a benchmark with ``seed``
+    (its policy's and the simulator's randomness): ``nbp explore --seed S --start-index K`` replays
+    episode K of ``nbp evaluate --seed S``."""
+    return seed * 1000 + trajectory_index
+
+
 def run_task(task: Task, out: str) -> dict:
     """Run one episode and write its JSON; returns the result as a dict."""
     from nbp.eval.episode import run_episode
@@ -111,7 +118,7 @@ def run_task(task: Task, out: str) -> dict:
     starts = env.scene.start_poses(task.trajectory_index + 1, task.seed, sim.agent.n_headings, sim.agent.move_step)
     kwargs = _worker_state["policy_kwargs"].get(task.policy, {})
     policy = make_policy(task.policy, **kwargs)
-    result = run_episode(env, policy, starts[task.trajectory_index], seed=task.seed * 1000 + task.trajectory_index,
+    result = run_episode(env, policy, starts[task.trajectory_index], seed=episode_seed(task.seed, task.trajectory_index),
                          trajectory_index=task.trajectory_index)
     result.scene = task.scene_name
     d = result.to_dict()
@@ -167,20 +174,32 @@ def _check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, on_
     atomic_write_text(path, json.dumps(stored, indent=1))
 
 
+def check_run(policies: list[str], trajectories: int, workers: int | None = None,
+               policy_kwargs: dict | None = None) -> None:
+    """Refuse a benchmark that cannot run, before anything is written or any worker starts: bad
+    counts, a policy named twice, a bad policy name, option or checkpoint."""
+    from nbp.policies.registry import make_policy
+
+    if trajectories <= 0:
+        raise NbpError(f"--trajectories must be positive, got {trajectories}")
+    if workers is not None and workers < 0:
+        raise NbpError(f"--workers must be >= 0 (0: one per core), got {workers}")
+    twice = sorted({p for p in policies if policies.count(p) > 1})
+    if twice:
+        raise NbpError(f"--policies names {', '.join(twice)} more than once")
+    for name in policies:
+        make_policy(name, **(policy_kwargs or {}).get(name, {}))
+
+
 def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: int, seed: int, out: Path,
              sim: SimConfig, workers: int | None = None, policy_kwargs: dict | None = None,
              progress: bool = True, on_change: str = "error") -> list[dict]:
     """Run every (scene, start pose, policy) episode not already in ``out``; return all results.
     ``on_change``: what to do with a policy's episodes when its options or checkpoint changed
     (``"error"`` or ``"redo"``)."""
-    if trajectories <= 0:
-        raise NbpError("--trajectories must be positive")
+    check_run(policies, trajectories, workers, policy_kwargs)
     out.mkdir(parents=True, exist_ok=True)
     policy_kwargs = policy_kwargs or {}
-    for name in policies:  # fail fast on a bad policy name or checkpoint, before any worker starts
-        from nbp.policies.registry import make_policy
-
-        make_policy(name, **policy_kwargs.get(name, {}))
     _check_fingerprints(out, policies, policy_kwargs, on_change)
     tasks = [Task(str(p), scene_key(p, root), pol, k, seed) for p in scenes for k in range(trajectories)
              for pol in policies]

@@ -30,6 +30,23 @@ def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def resolve_device(device: torch.device | str | None) -> torch.device:
+    """``device`` as a torch device (``None``: :func:`default_device`); a one-line error for a name
+    torch does not know or a CUDA device this machine does not have."""
+    if device is None:
+        return default_device()
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise NbpError(f"unknown torch device {device!r} (e.g. cpu, cuda, cuda:1)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise NbpError(f"device {device!r}: CUDA is not available on this machine (use cpu)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise NbpError(f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return dev
+
+
 def save_checkpoint(path: str | Path, model: NbpNet, loss: torch.nn.Module | None = None,
                     meta: dict | None = None) -> None:
     """Write ``model`` (and the loss's learnable weights) atomically to ``path``."""
@@ -49,13 +66,18 @@ def save_checkpoint(path: str | Path, model: NbpNet, loss: torch.nn.Module | Non
 def read_checkpoint(path: str | Path) -> dict:
     """The raw checkpoint dictionary (validated format), loaded on the CPU with ``weights_only=True``."""
     path = Path(path)
+    if path.is_dir():
+        raise NbpError(f"checkpoint {path} is a folder, not a file")
     if not path.is_file():
         raise NbpError(f"checkpoint not found: {path}")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, not a torch file, unsafe pickle...
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise NbpError(f"checkpoint {path} is corrupt or not an nbp checkpoint ({msg[:120]})") from None
+        if len(msg) > 120:
+            msg = msg[:117] + "..."
+        raise NbpError(f"checkpoint {path} is truncated, corrupt or not an nbp checkpoint (torch.load: "
+                       f"{type(exc).__name__}: {msg})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise NbpError(f"{path} is not an nbp checkpoint")
     if payload.get("version") != VERSION:
@@ -86,5 +108,5 @@ def load_checkpoint(path: str | Path, preset: str | None = None, config: ModelCo
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0]
         raise NbpError(f"checkpoint {path} does not fit the model config ({first[:160]})") from None
-    model.to(device or default_device()).eval()
+    model.to(resolve_device(device)).eval()
     return model, payload

@@ -35,7 +35,7 @@ from scipy import ndimage
 from nbp.errors import NbpError
 from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_index
-from nbp.model.checkpoint import default_device, load_checkpoint
+from nbp.model.checkpoint import load_checkpoint
 from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, node_values,
                                 path_is_clear, plan_approach, plan_greedy, window_frame, window_lattice)
 from nbp.policies.base import EpisodeContext, Policy
@@ -121,7 +121,7 @@ class NBPPolicy(Policy):
             path = Path(checkpoint) if checkpoint else SHIPPED
             if checkpoint is None and not path.exists():
                 raise NbpError(f"no checkpoint given and no shipped checkpoint at {path}: pass --checkpoint")
-            model, payload = load_checkpoint(path, preset=preset, device=device or default_device())
+            model, payload = load_checkpoint(path, preset=preset, device=device)
             meta = payload.get("meta") or {}
         self.model = model.eval()
         self.cfg = model.cfg
@@ -145,6 +145,15 @@ class NBPPolicy(Policy):
             rate_offset = self.default_rate_offset
         self.rate_offset = None if rate_offset is None else float(rate_offset)
         self.tta = _flag("tta", tta)
+        for name, value in (("obstacle_threshold", obstacle_threshold), ("risk_threshold", self.risk_threshold),
+                            ("approach_max_obstacle", self.approach_max_obstacle)):
+            if value is not None and not 0.0 <= float(value) <= 1.0:
+                raise NbpError(f"{name} is a probability in [0, 1], got {value}")
+        for name, value in (("rate_offset", self.rate_offset), ("approach_max_gap", self.approach_max_gap)):
+            if value is not None and not value >= 0:
+                raise NbpError(f"{name} must be >= 0, got {value}")
+        if self.max_frame_points < 1:
+            raise NbpError(f"max_frame_points must be >= 1, got {self.max_frame_points}")
         if obstacle_threshold is not None:
             self.threshold = float(obstacle_threshold)
         elif calibration_memory is not None:

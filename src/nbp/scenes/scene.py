@@ -68,8 +68,10 @@ class Scene:
             xz = self.free.frame.to_world(cells[i])
             if self.has_room(xz, move_step):
                 poses.append(Pose(float(xz[0]), self.camera_y, float(xz[1]), int(rng.integers(n_headings)), n_headings))
-        if len(poses) < n:
+        if not poses:
             raise NbpError(f"scene {self.name}: no start pose with room to move found")
+        if len(poses) < n:
+            raise NbpError(f"scene {self.name}: only {len(poses)} start poses with room to move, {n} asked for")
         return poses
 
     def has_room(self, xz: np.ndarray, move_step: float = 1.5) -> bool:

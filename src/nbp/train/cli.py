@@ -49,7 +49,8 @@ def register(subparsers) -> None:
                    help="override a model size of the preset for a new run, e.g. --model-set "
                         "channels=[16,32,64,128,256] (see nbp.model.config.ModelConfig); a resumed run keeps its own")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(handler=run_train)
+    p.set_defaults(handler=run_train, on_interrupt="the run is saved at its last completed step; run the same "
+                   "command with --resume to continue")
 
 
 def _parse_settings(cfg, items: list[str], flag: str = "--train-set") -> dict:
@@ -78,6 +79,7 @@ def _parse_settings(cfg, items: list[str], flag: str = "--train-set") -> dict:
 def run_train(args) -> int:
     from nbp.config import sim_preset
     from nbp.eval.benchmark import discover_scenes
+    from nbp.io import output_folder
     from nbp.model.config import ModelConfig, preset, replace
     from nbp.train.loop import train
 
@@ -101,8 +103,17 @@ def run_train(args) -> int:
         mcfg = ModelConfig.from_dict(json.loads(saved_config.read_text())["model"])
     elif args.model_set:
         mcfg = replace(mcfg, **_parse_settings(mcfg, args.model_set, "--model-set"))
+    if args.max_scenes is not None and args.max_scenes < 1:
+        raise NbpError(f"--max-scenes must be at least 1, got {args.max_scenes}")
     root = Path(args.scenes)
     level_root = root / args.level if args.level and (root / args.level).is_dir() else root
+    if level_root == root and args.level:
+        from nbp.config import STEP_BUDGETS
+
+        others = sorted(lv for lv in STEP_BUDGETS if (root / lv).is_dir())
+        if others:  # a dataset without that level: never fall back to all of its levels
+            raise NbpError(f"no level {args.level!r} in {root} (it has {', '.join(others)})")
+    output_folder(args.out)
     scenes = [str(p) for p in discover_scenes(level_root, args.split)] if not args.resume or not (
         Path(args.out) / "config.json").exists() else []
     if args.max_scenes is not None:

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from nbp.config import SimConfig, parse_overrides
 from nbp.errors import NbpError
-from nbp.model.checkpoint import default_device, save_checkpoint
+from nbp.model.checkpoint import resolve_device, save_checkpoint
 from nbp.model.config import ModelConfig, TrainConfig
 from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
@@ -206,7 +206,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     :data:`RESUME_CHANGEABLE` (e.g. ``{"iterations": 30}`` extends a finished run: it continues if
     the new limits let it, with its memory, optimiser and scheduler as they were)."""
     out = Path(out)
-    device = torch.device(device) if device else default_device()
+    device = resolve_device(device)
     # Selection episodes run like the benchmark's: the simulator as given, without the collection overrides.
     select_sim = sim.replace(max_steps=tcfg.episode_steps)
     sim = parse_overrides(sim, list(tcfg.sim_overrides)).replace(max_steps=tcfg.episode_steps)

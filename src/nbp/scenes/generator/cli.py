@@ -28,7 +28,7 @@ def register(dataset_subparsers) -> None:
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="override a level parameter, e.g. --param grid=12 --param loop_prob=0.2")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(handler=run_generate)
+    p.set_defaults(handler=run_generate, on_interrupt="complete maps are kept; run the same command again to resume")
 
     p = dataset_subparsers.add_parser(
         "stats", help="Table 1 statistics of a folder of scenes",
@@ -50,12 +50,14 @@ def register(dataset_subparsers) -> None:
 
 
 def run_generate(args: argparse.Namespace) -> int:
+    from nbp.io import output_folder
     from nbp.scenes.generator.dataset import generate_dataset, plan_dataset
 
     overrides = parse_param_overrides(args.param)
     levels = list(LEVELS) if args.level == "all" else [args.level]
     if args.workers is not None and args.workers < 1:
         raise NbpError(f"--workers must be at least 1, got {args.workers}")
+    output_folder(args.out)
     plans = [plan_dataset(lv, args.count, args.seed, args.out, args.split, overrides) for lv in levels]
     for jobs in plans:
         written, kept = generate_dataset(jobs, workers=args.workers, progress=not args.no_progress)
@@ -69,6 +71,10 @@ def run_generate(args: argparse.Namespace) -> int:
 def run_stats(args: argparse.Namespace) -> int:
     from nbp.scenes.generator.dataset import find_maps, map_stats, stats_table
 
+    if args.json:
+        from nbp.io import output_file
+
+        output_file(args.json)
     maps = find_maps(args.dir)
     if not maps:
         raise NbpError(f"no scenes (mesh.obj) under {args.dir}")
@@ -88,8 +94,9 @@ def run_stats(args: argparse.Namespace) -> int:
 
 
 def run_show(args: argparse.Namespace) -> int:
+    from nbp.io import output_file
     from nbp.scenes.generator.show import show_map
 
-    out = show_map(args.map, args.out)
+    out = show_map(args.map, output_file(args.out))
     print(f"wrote {out}")
     return 0

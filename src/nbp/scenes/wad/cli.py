@@ -26,7 +26,7 @@ def register(dataset_subparsers) -> argparse.ArgumentParser:
                    help="skip the free-space analysis (floor space, navigation complexity) in meta.json")
     p.add_argument("--grid-cell", type=float, default=0.1,
                    help="free-space grid cell for the analysis, metres (default 0.1)")
-    p.set_defaults(handler=run_import_wad)
+    p.set_defaults(handler=run_import_wad, on_interrupt="the maps imported so far are kept")
     return p
 
 
@@ -34,8 +34,22 @@ def run_import_wad(args) -> int:
     """Handler: 0 when every selected map imported, 1 when some failed, 2 for a file-level error."""
     from tqdm import tqdm
 
-    maps = [m.strip() for m in args.maps.split(",") if m.strip()] if args.maps else None
+    from nbp.io import output_folder
+
+    maps = [m.strip() for m in args.maps.split(",") if m.strip()] if args.maps is not None else None
     bar = None
+    # Settings of the whole run are checked once here, not reported as a failure of every map.
+    try:
+        if maps is not None and not maps:
+            raise NbpError(f"--maps {args.maps!r} names no map")
+        if not args.units_per_metre > 0:
+            raise NbpError(f"--units-per-metre must be positive, got {args.units_per_metre}")
+        if not args.grid_cell > 0:
+            raise NbpError(f"--grid-cell must be positive, got {args.grid_cell}")
+        output_folder(args.out)
+    except NbpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
     def progress(result):
         if bar is not None:
