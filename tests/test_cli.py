@@ -120,6 +120,23 @@ def test_explore_replays_an_evaluate_episode_and_set_max_steps_is_the_budget(sma
     assert replay["final_coverage"] == pytest.approx(episode["final_coverage"])
 
 
+def test_evaluate_reads_z_up_meshes_in_centimetres(tmp_path):
+    from nbp.scenes.builtin import rooms_mesh
+
+    mesh, _ = rooms_mesh("small")
+    scan = mesh.copy()
+    scan.vertices = scan.vertices[:, [0, 2, 1]] * [100.0, -100.0, 100.0]  # (x, y, z) -> (x, -z, y), in cm
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    scan.export(folder / "room.ply")
+    out = tmp_path / "res"
+    base = ["evaluate", "--scenes", str(folder), "--policies", "fbe", "--trajectories", "1", "--workers", "1",
+            "--no-progress", "--out", str(out)] + TINY
+    assert main(base) == 2  # read as Y-up metres it is no scene
+    assert main(base + ["--up", "z", "--scale", "0.01"]) == 0
+    assert json.loads((out / "config.json").read_text())["up"] == "z"
+
+
 def test_bad_mesh_and_start_inside_geometry(tmp_path, capsys):
     d = tmp_path / "nan"
     d.mkdir()

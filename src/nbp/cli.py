@@ -74,6 +74,13 @@ def _policy_kwargs(args, policies: list[str]) -> dict:
     return kwargs
 
 
+def _add_mesh_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--up", choices=["y", "z"], default=None,
+                   help="gravity axis of the mesh files, over their meta.json's 'up' [default: that, else y]")
+    p.add_argument("--scale", type=float, default=None,
+                   help="multiply mesh coordinates into metres, over meta.json's 'scale' [default: that, else 1]")
+
+
 def _add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="aimdoom", help="simulator preset: aimdoom (456x256, vFOV 60), mp3d "
                    "(256x256, hFOV 90), tiny (tests) [default: aimdoom]")
@@ -167,8 +174,10 @@ def cmd_evaluate(args) -> int:
     run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": args.split, "policies": policies,
                   "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint,
                   "policy_options": sorted(args.policy_option)}
+    run_config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
     previous = out / "config.json"
-    if previous.exists():
+    # A folder whose runs all failed before finishing an episode holds nothing to protect.
+    if previous.exists() and any((out / "episodes").rglob("*.json")):
         # Adding policies to a results folder is fine; changing anything that shapes the episodes is not.
         old = json.loads(previous.read_text())
         volatile = ("policies", "checkpoint")
@@ -188,7 +197,8 @@ def cmd_evaluate(args) -> int:
     print(f"{len(scenes)} scene(s) x {args.trajectories} start pose(s) x {len(policies)} polic(ies), "
           f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
     results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
-                       policy_kwargs=_policy_kwargs(args, policies), progress=not args.no_progress)
+                       policy_kwargs=_policy_kwargs(args, policies), progress=not args.no_progress,
+                       up=args.up, scale=args.scale)
     table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference)
     curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
               for p in policies}
@@ -223,8 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "--seed S --start-index K replays episode K of `nbp evaluate --seed S` on the scene")
     p.add_argument("--start-index", type=int, default=0, help="which of the seed's start poses [default: 0]")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--up", choices=["y", "z"], default=None, help="gravity axis of the mesh file [default: y]")
-    p.add_argument("--scale", type=float, default=None, help="multiply mesh coordinates into metres [default: 1]")
+    _add_mesh_options(p)
     _add_sim_options(p)
     p.set_defaults(handler=cmd_explore, on_interrupt="nothing was written")
 
@@ -243,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="policy the others are paired against [default: fbe if evaluated, else the first]")
     p.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
+    _add_mesh_options(p)
     _add_sim_options(p)
     p.set_defaults(handler=cmd_evaluate, on_interrupt="finished episodes are kept; run the same command again "
                    "to resume")

@@ -81,11 +81,12 @@ def episode_file(out: Path, task: Task) -> Path:
 _worker_state: dict = {}
 
 
-def _init_worker(sim_dict: dict, policy_kwargs: dict) -> None:
+def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None = None) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     _worker_state.clear()
     _worker_state["sim"] = SimConfig.from_dict(sim_dict)
     _worker_state["policy_kwargs"] = policy_kwargs
+    _worker_state["mesh_options"] = mesh_options or {}
 
 
 def _env_for(scene_path: str):
@@ -96,7 +97,7 @@ def _env_for(scene_path: str):
     if scene_path not in cache:
         cache.clear()  # one scene at a time per worker keeps memory flat
         sim = _worker_state["sim"]
-        scene = load_scene(scene_path, sim.agent, sim.coverage)
+        scene = load_scene(scene_path, sim.agent, sim.coverage, **_worker_state.get("mesh_options", {}))
         cache[scene_path] = ExplorationEnv(scene, sim)
     return cache[scene_path]
 
@@ -193,10 +194,12 @@ def check_run(policies: list[str], trajectories: int, workers: int | None = None
 
 def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: int, seed: int, out: Path,
              sim: SimConfig, workers: int | None = None, policy_kwargs: dict | None = None,
-             progress: bool = True, on_change: str = "error") -> list[dict]:
+             progress: bool = True, on_change: str = "error", up: str | None = None,
+             scale: float | None = None) -> list[dict]:
     """Run every (scene, start pose, policy) episode not already in ``out``; return all results.
     ``on_change``: what to do with a policy's episodes when its options or checkpoint changed
-    (``"error"`` or ``"redo"``)."""
+    (``"error"`` or ``"redo"``). ``up`` / ``scale``: of every mesh, over those of its meta.json
+    (:func:`nbp.scenes.scene.load_scene`)."""
     check_run(policies, trajectories, workers, policy_kwargs)
     out.mkdir(parents=True, exist_ok=True)
     policy_kwargs = policy_kwargs or {}
@@ -217,16 +220,18 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
                 pass  # a damaged file (should not happen: writes are atomic) is simply redone
         todo.append(t)
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    mesh_options = {"up": up, "scale": scale}
     errors = []
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="episodes", unit="ep", disable=not progress)
     if todo:
         if workers == 1:
-            _init_worker(sim.to_dict(), policy_kwargs)
+            _init_worker(sim.to_dict(), policy_kwargs, mesh_options)
             iterator = map(_run_task_safe, [(t, str(out)) for t in todo])
             pool = None
         else:
             ctx = mp.get_context("spawn")
-            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(sim.to_dict(), policy_kwargs))
+            pool = ctx.Pool(workers, initializer=_init_worker,
+                            initargs=(sim.to_dict(), policy_kwargs, mesh_options))
             # Group by scene so that each worker loads a scene once.
             iterator = pool.imap(_run_task_safe, [(t, str(out)) for t in todo], chunksize=1)
         try:
