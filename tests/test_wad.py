@@ -213,6 +213,34 @@ def _assert_watertight(im, rc, n_cells: int, n_dirs: int = 32, seed: int = 0):
     return scene
 
 
+def test_the_start_is_the_engines_with_fallbacks(tmp_path):
+    """The engine spawns player 1 at the last type-1 thing; a map without a usable one falls back to
+    the player 2-4 starts, then to deathmatch starts, and says so."""
+    def with_things(things):
+        m = tiny_map()
+        m.things = [Thing(x=x, y=y, angle=a, type=t) for x, y, a, t in things]
+        return m
+
+    path = write_wad(tmp_path / "starts.wad", {
+        "MAP01": with_things([(128, 128, 90, 1), (400, 400, 0, 1), (800, 256, 0, 11)]),
+        "MAP02": with_things([(800, 256, 180, 11), (900, 100, 0, 11)]),
+        "MAP03": with_things([(256, 256, 0, 1), (128, 400, 0, 2)]),  # player 1 in the pillar's void
+        "MAP04": with_things([(800, 256, 0, 2001)]),
+    })
+    last = _convert(path, "MAP01")
+    assert last.meta["doom_start"][:2] == [400.0, 400.0] and last.meta["start_thing"] == 1
+    assert not any("start" in w for w in last.meta["warnings"])
+    deathmatch = _convert(path, "MAP02")
+    assert deathmatch.meta["doom_start"][:2] == [800.0, 256.0] and deathmatch.meta["start_thing"] == 11
+    assert any("no player-1 start" in w for w in deathmatch.meta["warnings"])
+    void = _convert(path, "MAP03")
+    assert void.meta["start_thing"] == 2 and any("lies in no sector" in w for w in void.meta["warnings"])
+    with pytest.raises(NbpError, match="no player start"):
+        _convert(path, "MAP04")
+    res = import_wad(path, tmp_path / "out", maps=["MAP01", "map01"], analyse_free_space=False)
+    assert [r.name for r in res] == ["MAP01"]  # named twice, imported once
+
+
 def test_tiny_scene_folder_loads(tiny_wad, tmp_path):
     from nbp.config import AgentConfig, CoverageConfig
     from nbp.scenes.scene import load_scene

@@ -29,7 +29,8 @@ def register(subparsers) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out with its saved settings; "
                    "--iterations, --workers and --train-set early_stop_patience/threads/save_every given with it "
                    "change them (e.g. --iterations 30 extends a finished run)")
-    p.add_argument("--workers", type=int, default=None, help="collection processes [default: the preset's, 2]")
+    p.add_argument("--workers", type=int, default=None, help="collection processes [default: the preset's: cpu and paper 2, tiny 0 = in the "
+                   "main process]")
     p.add_argument("--iterations", type=int, default=None, help="number of iterations N [default: the preset's]")
     p.add_argument("--max-scenes", type=int, default=None, help="use only the first N scenes")
     p.add_argument("--device", default=None, help="torch device for training [default: cuda if present, else cpu]")

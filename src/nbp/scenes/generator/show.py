@@ -73,6 +73,7 @@ def show_map(path: str | Path, out: str | Path, dpi: int = 120) -> Path:
     ax.set_title(title)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
+    ax.invert_yaxis()  # Z downwards, as in every top-down picture (docs/conventions.md)
     ax.legend(loc="upper right", fontsize=7)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi, bbox_inches="tight")

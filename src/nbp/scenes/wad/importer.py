@@ -24,6 +24,7 @@ from nbp.scenes.wad.specials import open_map
 #: Doom units per metre: the 56-unit player is 1.75 m tall (see docs/wad-import.md).
 DEFAULT_UNITS_PER_METRE = 32.0
 PLAYER1_START = 1
+DEATHMATCH_START = 11
 
 
 @dataclass
@@ -37,6 +38,8 @@ class ImportedMap:
     sector_area_error: float = 0.0  # max |triangle area - polygon area| / polygon area over sectors
     shapes: dict = field(default_factory=dict, repr=False)
     mapdata: object = field(default=None, repr=False)  # the MapData, planes as opened
+    # Other starts to fall back on, best first: (x, y, angle, thing type) in map units.
+    other_starts: list = field(default_factory=list, repr=False)
 
 
 @dataclass
@@ -66,13 +69,12 @@ def convert_map(wad: WadFile, entry: MapEntry, units_per_metre: float = DEFAULT_
         raise NbpError(f"cannot build the sector polygons: {str(exc).splitlines()[0][:200]}") from None
     if not shapes:
         raise NbpError("no sector has boundary lines")
-    starts = md.things[md.things[:, 3] == PLAYER1_START]
-    if len(starts) == 0:
-        raise NbpError("the map has no player-1 start (THING type 1)")
-    sx, sy, angle = starts[0, 0], starts[0, 1], starts[0, 2]
-    sec = sector_at(shapes, sx, sy)
-    if sec is None:
-        raise NbpError(f"the player-1 start ({sx:.0f}, {sy:.0f}) lies in no sector")
+    candidates = start_candidates(md.things)
+    if not candidates:
+        raise NbpError("the map has no player start (THING type 1-4) and no deathmatch start (type 11)")
+    warnings = list(md.warnings)
+    if candidates[0][3] != PLAYER1_START:
+        warnings.append(f"no player-1 start: the {_start_name(candidates[0][3])} is used")
     mm = build_mesh(md, shapes, tex_heights or {}, sky_caps=sky_caps)
     verts, faces = indexed(to_world(mm.tri, units_per_metre))
     if len(faces) == 0:
@@ -81,21 +83,11 @@ def convert_map(wad: WadFile, entry: MapEntry, units_per_metre: float = DEFAULT_
     for sh in shapes.values():
         if sh.area > 0:
             err = max(err, abs(sh.triangle_area - sh.area) / sh.area)
-    start = to_world(np.array([sx, sy, md.floor[sec]]), units_per_metre)
-    # Doom angles count counter-clockwise from east (+x); the world's yaw counts from +X towards +Z
-    # and Doom's north (+y) is world -Z, so the sign flips.
-    yaw_deg = (-angle) % 360.0
     lo, hi = verts.min(axis=0), verts.max(axis=0)
     meta = {
         "source": {"wad": wad.path.name, "sha256": wad.sha256, "map": entry.name, "format": md.fmt},
         "map": entry.name,
         "units_per_metre": float(units_per_metre),
-        "start": [float(v) for v in start],
-        "start_yaw_deg": float(yaw_deg),
-        # The player start as the first recorded start pose (heading k of 8 nearest its facing).
-        "start_poses": [[float(start[0]), float(start[2]), int(round(yaw_deg / 45.0)) % 8]],
-        "start_sector": int(sec),
-        "doom_start": [float(sx), float(sy), float(angle)],
         "bounds": [lo.tolist(), hi.tolist()],
         "counts": {"vertices": int(len(md.vertices)), "linedefs": int(len(md.v1)), "sidedefs": int(len(md.side_sector)),
                    "sectors": int(len(md.floor)), "things": int(len(md.things)),
@@ -104,9 +96,59 @@ def convert_map(wad: WadFile, entry: MapEntry, units_per_metre: float = DEFAULT_
         "triangles": int(len(faces)),
         "sector_area_rel_error": float(err),
         "dangling_edges": int(sum(sh.dangling for sh in shapes.values())),
-        "warnings": list(md.warnings),
+        "warnings": warnings,
     }
-    return ImportedMap(entry.name, verts, faces, meta, err, shapes, md)
+    imported = ImportedMap(entry.name, verts, faces, meta, err, shapes, md)
+    for i, cand in enumerate(candidates):  # the first start that lies in a sector
+        try:
+            set_start(imported, cand)
+            break
+        except NbpError:
+            if i == len(candidates) - 1:
+                raise
+            warnings.append(f"the {_start_name(cand[3])} at ({cand[0]:.0f}, {cand[1]:.0f}) lies in no sector: "
+                            "the next start is used")
+    imported.other_starts = candidates[i + 1:]
+    return imported
+
+
+def start_candidates(things: np.ndarray) -> list[tuple[float, float, float, int]]:
+    """Starts of the player, best first: ``(x, y, angle, type)`` in map units. The engine spawns
+    player 1 at the *last* type-1 thing of the map; then player 2-4 starts, then deathmatch starts
+    (a map made for deathmatch only), for a map whose player-1 start is missing or unusable."""
+    out = []
+    for kind in (PLAYER1_START, 2, 3, 4, DEATHMATCH_START):
+        rows = things[things[:, 3] == kind]
+        if kind <= 4:
+            rows = rows[::-1]  # the last one first: it is the one the engine uses
+        out += [(float(r[0]), float(r[1]), float(r[2]), int(kind)) for r in rows]
+    return out
+
+
+def _start_name(kind: int) -> str:
+    return "deathmatch start" if kind == DEATHMATCH_START else f"player-{kind} start"
+
+
+def set_start(imported: ImportedMap, start: tuple[float, float, float, int]) -> None:
+    """Make ``start`` (``(x, y, angle, type)``, map units) the map's reference start in its meta."""
+    sx, sy, angle, kind = start
+    sec = sector_at(imported.shapes, sx, sy)
+    if sec is None:
+        raise NbpError(f"the {_start_name(kind)} ({sx:.0f}, {sy:.0f}) lies in no sector")
+    upm = imported.meta["units_per_metre"]
+    pos = to_world(np.array([sx, sy, imported.mapdata.floor[sec]]), upm)
+    # Doom angles count counter-clockwise from east (+x); the world's yaw counts from +X towards +Z
+    # and Doom's north (+y) is world -Z, so the sign flips.
+    yaw_deg = (-angle) % 360.0
+    imported.meta.update({
+        "start": [float(v) for v in pos],
+        "start_yaw_deg": float(yaw_deg),
+        # The player start as the first recorded start pose (heading k of 8 nearest its facing).
+        "start_poses": [[float(pos[0]), float(pos[2]), int(round(yaw_deg / 45.0)) % 8]],
+        "start_sector": int(sec),
+        "doom_start": [float(sx), float(sy), float(angle)],
+        "start_thing": int(kind),
+    })
 
 
 def analyse(imported: ImportedMap, grid_cell: float = 0.1) -> dict:
@@ -126,7 +168,20 @@ def analyse(imported: ImportedMap, grid_cell: float = 0.1) -> dict:
     mesh = mesh_from_arrays(v, f, name=imported.name)
     agent = AgentConfig(grid_cell=grid_cell)
     # gt_max_points=1: ground truth is not needed here, only the free space.
-    scene = build_scene(mesh, agent, CoverageConfig(gt_max_points=1), meta=imported.meta, name=imported.name)
+    while True:
+        try:
+            scene = build_scene(mesh, agent, CoverageConfig(gt_max_points=1), meta=imported.meta, name=imported.name)
+            break
+        except NbpError as exc:  # a start without room for the agent's body: the next start, if any
+            if not imported.other_starts:
+                raise NbpError(f"{exc} (the agent flies {agent.camera_height} m above the start's floor, its body "
+                               f"up to {agent.camera_height + agent.body_above:.2f} m; the map has no other start "
+                               "to try)") from None
+            kind = imported.meta.get("start_thing", PLAYER1_START)
+            set_start(imported, imported.other_starts.pop(0))
+            imported.meta["warnings"].append(f"the {_start_name(kind)} has no room for the agent ({exc}): the "
+                                             f"{_start_name(imported.meta['start_thing'])} at "
+                                             f"{imported.meta['doom_start'][:2]} is used")
     free = scene.free
     r = free.reachable
     if r[0].any() or r[-1].any() or r[:, 0].any() or r[:, -1].any():
@@ -167,6 +222,7 @@ def select_maps(wad: WadFile, maps: list[str] | None) -> list[MapEntry]:
     if not maps:
         return list(wad.maps)
     by_name = {m.name: m for m in wad.maps}
+    maps = list(dict.fromkeys(m.upper() for m in maps))  # a map named twice is imported once
     missing = [m for m in maps if m.upper() not in by_name]
     if missing:
         have = ", ".join(m.name for m in wad.maps[:12]) + (" ..." if len(wad.maps) > 12 else "")
