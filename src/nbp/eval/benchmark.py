@@ -166,10 +166,11 @@ def _check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, on_
         fp = policy_fingerprint(name, policy_kwargs.get(name, {}))
         old = stored.get(name)
         if old is not None and old != fp:
-            if on_change == "error":
+            done = list(out.glob(f"episodes/*/{name}__*.json"))
+            if done and on_change == "error":
                 raise NbpError(f"{out} holds {name} episodes made with other options or another checkpoint; "
                                "choose another --out")
-            for f in out.glob(f"episodes/*/{name}__*.json"):
+            for f in done:
                 f.unlink()
         stored[name] = fp
     atomic_write_text(path, json.dumps(stored, indent=1))
