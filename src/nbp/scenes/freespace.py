@@ -216,7 +216,8 @@ def compute_free_space(mesh: trimesh.Trimesh, plane_y: float, body_radius: float
                            f"(its free pocket at the agent's height is only {pocket:.2f} m^2)")
         if keep in border:
             raise NbpError(f"the free space around the start at the agent's height (y = {plane_y:.2f} m) is not "
-                           "enclosed: it leads outside the scene (open walls, or the camera is above the mesh)")
+                           "enclosed: it leads outside the scene (open walls, a start room too low for the agent, "
+                           "or the camera above the mesh)")
     else:
         sizes = np.bincount(labels.ravel())
         sizes[0] = 0

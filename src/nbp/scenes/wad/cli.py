@@ -14,7 +14,9 @@ def register(dataset_subparsers) -> argparse.ArgumentParser:
     p = dataset_subparsers.add_parser(
         "import-wad", help="convert the maps of a Doom WAD file (classic or UDMF) into scenes",
         description="Convert Doom maps into scene folders OUT/<MAP>/ with mesh.obj (Y up, metres) and meta.json. "
-                    "Doors are opened, lifts lowered, sky ceilings capped. Exit status 1 when any map failed.")
+                    "Doors are opened, lifts lowered, sky ceilings capped. The start is the engine's player-1 start (the last "
+                    "of several), else a player 2-4 or deathmatch start (with a warning). Exit status 1 when any map "
+                    "failed.")
     p.add_argument("wad", help="the WAD file (IWAD or PWAD)")
     p.add_argument("--maps", default=None, help="comma-separated map names (default: every map), e.g. MAP01,E1M1")
     p.add_argument("--out", required=True, help="output folder; each map goes to OUT/<MAP>/")
