@@ -241,6 +241,22 @@ def test_the_start_is_the_engines_with_fallbacks(tmp_path):
     assert [r.name for r in res] == ["MAP01"]  # named twice, imported once
 
 
+def test_a_start_without_room_for_the_agent_falls_back_to_the_next(tmp_path):
+    m = tiny_map()
+    m.sectors[0].z_ceil = 56  # room A: 1.75 m high, the Doom player fits, the agent's body (1.95 m) does not
+    m.things = [Thing(x=128, y=128, angle=90, type=1), Thing(x=800, y=256, angle=0, type=2)]
+    path = write_wad(tmp_path / "low.wad", {"MAP01": m})
+    im = _convert(path)
+    assert im.meta["start_thing"] == 1
+    analyse(im, grid_cell=0.2)
+    assert im.meta["start_thing"] == 2 and im.meta["doom_start"][:2] == [800.0, 256.0]
+    assert any("has no room for the agent" in w for w in im.meta["warnings"])
+    m.things = m.things[:1]
+    alone = _convert(write_wad(tmp_path / "alone.wad", {"MAP01": m}))
+    with pytest.raises(NbpError, match="no other start"):
+        analyse(alone, grid_cell=0.2)
+
+
 def test_tiny_scene_folder_loads(tiny_wad, tmp_path):
     from nbp.config import AgentConfig, CoverageConfig
     from nbp.scenes.scene import load_scene
