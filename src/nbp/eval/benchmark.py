@@ -249,6 +249,7 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
         finally:
             if pool is not None:
                 pool.terminate()
+                pool.join()  # reaped, so that no semaphore is left behind on an interrupt
     bar.close()
     if errors:
         raise NbpError(f"{len(errors)} episode(s) failed; first: {errors[0]}")
