@@ -16,6 +16,11 @@ from scipy import ndimage
 from nbp.errors import NbpError
 
 
+class NoRoomAtStart(NbpError):
+    """The agent's body has no enclosed free space at the start, or at the height the start sets
+    (a start room too low, a closet, a start outside the walls): another start may do."""
+
+
 @dataclass
 class GridFrame:
     """Placement of a 2D grid in the XZ plane: cell ``[iz, ix]`` has its centre at
@@ -201,23 +206,24 @@ def compute_free_space(mesh: trimesh.Trimesh, plane_y: float, body_radius: float
         geometry_free = np.ones(frame.shape, dtype=bool)
     labels, n = ndimage.label(geometry_free)
     if n == 0:
-        raise NbpError(f"the scene has no free space at the agent's height (y = {plane_y:.2f} m)")
+        raise (NbpError if start_xz is None else NoRoomAtStart)(
+            f"the scene has no free space at the agent's height (y = {plane_y:.2f} m)")
     # Components touching the grid's border reach outside the mesh: the agent would fly out of the scene.
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     if start_xz is not None:
         iz, ix = frame.to_index(np.asarray(start_xz, dtype=np.float64))
         if not frame.inside(np.array([iz, ix])) or labels[iz, ix] == 0:
-            raise NbpError(f"the start position ({start_xz[0]:.2f}, {start_xz[1]:.2f}) is inside geometry "
-                           f"or outside the scene at the agent's height")
+            raise NoRoomAtStart(f"the start position ({start_xz[0]:.2f}, {start_xz[1]:.2f}) is inside geometry "
+                                f"or outside the scene at the agent's height")
         keep = labels[iz, ix]
         pocket = float((labels == keep).sum()) * cell**2
         if pocket < min_area:
-            raise NbpError(f"the start position ({start_xz[0]:.2f}, {start_xz[1]:.2f}) is inside geometry "
-                           f"(its free pocket at the agent's height is only {pocket:.2f} m^2)")
+            raise NoRoomAtStart(f"the start position ({start_xz[0]:.2f}, {start_xz[1]:.2f}) is inside geometry "
+                                f"(its free pocket at the agent's height is only {pocket:.2f} m^2)")
         if keep in border:
-            raise NbpError(f"the free space around the start at the agent's height (y = {plane_y:.2f} m) is not "
-                           "enclosed: it leads outside the scene (open walls, a start room too low for the agent, "
-                           "or the camera above the mesh)")
+            raise NoRoomAtStart(f"the free space around the start at the agent's height (y = {plane_y:.2f} m) is "
+                                "not enclosed: it leads outside the scene (open walls, a start room too low for the "
+                                "agent, or the camera above the mesh)")
     else:
         sizes = np.bincount(labels.ravel())
         sizes[0] = 0

@@ -155,6 +155,7 @@ def analyse(imported: ImportedMap, grid_cell: float = 0.1) -> dict:
     """Free space reachable from the player-1 start at the agent's height: floor space (m^2),
     navigation complexity, reachable fraction of all sector floor area. Adds them to ``meta``."""
     from nbp.config import AgentConfig, CoverageConfig
+    from nbp.scenes.freespace import NoRoomAtStart
     from nbp.scenes.mesh import mesh_from_arrays
     from nbp.scenes.navigation import floor_space, navigation_complexity
     from nbp.scenes.scene import build_scene
@@ -172,7 +173,7 @@ def analyse(imported: ImportedMap, grid_cell: float = 0.1) -> dict:
         try:
             scene = build_scene(mesh, agent, CoverageConfig(gt_max_points=1), meta=imported.meta, name=imported.name)
             break
-        except NbpError as exc:  # a start without room for the agent's body: the next start, if any
+        except NoRoomAtStart as exc:  # a start without room for the agent's body: the next start, if any
             if not imported.other_starts:
                 raise NbpError(f"{exc} (the agent flies {agent.camera_height} m above the start's floor, its body "
                                f"up to {agent.camera_height + agent.body_above:.2f} m; the map has no other start "
