@@ -189,7 +189,8 @@ def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        section = {"camera": CameraConfig, "agent": AgentConfig, "coverage": CoverageConfig}.get(parts[0], SimConfig)
+        sections = {"camera": CameraConfig, "agent": AgentConfig, "coverage": CoverageConfig}
+        section = sections.get(parts[0], SimConfig) if len(parts) > 1 else SimConfig
         target[parts[-1]] = _typed(section, parts[-1], value, key.strip())
     try:
         return SimConfig.from_dict(d)
@@ -199,23 +200,25 @@ def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
 
 def _typed(cls, name: str, value, key: str):
     """``value`` as the type of field ``name`` of dataclass ``cls`` declares, or a one-line error."""
-    hint = str(typing.get_type_hints(cls)[name])
-    optional = "None" in hint
+    hint = typing.get_type_hints(cls)[name]
+    kinds = set(typing.get_args(hint) or (hint,))
+    optional = type(None) in kinds
     if value is None and optional:
         return None
+    null = " or null" if optional else ""
     is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if "bool" in hint:
+    if bool in kinds:
         if isinstance(value, bool):
             return value
         raise NbpError(f"{key} must be true or false, got {value!r}")
-    if "int" in hint:
+    if int in kinds:
         if is_number and float(value).is_integer():
             return int(value)
-        raise NbpError(f"{key} must be an integer{' or null' if optional else ''}, got {value!r}")
-    if "float" in hint:
+        raise NbpError(f"{key} must be an integer{null}, got {value!r}")
+    if float in kinds:
         if is_number:
             return float(value)
-        raise NbpError(f"{key} must be a number{' or null' if optional else ''}, got {value!r}")
-    if "str" in hint and not isinstance(value, str):
+        raise NbpError(f"{key} must be a number{null}, got {value!r}")
+    if str in kinds and not isinstance(value, str):
         raise NbpError(f"{key} must be a string, got {value!r}")
     return value
