@@ -25,6 +25,11 @@ __all__ = ["VoxelReconstruction"]
 _BITS = 21
 _OFF = 1 << (_BITS - 1)
 _LIMIT = float(_OFF - 1)
+
+
+def coordinate_limit(voxel: float) -> float:
+    """The largest |coordinate| (metres) a reconstruction with ``voxel``-metre voxels can index."""
+    return _LIMIT * voxel
 _HASH_MUL = np.int64(-7046029254386353131)  # 0x9E3779B97F4A7C15, wrapping multiply
 _U0 = np.uint64(0)
 _U1 = np.uint64(1)
@@ -161,7 +166,7 @@ class VoxelReconstruction:
                 continue
             if status == 1:
                 raise NbpError(
-                    f"VoxelReconstruction: a point lies beyond +-{_LIMIT * self.voxel:.0f} m")
+                    f"VoxelReconstruction: a point lies beyond +-{coordinate_limit(self.voxel):.0f} m")
             break
         return self._count - before
 

@@ -95,6 +95,12 @@ def find_mesh(path: Path) -> Path:
     return path
 
 
+def _numbers(value, n: int) -> bool:
+    """Whether ``value`` is a list of ``n`` finite numbers."""
+    return (isinstance(value, (list, tuple)) and len(value) == n
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in value))
+
+
 def read_meta(mesh_path: Path) -> dict:
     """``meta.json`` beside the mesh (``{}`` without one), with the keys read here checked."""
     meta_path = mesh_path.parent / "meta.json"
@@ -110,18 +116,14 @@ def read_meta(mesh_path: Path) -> dict:
     def bad(key: str, what: str):
         return NbpError(f"{meta_path}: {key!r} must be {what}, got {meta[key]!r}")
 
-    def numbers(value, n: int) -> bool:
-        return (isinstance(value, (list, tuple)) and len(value) == n
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in value))
-
-    if "scale" in meta and not (numbers([meta["scale"]], 1) and meta["scale"] > 0):
+    if "scale" in meta and not (_numbers([meta["scale"]], 1) and meta["scale"] > 0):
         raise bad("scale", "a positive number")
     if "up" in meta and meta["up"] not in ("y", "z"):
         raise bad("up", "'y' or 'z'")
-    if meta.get("start") is not None and not numbers(meta["start"], 3):
+    if meta.get("start") is not None and not _numbers(meta["start"], 3):
         raise bad("start", "[x, floor_y, z] in metres")
     if "start_poses" in meta and not (isinstance(meta["start_poses"], list)
-                                      and all(numbers(s, 3) for s in meta["start_poses"])):
+                                      and all(_numbers(s, 3) for s in meta["start_poses"])):
         raise bad("start_poses", "a list of [x, z, heading]")
     return meta
 
@@ -145,7 +147,7 @@ def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageCon
     meta = dict(meta or {})
     start = meta.get("start")
     if start is not None:
-        if len(start) != 3 or not all(np.isfinite(start)):
+        if not _numbers(start, 3):
             raise NbpError(f"scene {name}: meta 'start' must be [x, floor_y, z]")
         floor_y = float(start[1])
         start_xz = np.array([start[0], start[2]], dtype=np.float64)
@@ -218,10 +220,10 @@ def floor_height(mesh: trimesh.Trimesh) -> float:
 
 def check_size(mesh: trimesh.Trimesh, coverage: CoverageConfig, name: str) -> None:
     """Refuse, before any work, a mesh whose size or place the simulator cannot handle."""
-    from nbp.mapping.reconstruction import _LIMIT
+    from nbp.mapping.reconstruction import coordinate_limit
 
     reach = float(np.abs(mesh.bounds).max())
-    limit = _LIMIT * coverage.recon_voxel
+    limit = coordinate_limit(coverage.recon_voxel)
     if reach > limit:
         raise NbpError(f"scene {name}: the mesh reaches {reach:.0f} m from the origin, beyond the +-{limit:.0f} m "
                        f"the reconstruction indexes at coverage.recon_voxel = {coverage.recon_voxel} m: move it "
