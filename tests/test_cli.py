@@ -61,7 +61,49 @@ def test_evaluate_refuses_a_different_config_in_the_same_folder(small_scene_dir,
             "--out", str(out), "--workers", "1", "--preset", "tiny"]
     assert main(base + ["--steps", "3"]) == 0
     assert main(base + ["--steps", "4"]) == 2
-    assert "different configuration" in capsys.readouterr().err
+    assert "different configuration (sim differ)" in capsys.readouterr().err
+    # the same folder of scenes written another way is the same configuration
+    moved = base[:2] + [str(small_scene_dir) + "/"] + base[3:]
+    assert main(moved + ["--steps", "3"]) == 0
+
+
+def test_evaluate_tables_cover_every_policy_of_the_folder(small_scene_dir, tmp_path, capsys):
+    out = tmp_path / "res"
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--trajectories", "1", "--out", str(out),
+            "--workers", "1", "--no-progress"] + TINY
+    assert main(base + ["--policies", "random,fbe"]) == 0
+    assert (out / "paired.csv").exists()
+    # a later run with fewer policies keeps the folder's tables whole (no episode is run again)
+    assert main(base + ["--policies", "fbe"]) == 0
+    rows = json.loads((out / "episodes.json").read_text())
+    assert {r["policy"] for r in rows} == {"random", "fbe"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert [p["policy"] for p in summary["policies"]] == ["random", "fbe"] and summary["paired"]
+    assert "random,fbe" in (out / "paired.csv").read_text()
+
+
+def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, tmp_path, capsys):
+    out = tmp_path / "res"
+    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "1",
+            "--out", str(out), "--workers", "1", "--no-progress"] + TINY
+    assert main(args) == 0
+    episode = next((out / "episodes").rglob("*.json"))
+    good = json.loads(episode.read_text())
+    for text in ("{}", "[1, 2]", json.dumps({**good, "policy": "fbe"})):
+        episode.write_text(text)  # not this task's episode: redone, never reported
+        assert main(args) == 0
+        again = json.loads(episode.read_text())
+        assert {**again, "seconds": 0} == {**good, "seconds": 0}
+    (out / "policies.json").write_text("[]")
+    assert main(args) == 0
+    config = (out / "config.json").read_text()
+    for text in ('{"sim": ', "[1, 2]"):
+        (out / "config.json").write_text(text)
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err
+    (out / "config.json").write_text(config)
+    assert main(args) == 0
 
 
 @pytest.mark.parametrize("extra, message", [

@@ -176,3 +176,40 @@ def test_gymnasium_wrapper(small_scene, tiny_sim):
     assert obs["depth"].shape == (tiny_sim.camera.height, tiny_sim.camera.width)
     obs, r, term, trunc, info = env.step(env.action_space.sample())
     assert 0 <= info["coverage"] <= 1
+    # Gymnasium's convention: the seed draws the start; the benchmark's starts are an option
+    poses = {tuple(env.reset(seed=s)[0]["pose"]) for s in range(4)}
+    assert len(poses) > 1
+    assert tuple(env.reset(seed=3)[0]["pose"]) == tuple(env.reset(seed=3)[0]["pose"])
+    start = small_scene.start_poses(2, 5)[1]
+    pose = env.reset(seed=5, options={"start_index": 1})[0]["pose"]
+    assert np.allclose(pose[[0, 2]], [start.x, start.z])
+    with pytest.raises(ValueError, match="not in Discrete"):
+        env.step(3.7)  # never truncated to 3
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(options={"start_pose": 0})
+
+
+def test_gymnasium_make(small_scene_dir):
+    import gymnasium as gym
+
+    import nbp.sim.gym_env as gym_env
+
+    env = gym.make(gym_env.ENV_ID, scene=str(small_scene_dir), preset="tiny", max_steps=3)
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, truncated, info = env.step(0)
+    assert truncated and info["step"] == 3
+
+
+@pytest.mark.parametrize("action", [3.0, (1.9, 2.2), (1, 2, 3), True, "3"])
+def test_bad_actions_are_refused_not_truncated(small_scene, tiny_sim, action):
+    env = ExplorationEnv(small_scene, tiny_sim)
+    env.reset(seed=0)
+    with pytest.raises(ValueError):
+        env.step(action)
+
+
+def test_integer_actions_of_any_kind(small_scene, tiny_sim):
+    env = ExplorationEnv(small_scene, tiny_sim)
+    assert env.decode_action(np.array(3)) == env.decode_action(np.int64(3)) == env.decode_action(3) == (0, 3)
+    assert env.decode_action(np.array([1, 2])) == env.decode_action((np.int32(1), 2)) == (1, 2)

@@ -120,9 +120,13 @@ def cmd_explore(args) -> int:
     sim = _level_budget(sim, args, {scene.meta.get("level")})
     env = ExplorationEnv(scene, sim)
     start = scene.start_poses(args.start_index + 1, args.seed, sim.agent.n_headings, sim.agent.move_step)[args.start_index]
-    result = run_episode(env, policy, start, seed=episode_seed(args.seed, args.start_index), progress=True)
-    write_json(out / "config.json", {"sim": sim.to_dict(), "scene": str(args.scene), "policy": args.policy,
-                                     "seed": args.seed, "start_index": args.start_index})
+    result = run_episode(env, policy, start, seed=episode_seed(args.seed, args.start_index),
+                         progress=not args.no_progress)
+    config = {"sim": sim.to_dict(), "scene": str(args.scene), "policy": args.policy, "seed": args.seed,
+              "start_index": args.start_index, "checkpoint": args.checkpoint,
+              "policy_options": sorted(args.policy_option)}
+    config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
+    write_json(out / "config.json", config)
     write_json(out / "trajectory.json", {"scene": scene.name, "policy": args.policy, "start": result.start,
                                          "poses": result.trajectory, "final_coverage": result.final_coverage,
                                          "auc": result.auc, "epsilon": sim.coverage.epsilon})
@@ -150,8 +154,24 @@ def _write_ply(path: Path, points) -> None:
     atomic_write_bytes(path, header + pts.astype("<f4").tobytes())
 
 
+def _read_run_config(path: Path) -> dict:
+    try:
+        old = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise NbpError(f"{path} is damaged ({exc}); choose another --out") from None
+    if not isinstance(old, dict):
+        raise NbpError(f"{path} is not a results folder's config; choose another --out")
+    return old
+
+
+def _same_setting(key: str, old, new) -> bool:
+    if key == "scenes" and isinstance(old, str):  # the same folder written another way
+        return Path(old).resolve() == Path(new).resolve()
+    return old == new
+
+
 def cmd_evaluate(args) -> int:
-    from nbp.eval.benchmark import check_run, discover_scenes, evaluate
+    from nbp.eval.benchmark import check_fingerprints, check_run, discover_scenes, evaluate
     from nbp.eval.report import write_reports
     from nbp.io import output_folder, write_json
     from nbp.eval.metrics import padded_curve
@@ -161,10 +181,10 @@ def cmd_evaluate(args) -> int:
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not policies:
         raise NbpError("--policies is empty")
-    if args.reference is not None and args.reference not in policies:
-        raise NbpError(f"--reference {args.reference} is not one of --policies ({', '.join(policies)})")
     if args.seed < 0:
         raise NbpError("--seed must be non-negative")
+    if args.reference is not None and args.reference not in policies and not Path(args.out, "config.json").exists():
+        raise NbpError(f"--reference {args.reference} is not one of --policies ({', '.join(policies)})")
     root = Path(args.scenes)
     scenes = discover_scenes(root, args.split)
     sim = _sim_config(args)
@@ -179,26 +199,36 @@ def cmd_evaluate(args) -> int:
     # A folder whose runs all failed before finishing an episode holds nothing to protect.
     if previous.exists() and any((out / "episodes").rglob("*.json")):
         # Adding policies to a results folder is fine; changing anything that shapes the episodes is not.
-        old = json.loads(previous.read_text())
+        old = _read_run_config(previous)
         volatile = ("policies", "checkpoint")
-        if {k: v for k, v in old.items() if k not in volatile} != {k: v for k, v in run_config.items()
-                                                                   if k not in volatile}:
-            raise NbpError(f"{out} holds results of a different configuration; choose another --out")
-        # A learned policy's checkpoint is checked by content in evaluate() (policies.json); a folder
-        # written before that file existed has only the checkpoint's path to go by.
+        differ = sorted(k for k in set(old) | set(run_config)
+                        if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
+        if differ:
+            raise NbpError(f"{out} holds results of a different configuration ({', '.join(differ)} differ); "
+                           "choose another --out")
+        # A learned policy's checkpoint is checked by content (policies.json); a folder written
+        # before that file existed has only the checkpoint's path to go by.
         learned = [p for p in policies if p.startswith("nbp")]
         if not (out / "policies.json").exists() and learned and old.get("checkpoint") not in (None, args.checkpoint) \
                 and any(p in old.get("policies", []) for p in learned):
             raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint {old['checkpoint']}; "
                            "choose another --out")
-        run_config["policies"] = list(dict.fromkeys(old.get("policies", []) + policies))
+        # The tables cover every policy of the folder: the earlier ones are evaluated again (their
+        # finished episodes are kept), with the folder's checkpoint unless another is given.
+        old_policies = [p for p in old.get("policies", []) if isinstance(p, str)]
+        run_config["policies"] = list(dict.fromkeys(old_policies + policies))
         run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
+    policies = run_config["policies"]
+    if args.reference is not None and args.reference not in policies:
+        raise NbpError(f"--reference {args.reference} is not one of the policies ({', '.join(policies)})")
+    kwargs = _policy_kwargs(argparse.Namespace(policy_option=args.policy_option,
+                                               checkpoint=run_config["checkpoint"]), policies)
+    check_fingerprints(out, policies, kwargs)  # before config.json is touched
     write_json(previous, run_config)
     print(f"{len(scenes)} scene(s) x {args.trajectories} start pose(s) x {len(policies)} polic(ies), "
           f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
     results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
-                       policy_kwargs=_policy_kwargs(args, policies), progress=not args.no_progress,
-                       up=args.up, scale=args.scale)
+                       policy_kwargs=kwargs, progress=not args.no_progress, up=args.up, scale=args.scale)
     table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference)
     curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
               for p in policies}
@@ -233,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "--seed S --start-index K replays episode K of `nbp evaluate --seed S` on the scene")
     p.add_argument("--start-index", type=int, default=0, help="which of the seed's start poses [default: 0]")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
     _add_mesh_options(p)
     _add_sim_options(p)
     p.set_defaults(handler=cmd_explore, on_interrupt="nothing was written")

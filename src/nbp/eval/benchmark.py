@@ -156,24 +156,60 @@ def policy_fingerprint(name: str, kwargs: dict) -> dict:
     return fp
 
 
-def _check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, on_change: str) -> None:
+def _stored_fingerprints(out: Path) -> dict:
     path = out / "policies.json"
     try:
         stored = json.loads(path.read_text()) if path.exists() else {}
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, UnicodeDecodeError):
         stored = {}
-    for name in policies:
-        fp = policy_fingerprint(name, policy_kwargs.get(name, {}))
-        old = stored.get(name)
-        if old is not None and old != fp:
-            done = list(out.glob(f"episodes/*/{name}__*.json"))
-            if done and on_change == "error":
-                raise NbpError(f"{out} holds {name} episodes made with other options or another checkpoint; "
-                               "choose another --out")
-            for f in done:
-                f.unlink()
-        stored[name] = fp
-    atomic_write_text(path, json.dumps(stored, indent=1))
+    return stored if isinstance(stored, dict) else {}
+
+
+def changed_policies(out: Path, policies: list[str], policy_kwargs: dict,
+                     fingerprints: dict | None = None) -> list[str]:
+    """The policies among ``policies`` that have episodes in ``out`` made with other options or
+    another checkpoint (by content) than ``policy_kwargs`` give: reusing those would mix runs."""
+    stored = _stored_fingerprints(out)
+    fingerprints = fingerprints or {n: policy_fingerprint(n, policy_kwargs.get(n, {})) for n in policies}
+    return [n for n in policies if stored.get(n) not in (None, fingerprints[n])
+            and any(out.glob(f"episodes/*/{n}__*.json"))]
+
+
+def check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, fingerprints: dict | None = None) -> None:
+    """Refuse (``NbpError``) a run whose policies' episodes in ``out`` were made otherwise."""
+    changed = changed_policies(out, policies, policy_kwargs, fingerprints)
+    if changed:
+        raise NbpError(f"{out} holds {', '.join(changed)} episodes made with other options or another checkpoint; "
+                       "choose another --out")
+
+
+def _check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, on_change: str) -> None:
+    fingerprints = {n: policy_fingerprint(n, policy_kwargs.get(n, {})) for n in policies}
+    if on_change == "error":
+        check_fingerprints(out, policies, policy_kwargs, fingerprints)
+    for name in changed_policies(out, policies, policy_kwargs, fingerprints):
+        for f in out.glob(f"episodes/*/{name}__*.json"):
+            f.unlink()
+    stored = _stored_fingerprints(out)
+    stored.update(fingerprints)
+    atomic_write_text(out / "policies.json", json.dumps(stored, indent=1))
+
+
+def _finished(path: Path, task: Task) -> dict | None:
+    """The episode result stored at ``path`` for ``task``, or None when it is missing or is not one
+    (a damaged or foreign file is redone, never reported)."""
+    if not path.exists():
+        return None
+    try:
+        d = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    if not isinstance(d, dict) or not all(k in d for k in ("final_coverage", "auc", "coverage_curve")):
+        return None
+    if (d.get("scene"), d.get("policy"), d.get("trajectory_index")) != (task.scene_name, task.policy,
+                                                                         task.trajectory_index):
+        return None
+    return d
 
 
 def check_run(policies: list[str], trajectories: int, workers: int | None = None,
@@ -212,14 +248,11 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
         raise NbpError("two scenes map to the same name; give distinct folders")
     results, todo = [], []
     for t in tasks:
-        f = episode_file(out, t)
-        if f.exists():
-            try:
-                results.append(json.loads(f.read_text()))
-                continue
-            except json.JSONDecodeError:
-                pass  # a damaged file (should not happen: writes are atomic) is simply redone
-        todo.append(t)
+        done = _finished(episode_file(out, t), t)
+        if done is None:
+            todo.append(t)
+        else:
+            results.append(done)
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
     mesh_options = {"up": up, "scale": scale}
     errors = []

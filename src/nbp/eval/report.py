@@ -140,6 +140,8 @@ def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: 
                                       "paired": paired, "per_scene": per_scene})
     if paired:
         atomic_write_text(out / "paired.csv", _csv_text(paired, list(paired[0])))
+    else:  # an earlier run's table would no longer match summary.json
+        (out / "paired.csv").unlink(missing_ok=True)
     # the flat columns; the policies' own counters are in summary.json
     atomic_write_text(out / "summary.csv", _csv_text(summary, [k for k in summary[0] if k != "policy_stats_mean"])
                       if summary else "")

@@ -46,14 +46,16 @@ class Scene:
     def bounds(self) -> np.ndarray:
         return np.asarray(self.mesh.bounds, dtype=np.float64)
 
-    def start_poses(self, n: int, seed: int, n_headings: int = 8, move_step: float = 1.5) -> list[Pose]:
+    def start_poses(self, n: int, seed: int, n_headings: int = 8, move_step: float = 1.5,
+                    recorded: bool = True) -> list[Pose]:
         """``n`` start poses: the recorded ones first, then ones sampled on reachable cells with
         ``seed``. Every sampled start has at least one allowed move. A recorded start on the free
         space without one (a closet, a teleporter box of a Doom map) is skipped and a sampled one
         takes its place; one off the free space is kept, and refused when an episode starts there
-        (a mistake in the scene's data, not a property of the map). Same seed, same poses."""
+        (a mistake in the scene's data, not a property of the map). Same seed, same poses.
+        ``recorded=False``: sampled ones only."""
         poses = []
-        for x, z, h in self.recorded_starts:
+        for x, z, h in (self.recorded_starts if recorded else []):
             xz = np.array([x, z])
             if len(poses) < n and (self.has_room(xz, move_step) or not self.free.is_free(xz[None])[0]):
                 poses.append(Pose(x, self.camera_y, z, int(h) % n_headings, n_headings))

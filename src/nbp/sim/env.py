@@ -60,7 +60,10 @@ class ExplorationEnv:
 
     # -- Gymnasium verbs -------------------------------------------------------------------
     def reset(self, seed: int | None = None, start: Pose | None = None) -> tuple[dict, dict]:
-        """Start an episode at ``start`` or at the scene's first start pose for ``seed``."""
+        """Start an episode at ``start``, else at the scene's first start pose for ``seed``
+        (:meth:`nbp.scenes.scene.Scene.start_poses`: its first recorded start when it has one, the
+        same for every seed, as in ``nbp evaluate``; else one sampled with ``seed``). Returns
+        ``(obs, info)`` as :meth:`step` does, with ``blocked`` False."""
         agent = self.config.agent
         if start is None:
             start = self.scene.start_poses(1, 0 if seed is None else seed, agent.n_headings, agent.move_step)[0]
@@ -77,7 +80,18 @@ class ExplorationEnv:
         return {"frames": [frame], "pose": start}, self._info(False, [new_ids])
 
     def step(self, action) -> tuple[dict, float, bool, bool, dict]:
-        """Apply ``(move, heading)`` (or a flat int ``move * n_headings + heading``)."""
+        """Apply ``(move, heading)`` (or a flat int ``move * n_headings + heading``): ``move`` indexes
+        :data:`nbp.sim.motion.MOVES` (0 = stay), ``heading`` in ``0..n_headings-1``.
+
+        Returns ``(obs, reward, terminated, truncated, info)``: ``obs["frames"]`` the rendered
+        :class:`Frame` s (the ``interp_frames`` in-between ones, then the new pose's), ``obs["pose"]``
+        the new :class:`nbp.pose.Pose`; ``reward`` the coverage gained (fraction of the ground-truth
+        points); ``terminated`` always False (there is no goal state); ``truncated`` True at the
+        ``max_steps``-th step, after which ``step`` raises until :meth:`reset`. ``info``:
+        ``coverage`` (fraction covered so far), ``step`` (steps taken), ``blocked`` (the move was
+        refused), ``allowed_moves`` ``(5,)`` bool (the moves the body can make from the new pose),
+        ``newly_covered`` ``(N,)`` int64 ids of the ground-truth points this step covered and
+        ``frame_newly_covered`` the same per frame (a list of arrays)."""
         if self.pose is None:
             raise RuntimeError("call reset() before step()")
         if self.step_count >= self.config.max_steps:
@@ -98,11 +112,16 @@ class ExplorationEnv:
 
     # -- helpers ---------------------------------------------------------------------------
     def decode_action(self, action) -> tuple[int, int]:
+        """``(move, heading)`` of an action given as a pair or as a flat integer; a float, a bool
+        or a pair of other length is a ``ValueError`` (never truncated)."""
         n = self.config.agent.n_headings
-        if isinstance(action, (int, np.integer)):
-            move, heading = divmod(int(action), n)
+        parts = np.asarray(action, dtype=object).reshape(-1) if np.ndim(action) else [action]
+        if len(parts) not in (1, 2) or not all(_is_integer(a) for a in parts):
+            raise ValueError(f"action {action!r} is not an integer or a pair (move, heading) of integers")
+        if len(parts) == 1:
+            move, heading = divmod(int(parts[0]), n)
         else:
-            move, heading = (int(a) for a in action)
+            move, heading = int(parts[0]), int(parts[1])
         if not 0 <= move < len(MOVES) or not 0 <= heading < n:
             raise ValueError(f"action {action!r} out of range: move in 0..{len(MOVES) - 1}, heading in 0..{n - 1}")
         return move, heading
@@ -155,3 +174,9 @@ class ExplorationEnv:
             "newly_covered": np.concatenate(new_ids) if new_ids else np.zeros(0, np.int64),
             "frame_newly_covered": new_ids,
         }
+
+
+def _is_integer(value) -> bool:
+    if isinstance(value, np.ndarray):
+        value = value.item() if value.ndim == 0 else value
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))

@@ -50,7 +50,9 @@ def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: s
     if len(traj):
         ax.plot(traj[0, 0], traj[0, 1], "o", color="navy", ms=8)
         yaw = 2 * np.pi * traj[:, 2] / n_headings
-        ax.quiver(traj[:, 0], traj[:, 1], np.cos(yaw), np.sin(yaw), color="k", scale=40, width=0.002, alpha=0.6)
+        # angles="xy": the arrows follow the data axes, whose z runs downwards ("uv" would draw +z upwards)
+        ax.quiver(traj[:, 0], traj[:, 1], np.cos(yaw), np.sin(yaw), angles="xy", color="k", scale=40, width=0.002,
+                  alpha=0.6)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.set_aspect("equal")
