@@ -45,3 +45,22 @@ def test_reports_hold_the_paired_table_and_policy_counters(tmp_path):
     assert "policy_stats" not in (tmp_path / "summary.csv").read_text()
     single = write_reports(tmp_path / "one", rows[:1], ["random"], 0.5, 10)
     assert "Paired" not in single and not (tmp_path / "one" / "paired.csv").exists()
+
+
+def test_topdown_heading_arrows_follow_the_downward_z_axis(small_scene, tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+    from matplotlib.quiver import Quiver
+
+    from nbp.viz.topdown import episode_picture
+
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)  # keep the figure to look at it
+    start = small_scene.start_poses(1, 0)[0]
+    episode_picture(small_scene, [[start.x, start.z, 2]], None, tmp_path / "t.png")  # heading 2 = +Z
+    ax = figures[0].axes[0]
+    (arrows,) = [c for c in ax.collections if isinstance(c, Quiver)]
+    assert ax.yaxis_inverted()  # z runs downwards in every top-down picture
+    # on screen the arrow must point down, as +Z does; "uv" angles would draw it upwards
+    x0, y0 = ax.transData.transform((start.x, start.z))
+    x1, y1 = ax.transData.transform((start.x + arrows.U[0], start.z + arrows.V[0]))
+    assert arrows.angles == "xy" and y1 < y0 and abs(x1 - x0) < 1e-6
