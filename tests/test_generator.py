@@ -139,6 +139,40 @@ def test_cli_generate_resume_stats_show(tmp_path, capsys):
     assert main(["dataset", "show", str(maps[1]), "--out", str(png)]) == 0
     assert png.stat().st_size > 1000
     assert map_stats(maps[1])["floor_space"] == meta["floor_space"]
+    # Another --count or --split over the folder would put a map in both splits: refused.
+    assert main(args[:5] + ["3"] + args[6:]) == 2
+    assert "both splits" in capsys.readouterr().err
+    assert main(args + ["--split", "0"]) == 2
+    # A temporary folder left by a killed run is neither a scene nor kept.
+    stale = maps[0].parent / f".{maps[0].name}.tmp-999999999"
+    stale.mkdir()
+    (stale / "mesh.obj").write_text((maps[0] / "mesh.obj").read_text())
+    from nbp.eval.benchmark import discover_scenes
+
+    assert stale not in discover_scenes(out)
+    assert main(args) == 0 and not stale.exists()
+
+
+def test_dataset_without_subcommand_prints_its_own_help(capsys):
+    from nbp.cli import main
+
+    assert main(["dataset"]) == 2
+    out = capsys.readouterr().out
+    assert "usage: nbp dataset" in out and "generate" in out
+
+
+def test_stats_of_bad_or_level_less_meta_is_one_line(tmp_path, capsys):
+    from nbp.cli import main
+
+    folder = tmp_path / "imported" / "MAP01"
+    folder.mkdir(parents=True)
+    (folder / "mesh.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 0 1\nf 1 2 3\n")
+    (folder / "meta.json").write_text(json.dumps({"floor_space": 10.0, "navigation_complexity": 1.0, "triangles": 1}))
+    assert map_stats(folder)["level"] == "-"  # not the grandparent folder's name
+    (folder / "meta.json").write_text(json.dumps({"floor_space": "x", "navigation_complexity": 1, "triangles": 1}))
+    assert main(["dataset", "stats", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: cannot read the statistics") and "\n" not in err
 
 
 @pytest.mark.parametrize("call, msg", [
@@ -154,6 +188,10 @@ def test_cli_generate_resume_stats_show(tmp_path, capsys):
     (lambda: plan_dataset("simple", 3, 0, "x", split=1.5), "--split"),
     (lambda: generate_map("simple", -3), "seed"),
     (lambda: generate_map("simple", 0, {"room_min": 3, "room_max": 2}), "room_min"),
+    (lambda: generate_map("simple", 0, {"door_w_min": 1.9, "door_w_max": 1.2}), "door_w_min"),
+    (lambda: level_params("simple", {"grid": float("nan")}), "finite"),
+    (lambda: parse_param_overrides(["grid=Infinity"]) and level_params("simple", {"grid": float("inf")}), "finite"),
+    (lambda: plan_dataset("simple", 10**9, 0, "x"), "in several calls"),
     (lambda: generate_map("simple", 0, {"tile": 0.3}), "tile"),
     (lambda: generate_map("simple", 0, {"seed_size": 6.0}), "odd multiple"),
 ])

@@ -295,7 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
             __import__(module, fromlist=["register"]).register(dsub)
         except ImportError:
             pass
-    p.set_defaults(handler=lambda a: (p.print_help(), 2)[1])
+    p.set_defaults(handler=lambda a, parser=p: (parser.print_help(), 2)[1])  # bound now: p is reused below
 
     try:
         from nbp.train.cli import register as register_train

@@ -50,7 +50,9 @@ def discover_scenes(root: str | Path, split: str | None = None) -> list[Path]:
         return [root]
     if any((root / f"mesh{s}").exists() for s in (".obj", ".ply", ".glb", ".stl", ".off")):
         return [root]
-    found = sorted({Path(d) for d, _, files in os.walk(root, followlinks=True) if ".nbpcache" not in Path(d).parts
+    # hidden folders are caches (.nbpcache) and the temporaries of a generation or import in progress
+    found = sorted({Path(d) for d, _, files in os.walk(root, followlinks=True)
+                    if not any(part.startswith(".") for part in Path(d).relative_to(root).parts)
                     and any(f.startswith("mesh.") and Path(f).suffix.lower() in
                             (".obj", ".ply", ".glb", ".gltf", ".stl", ".off") for f in files)})
     if split is not None and root.name != split:  # a split's own folder is that split

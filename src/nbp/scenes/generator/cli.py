@@ -24,7 +24,7 @@ def register(dataset_subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the first map [default: 0]")
     p.add_argument("--out", required=True, help="dataset folder, e.g. data/aimdoom")
     p.add_argument("--split", type=float, default=0.7, help="share of maps in train [default: 0.7]")
-    p.add_argument("--workers", type=int, default=None, help="worker processes [default: all cores]")
+    p.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="override a level parameter, e.g. --param grid=12 --param loop_prob=0.2")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -55,10 +55,10 @@ def run_generate(args: argparse.Namespace) -> int:
 
     overrides = parse_param_overrides(args.param)
     levels = list(LEVELS) if args.level == "all" else [args.level]
-    if args.workers is not None and args.workers < 1:
-        raise NbpError(f"--workers must be at least 1, got {args.workers}")
-    output_folder(args.out)
+    if args.workers is not None and args.workers < 0:
+        raise NbpError(f"--workers must be >= 0 (0: one per core), got {args.workers}")
     plans = [plan_dataset(lv, args.count, args.seed, args.out, args.split, overrides) for lv in levels]
+    output_folder(args.out)  # after the checks: a typo leaves no folder behind
     for jobs in plans:
         written, kept = generate_dataset(jobs, workers=args.workers, progress=not args.no_progress)
         root = Path(args.out) / jobs[0].level

@@ -30,6 +30,10 @@ class MapJob:
     overrides: tuple  # sorted (key, value) pairs
 
 
+#: Maps one call may plan: the plan is built before the first map (1e5 jobs take a few seconds).
+MAX_COUNT = 100_000
+
+
 def map_name(level: str, seed: int) -> str:
     return f"{level}_{seed:06d}"
 
@@ -39,6 +43,9 @@ def plan_dataset(level: str, count: int, seed: int, out: str | Path, split: floa
     """The maps of ``nbp dataset generate``, validated (bad input -> NbpError)."""
     if isinstance(count, bool) or not isinstance(count, int) or count <= 0:
         raise NbpError(f"--count must be a positive integer, got {count!r}")
+    if count > MAX_COUNT:
+        raise NbpError(f"--count {count} is above {MAX_COUNT:,} maps a call; generate in several calls "
+                       "(consecutive --seed ranges)")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise NbpError(f"--seed must be a non-negative integer, got {seed!r}")
     if not 0.0 <= split <= 1.0:
@@ -52,6 +59,10 @@ def plan_dataset(level: str, count: int, seed: int, out: str | Path, split: floa
         s = seed + i
         part = "train" if i < n_train else "test"
         jobs.append(MapJob(level, s, part, str(root / part / map_name(level, s)), ov))
+        other = root / ("test" if part == "train" else "train") / map_name(level, s)
+        if other.exists():  # the same map in both splits would leak test maps into training
+            raise NbpError(f"{other} exists: map {map_name(level, s)} would be in both splits; a map keeps its "
+                           f"split (use the --count and --split of the earlier call) or use another --out")
     return jobs
 
 
@@ -91,6 +102,25 @@ def write_map(job: MapJob) -> dict:
             "navigation_complexity": m.meta["navigation_complexity"], "triangles": m.meta["triangles"]}
 
 
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Remove the temporary map folders (``.<name>.tmp-<pid>``) of killed runs; those of a live
+    process (another generation into the same folder) are left alone."""
+    for tmp in folder.glob(".*.tmp-*") if folder.is_dir() else []:
+        pid = tmp.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _run(job: MapJob):
     try:
         return write_map(job), None
@@ -100,6 +130,8 @@ def _run(job: MapJob):
 
 def generate_dataset(jobs: list[MapJob], workers: int | None = None, progress: bool = True) -> tuple[int, int]:
     """Write the maps of ``jobs`` that are not complete yet. Returns (written, kept)."""
+    for folder in {Path(j.folder).parent for j in jobs}:
+        _remove_stale_temporaries(folder)
     todo = [j for j in jobs if not is_complete(j)]
     kept = len(jobs) - len(todo)
     if not todo:
@@ -165,10 +197,14 @@ def map_stats(folder: Path, recompute: bool = False) -> dict:
         meta["floor_space"] = floor_space(scene.free)
         meta["navigation_complexity"] = navigation_complexity(scene.free, origin=origin)
         meta["triangles"] = int(len(scene.mesh.faces))
-    level = meta.get("level") or folder.parent.parent.name
     split = folder.parent.name if folder.parent.name in ("train", "test", "val") else "-"
-    return {"map": folder.name, "level": level, "split": split, "floor_space": float(meta["floor_space"]),
-            "navigation_complexity": float(meta["navigation_complexity"]), "triangles": int(meta["triangles"])}
+    # a generated dataset's <level>/<split>/<map>; an imported or loose scene has no level
+    level = meta.get("level") or (folder.parent.parent.name if split != "-" else "-")
+    try:
+        return {"map": folder.name, "level": str(level), "split": split, "floor_space": float(meta["floor_space"]),
+                "navigation_complexity": float(meta["navigation_complexity"]), "triangles": int(meta["triangles"])}
+    except (TypeError, ValueError) as exc:
+        raise NbpError(f"cannot read the statistics of {folder}: {exc}") from None
 
 
 def stats_table(rows: list[dict], by_split: bool = False) -> tuple[str, list[dict]]:

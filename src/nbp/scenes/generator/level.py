@@ -58,8 +58,10 @@ def _check_params(p: dict) -> None:
     if abs(m - round(m)) > 1e-9 or round(m) % 2 == 0:
         raise NbpError(f"generator: seed_size ({p['seed_size']}) must be an odd multiple of lattice ({p['lattice']}), "
                        f"so that a lattice line runs through the middle of every seed")
-    if p["room_min"] > p["room_max"]:
-        raise NbpError(f"generator: room_min ({p['room_min']}) > room_max ({p['room_max']})")
+    for low in sorted(k for k in p if k.endswith("_min") and k[:-4] + "_max" in p):
+        high = low[:-4] + "_max"
+        if p[low] > p[high]:
+            raise NbpError(f"generator: {low} ({p[low]}) > {high} ({p[high]})")
 
 
 def generate_map(level: str, seed: int, overrides: dict | None = None, stats: bool = True) -> GeneratedMap:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from functools import lru_cache
 from pathlib import Path
 
@@ -39,8 +40,8 @@ def level_params(level: str, overrides: dict | None = None) -> dict:
 
 def _check(key: str, value, spec: dict):
     kind = spec["type"]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise NbpError(f"generator parameter {key} must be a number, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise NbpError(f"generator parameter {key} must be a finite number, got {value!r}")
     if kind == "int":
         if float(value) != int(value):
             raise NbpError(f"generator parameter {key} must be an integer, got {value!r}")
