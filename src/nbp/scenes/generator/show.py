@@ -63,8 +63,8 @@ def show_map(path: str | Path, out: str | Path, dpi: int = 120) -> Path:
         ax.plot([], [], "s", color=c, label=kind)
     if scene.reference_start is not None:
         ax.plot(*scene.reference_start, "r*", ms=12, label="reference start")
-    for x, z, _ in scene.recorded_starts:
-        ax.plot(x, z, "o", mfc="none", mec="red", ms=6)
+    for i, (x, z, _) in enumerate(scene.recorded_starts):
+        ax.plot(x, z, "o", mfc="none", mec="red", ms=6, label="recorded start poses" if i == 0 else None)
     fig.colorbar(im, ax=ax, fraction=0.03, label="floor height above the start floor (m)")
     meta = scene.meta
     title = f"{path.name}"
