@@ -83,7 +83,11 @@ def episode_file(out: Path, task: Task) -> Path:
 _worker_state: dict = {}
 
 
-def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None = None) -> None:
+def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None = None, pool: bool = False) -> None:
+    if pool:
+        from nbp.workers import init_worker_process
+
+        init_worker_process()
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     _worker_state.clear()
     _worker_state["sim"] = SimConfig.from_dict(sim_dict)
@@ -267,7 +271,7 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
         else:
             ctx = mp.get_context("spawn")
             pool = ctx.Pool(workers, initializer=_init_worker,
-                            initargs=(sim.to_dict(), policy_kwargs, mesh_options))
+                            initargs=(sim.to_dict(), policy_kwargs, mesh_options, True))
             # Group by scene so that each worker loads a scene once.
             iterator = pool.imap(_run_task_safe, [(t, str(out)) for t in todo], chunksize=1)
         try:

@@ -488,7 +488,7 @@ def _run_tasks(tasks: list[dict], workers: int, sim: SimConfig):
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # no forked copies of torch / numba / OpenMP state
-    with ctx.Pool(workers, initializer=collect.worker_init, initargs=(sim.to_dict(), 1)) as pool:
+    with ctx.Pool(workers, initializer=collect.worker_init, initargs=(sim.to_dict(), 1, True)) as pool:
         yield from pool.imap_unordered(collect.run_task, tasks)
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -144,12 +143,16 @@ def generate_dataset(jobs: list[MapJob], workers: int | None = None, progress: b
         bar = tqdm(total=len(todo), desc=f"generating {jobs[0].level}", unit="map")
     done = 0
     try:
+        pool = None
         if workers == 1:
             results = map(_run, todo)
-            pool = None
         else:
-            pool = ProcessPoolExecutor(workers)
-            results = pool.map(_run, todo)
+            import multiprocessing as mp
+
+            from nbp.workers import init_worker_process
+
+            pool = mp.get_context("spawn").Pool(workers, initializer=init_worker_process)
+            results = pool.imap(_run, todo)
         for res, err in results:
             if err is not None:
                 raise NbpError(err)
@@ -160,8 +163,9 @@ def generate_dataset(jobs: list[MapJob], workers: int | None = None, progress: b
     finally:
         if bar is not None:
             bar.close()
-        if workers > 1 and pool is not None:
-            pool.shutdown(cancel_futures=True)
+        if pool is not None:  # maps in progress are temporaries, removed by the next run
+            pool.terminate()
+            pool.join()
     return done, kept
 
 
