@@ -19,6 +19,7 @@ import argparse
 import math
 import os
 import resource
+import sys
 import time
 
 import numpy as np
@@ -195,15 +196,25 @@ def run_recon(frames, voxel):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=50)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--ref-frames", type=int, default=3)
-    ap.add_argument("--no-check", action="store_true")
-    ap.add_argument("--parallel", choices=["auto", "on", "off"], default="auto")
+    ap.add_argument("--frames", type=int, default=50, help="depth frames along the path, 1 m apart [default: 50]")
+    ap.add_argument("--threads", type=int, default=2, help="numba threads of the tracker [default: 2]")
+    ap.add_argument("--ref-frames", type=int, default=3,
+                    help="first frames also timed with scipy cKDTree, 0 to skip [default: 3]")
+    ap.add_argument("--no-check", action="store_true",
+                    help="skip the per-frame exactness check against the cKDTree reference")
+    ap.add_argument("--parallel", choices=["auto", "on", "off"], default="auto",
+                    help="numba-parallel tracker kernel: auto (the tracker decides from the load average), on "
+                         "or off [default: auto]")
     ap.add_argument("--big", action="store_true", help="also a 100 m x 100 m x 10 m map (~11 M points)")
     args = ap.parse_args()
     import numba
 
+    if args.frames < 1:
+        ap.error(f"--frames must be >= 1, got {args.frames}")
+    if not 1 <= args.threads <= numba.config.NUMBA_NUM_THREADS:
+        ap.error(f"--threads must be between 1 and {numba.config.NUMBA_NUM_THREADS}, got {args.threads}")
+    if not 0 <= args.ref_frames <= args.frames:
+        ap.error(f"--ref-frames must be between 0 and --frames ({args.frames}), got {args.ref_frames}")
     numba.set_num_threads(args.threads)
     nx = nz = 7
     room, height = 40.0 / 7, 3.6
@@ -237,4 +248,10 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    from nbp.errors import NbpError
+
+    try:
+        main()
+    except NbpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)

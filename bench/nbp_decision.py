@@ -1,10 +1,14 @@
 """NBP speed and memory: one decision per preset, training throughput and memory, collection
 throughput and replay bytes per 1,000 samples.
 
-    .venv/bin/python bench/nbp_decision.py [--presets cpu,paper] [--threads 1] [--collect] [--json out.json]
+    .venv/bin/python bench/nbp_decision.py [--presets cpu,paper] [--threads 1] [--device cpu]
+        [--repeats 10] [--train-batches 3] [--collect] [--json out.json]
 
 Decision = encoding the observations, the forward pass and planning (one `NBPPolicy._decide`),
 timed on the built-in `demo` scene after 30 steps of exploration, on the CPU unless --device.
+Prints one line per preset for the decision (median wall and CPU ms, its parts, the 8-fold test-time
+augmentation), one for training (samples/s, CPU s/sample, peak RSS; the paper preset is skipped on
+the CPU) and, with --collect, one for collection; figures are rounded there, --json keeps them whole.
 """
 
 from __future__ import annotations
@@ -13,14 +17,17 @@ import argparse
 import io
 import json
 import resource
+import sys
 import time
 
 import numpy as np
 import torch
 
 from nbp.config import parse_overrides, sim_preset
+from nbp.errors import NbpError
 from nbp.eval.episode import run_episode
 from nbp.model import NbpNet, UncertaintyLoss, preset
+from nbp.model.config import PRESETS
 from nbp.policies.base import EpisodeContext
 from nbp.policies.nbp import NBPPolicy
 from nbp.policies.random_walk import RandomPolicy
@@ -132,35 +139,70 @@ def collection_speed(scene_mesh, meta) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--presets", default="cpu,paper")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--train-batches", type=int, default=3)
+    ap = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    ap.add_argument("--presets", default="cpu,paper",
+                    help=f"comma-separated model presets ({', '.join(PRESETS)}) [default: cpu,paper]")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads [default: 1]")
+    ap.add_argument("--device", default="cpu", help="torch device of the model, e.g. cpu or cuda [default: cpu]")
+    ap.add_argument("--repeats", type=int, default=10,
+                    help="timed decisions per preset, after 2 untimed ones [default: 10]")
+    ap.add_argument("--train-batches", type=int, default=3,
+                    help="timed training steps per preset, after 1 untimed one [default: 3]")
     ap.add_argument("--collect", action="store_true", help="also time one training trajectory (cpu preset)")
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--json", default=None, help="also write all figures, unrounded, to this file [default: none]")
     args = ap.parse_args()
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    unknown = [p for p in presets if p not in PRESETS]
+    if not presets or unknown:
+        ap.error(f"--presets: unknown preset(s) {','.join(unknown) or repr(args.presets)} "
+                 f"(choose from {', '.join(PRESETS)})")
+    for name in ("threads", "repeats", "train_batches"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    try:
+        device = torch.device(args.device)
+    except RuntimeError as exc:
+        ap.error(f"--device: {exc}")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {args.device}: no CUDA device is available")
     torch.set_num_threads(args.threads)
     sim = sim_preset("aimdoom")
     mesh, meta = rooms_mesh("demo")
     scene = build_scene(mesh, sim.agent, sim.coverage, meta)
     out = {"threads": args.threads, "decision": [], "training": []}
-    for name in args.presets.split(","):
-        out["decision"].append(decision_time(name, scene, sim, args.device, args.repeats))
-        print(json.dumps(out["decision"][-1]))
-    for name in args.presets.split(","):
+    for name in presets:
+        d = decision_time(name, scene, sim, args.device, args.repeats)
+        out["decision"].append(d)
+        print(f"decision {name} on {d['device']}: {d['decision_ms_median']:.1f} ms median "
+              f"(CPU {d['decision_cpu_ms_median']:.1f} ms; encode {d['encode_ms']:.1f} ms, forward "
+              f"{d['forward_ms']:.1f} ms, plan {d['plan_ms']:.1f} ms); tta encode+forward "
+              f"{d['tta_encode_forward_ms']:.1f} ms (CPU {d['tta_encode_forward_cpu_ms']:.1f} ms); "
+              f"{d['params']:,} parameters, {d['points']:,} map points, planned path {d['path_length']} moves",
+              flush=True)
+    for name in presets:
         if name == "paper" and args.device == "cpu":
             continue  # a paper-size training step on the CPU is minutes: not a useful figure
-        out["training"].append(training_speed(name, args.device, args.train_batches))
-        print(json.dumps(out["training"][-1]))
+        t = training_speed(name, args.device, args.train_batches)
+        out["training"].append(t)
+        print(f"training {name}: batch {t['batch']} samples, {t['train_samples_per_s']:.1f} samples/s, "
+              f"CPU {t['train_cpu_s_per_sample']:.3f} s/sample, peak RSS {t['peak_rss_mb_after_training']:.0f} MiB",
+              flush=True)
     if args.collect:
-        out["collection"] = collection_speed(mesh, meta)
-        print(json.dumps(out["collection"]))
+        c = collection_speed(mesh, meta)
+        out["collection"] = c
+        parts = ", ".join(f"{k} {v:.2f} s" for k, v in c["env_timings_s"].items())
+        print(f"collection (cpu preset): {c['collect_samples_per_s']:.1f} samples/s, "
+              f"{c['collect_seconds_per_trajectory']:.1f} s wall / {c['collect_cpu_seconds_per_trajectory']:.1f} s CPU "
+              f"per trajectory (env: {parts}), replay {c['replay_bytes_per_1000_samples'] / 1e6:.2f} MB per "
+              f"1,000 samples, final coverage {c['final_coverage']:.3f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except NbpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)

@@ -1,4 +1,4 @@
-"""How well checkpoints predict the obstacle map where planning depends on the prediction.
+r"""How well checkpoints predict the obstacle map where planning depends on the prediction.
 
     .venv/bin/python bench/obstacle_unseen.py --scenes data/aimdoom-val/simple --split test \
         --checkpoints src/nbp/checkpoints/nbp_cpu_simple.pt,runs/train-simple/model_iter10.pt [--json out.json]
@@ -11,12 +11,17 @@ its obstacle probability against the ground truth (blocked = not in the scene's 
 space), and precision / recall / IoU of the cells it calls clear at its own calibrated threshold.
 A fast proxy for ranking obstacle heads (seconds per checkpoint once recorded) that does not depend
 on each checkpoint's own trajectories; use validation maps, never the test split, to choose.
+
+Prints, per scene, the episode's coverage and decisions, then a Markdown table with a row per
+checkpoint: unseen cells scored, the share of them that is blocked, AUC, threshold, precision,
+recall and IoU.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import numpy as np
 import torch
@@ -24,6 +29,7 @@ from scipy.stats import rankdata
 
 from nbp.config import STEP_BUDGETS, sim_preset
 from nbp.eval.benchmark import discover_scenes
+from nbp.errors import NbpError
 from nbp.eval.episode import run_episode
 from nbp.mapping.projection import window_centres
 from nbp.model.checkpoint import load_checkpoint
@@ -76,13 +82,17 @@ def score_checkpoint(path: str, x: np.ndarray, mask: np.ndarray, blocked: np.nda
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", required=True, help="folder of generated scenes (a level folder)")
+    ap.add_argument("--scenes", required=True, help="folder of generated scenes (a level folder), required")
     ap.add_argument("--split", default="test", help="split subfolder [default: test]")
-    ap.add_argument("--checkpoints", required=True, help="comma-separated checkpoints to score")
+    ap.add_argument("--checkpoints", required=True, help="comma-separated checkpoints to score, required")
     ap.add_argument("--reference", default=None, help="checkpoint that drives the episodes [default: shipped]")
     ap.add_argument("--radius", type=float, default=12.0, help="metres around the agent [default: 12]")
-    ap.add_argument("--json", default=None, help="also write the figures here")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file [default: none]")
     args = ap.parse_args()
+    if not args.radius > 0:
+        ap.error(f"--radius must be > 0, got {args.radius}")
+    if not [c for c in args.checkpoints.split(",") if c.strip()]:
+        ap.error("--checkpoints: no checkpoint given")
     torch.set_num_threads(1)
     sim = sim_preset("aimdoom")
     xs, masks, labels = [], [], []
@@ -97,7 +107,7 @@ def main() -> None:
         print(f"{scene.name}: coverage {result.final_coverage:.3f}, {len(policy.states)} decisions", flush=True)
     x, mask, blocked = np.stack(xs), np.stack(masks), np.stack(labels)
     rows = [score_checkpoint(c.strip(), x, mask, blocked) for c in args.checkpoints.split(",") if c.strip()]
-    print("| checkpoint | cells | blocked | AUC | threshold | precision | recall | IoU |")
+    print("| checkpoint | cells | blocked share | AUC | threshold | precision | recall | IoU |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['checkpoint']} | {r['cells']} | {r['blocked_share']:.3f} | {r['auc']:.3f} | {r['threshold']:.2f} "
@@ -108,4 +118,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except NbpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)

@@ -1,11 +1,13 @@
-"""Simulator speed on a fixed generated scene (about 40 m x 40 m, 100k+ triangles) at 456x256.
+"""Simulator speed on a generated scene (default: the Normal map of seed 3, 100k+ triangles) at 456x256.
 
-Prints raw ray-casting frames/s, full-step frames/s (render + back-projection + coverage update +
-reconstruction), the time of each part, the ratio full step / raw ray casting, and the wall time
-of a 100-step FBE episode (401 frames) with its decisions. All figures come from one run on the
-same poses, so that the ratio holds on a noisy machine.
+Prints the scene's extent (from its mesh bounds) and the machine's load average, then raw ray-casting
+frames/s, full-step frames/s (render + back-projection + coverage update + reconstruction), the time
+of each part, the ratio full step / raw ray casting, and the wall time of a 100-step FBE episode
+(401 frames) with its decisions. All figures come from one run on the same poses, so that the ratio
+holds on a noisy machine.
 
     .venv/bin/python bench/sim_speed.py [--backend auto|mitsuba|embree] [--level normal --seed 3]
+        [--min-triangles 100000] [--epsilon 0.5]
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -22,21 +25,38 @@ import numpy as np  # noqa: E402
 from common import bench_mesh, box_rooms_mesh  # noqa: E402
 
 from nbp.config import sim_preset  # noqa: E402
+from nbp.errors import NbpError  # noqa: E402
 from nbp.eval.episode import run_episode  # noqa: E402
 from nbp.policies.fbe import FrontierPolicy  # noqa: E402
+from nbp.scenes.generator.params import LEVELS  # noqa: E402
 from nbp.scenes.scene import build_scene  # noqa: E402
 from nbp.sim.env import ExplorationEnv  # noqa: E402
-from nbp.sim.raycast import RayCaster  # noqa: E402
+from nbp.sim.raycast import RayCaster, available_backends  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--backend", default="auto")
-    ap.add_argument("--level", default="normal")
-    ap.add_argument("--seed", type=int, default=3)
-    ap.add_argument("--min-triangles", type=int, default=100_000)
-    ap.add_argument("--epsilon", type=float, default=0.5)
+    ap.add_argument("--backend", default="auto",
+                    help="ray-casting backend: auto (mitsuba if installed, else embree), mitsuba or embree "
+                         "[default: auto]")
+    ap.add_argument("--level", default="normal",
+                    help=f"generator level of the scene ({', '.join(LEVELS)}) [default: normal]")
+    ap.add_argument("--seed", type=int, default=3, help="generator seed of the scene [default: 3]")
+    ap.add_argument("--min-triangles", type=int, default=100_000,
+                    help="subdivide the mesh until it has at least this many triangles [default: 100000]")
+    ap.add_argument("--epsilon", type=float, default=0.5, help="coverage radius in metres [default: 0.5]")
     args = ap.parse_args()
+    backends = available_backends()
+    if not backends:
+        ap.error("no ray-casting backend is installed (mitsuba or embreex)")
+    if args.backend not in ("auto", *backends):
+        ap.error(f"--backend: {args.backend!r} is not available (choose from auto, {', '.join(backends)})")
+    if args.level not in LEVELS:
+        ap.error(f"--level: unknown level {args.level!r} (choose from {', '.join(LEVELS)})")
+    if args.seed < 0:
+        ap.error(f"--seed must be >= 0, got {args.seed}")
+    if not args.epsilon > 0:
+        ap.error(f"--epsilon must be > 0, got {args.epsilon}")
 
     mesh, meta = bench_mesh(args.level, args.seed, args.min_triangles)
     sim = sim_preset("aimdoom", backend=args.backend)
@@ -44,11 +64,13 @@ def main() -> None:
     t0 = time.perf_counter()
     scene = build_scene(mesh, sim.agent, sim.coverage, meta=meta, name=f"{args.level}_{args.seed}")
     t_build = time.perf_counter() - t0
-    ext = mesh.extents
-    print(f"scene {scene.name}: {ext[0]:.1f} m x {ext[2]:.1f} m, {len(mesh.faces):,} triangles, "
+    lo, hi = mesh.bounds
+    print(f"scene {scene.name}: {hi[0] - lo[0]:.1f} m x {hi[2] - lo[2]:.1f} m (x by z, mesh bounds), "
+          f"{len(mesh.faces):,} triangles, "
           f"{len(scene.gt_points):,} GT points (eps {args.epsilon} m); scene build {t_build:.1f} s")
     env = ExplorationEnv(scene, sim)
     print(f"backend {env.raycaster.backend}, camera {sim.camera.width}x{sim.camera.height}")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     start = scene.start_poses(1, 0)[0]
     run_episode(env, FrontierPolicy(), start, seed=0)  # warm-up: JIT compilation, caches
     for k in env.timings:
@@ -104,4 +126,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except NbpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
