@@ -7,6 +7,27 @@ import trimesh
 from nbp.scenes.generator.level import generate_map
 
 
+def add_scene_options(ap) -> None:
+    """The bench scene's options (``--level``, ``--seed``, ``--min-triangles``) on an argparse parser."""
+    from nbp.scenes.generator.params import LEVELS
+
+    ap.add_argument("--level", default="normal",
+                    help=f"generator level of the scene ({', '.join(LEVELS)}) [default: normal]")
+    ap.add_argument("--seed", type=int, default=3, help="generator seed of the scene [default: 3]")
+    ap.add_argument("--min-triangles", type=int, default=100_000,
+                    help="subdivide the mesh until it has at least this many triangles [default: 100000]")
+
+
+def check_scene_options(ap, args) -> None:
+    """One-line usage errors (``ap.error``) for bad :func:`add_scene_options` values."""
+    from nbp.scenes.generator.params import LEVELS
+
+    if args.level not in LEVELS:
+        ap.error(f"--level: unknown level {args.level!r} (choose from {', '.join(LEVELS)})")
+    if args.seed < 0:
+        ap.error(f"--seed must be >= 0, got {args.seed}")
+
+
 def bench_mesh(level: str = "normal", seed: int = 3, min_triangles: int = 100_000):
     """A generated map, subdivided (same geometry, finer tessellation) up to ``min_triangles``.
     Returns ``(trimesh.Trimesh, meta)``."""

@@ -17,28 +17,20 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
-from common import bench_mesh  # noqa: E402
+from common import add_scene_options, bench_mesh, check_scene_options  # noqa: E402
 
 from nbp.config import CameraConfig  # noqa: E402
 from nbp.errors import NbpError  # noqa: E402
 from nbp.pose import camera_to_world  # noqa: E402
-from nbp.scenes.generator.params import LEVELS  # noqa: E402
 from nbp.sim.raycast import RayCaster, available_backends  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--level", default="normal",
-                    help=f"generator level of the scene ({', '.join(LEVELS)}) [default: normal]")
-    ap.add_argument("--seed", type=int, default=3, help="generator seed of the scene [default: 3]")
-    ap.add_argument("--min-triangles", type=int, default=100_000,
-                    help="subdivide the mesh until it has at least this many triangles [default: 100000]")
+    add_scene_options(ap)
     ap.add_argument("--frames", type=int, default=60, help="timed frames (random poses) per backend [default: 60]")
     args = ap.parse_args()
-    if args.level not in LEVELS:
-        ap.error(f"--level: unknown level {args.level!r} (choose from {', '.join(LEVELS)})")
-    if args.seed < 0:
-        ap.error(f"--seed must be >= 0, got {args.seed}")
+    check_scene_options(ap, args)
     if args.frames < 1:
         ap.error(f"--frames must be >= 1, got {args.frames}")
     if not available_backends():

@@ -22,13 +22,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
-from common import bench_mesh, box_rooms_mesh  # noqa: E402
+from common import add_scene_options, bench_mesh, box_rooms_mesh, check_scene_options  # noqa: E402
 
 from nbp.config import sim_preset  # noqa: E402
 from nbp.errors import NbpError  # noqa: E402
 from nbp.eval.episode import run_episode  # noqa: E402
 from nbp.policies.fbe import FrontierPolicy  # noqa: E402
-from nbp.scenes.generator.params import LEVELS  # noqa: E402
 from nbp.scenes.scene import build_scene  # noqa: E402
 from nbp.sim.env import ExplorationEnv  # noqa: E402
 from nbp.sim.raycast import RayCaster, available_backends  # noqa: E402
@@ -39,11 +38,7 @@ def main() -> None:
     ap.add_argument("--backend", default="auto",
                     help="ray-casting backend: auto (mitsuba if installed, else embree), mitsuba or embree "
                          "[default: auto]")
-    ap.add_argument("--level", default="normal",
-                    help=f"generator level of the scene ({', '.join(LEVELS)}) [default: normal]")
-    ap.add_argument("--seed", type=int, default=3, help="generator seed of the scene [default: 3]")
-    ap.add_argument("--min-triangles", type=int, default=100_000,
-                    help="subdivide the mesh until it has at least this many triangles [default: 100000]")
+    add_scene_options(ap)
     ap.add_argument("--epsilon", type=float, default=0.5, help="coverage radius in metres [default: 0.5]")
     args = ap.parse_args()
     backends = available_backends()
@@ -51,10 +46,7 @@ def main() -> None:
         ap.error("no ray-casting backend is installed (mitsuba or embreex)")
     if args.backend not in ("auto", *backends):
         ap.error(f"--backend: {args.backend!r} is not available (choose from auto, {', '.join(backends)})")
-    if args.level not in LEVELS:
-        ap.error(f"--level: unknown level {args.level!r} (choose from {', '.join(LEVELS)})")
-    if args.seed < 0:
-        ap.error(f"--seed must be >= 0, got {args.seed}")
+    check_scene_options(ap, args)
     if not args.epsilon > 0:
         ap.error(f"--epsilon must be > 0, got {args.epsilon}")
 
