@@ -256,6 +256,12 @@ def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_sce
     assert [tuple(r[k] for k in key) for r in steps2] == [tuple(r[k] for k in key) for r in steps]
     idx2 = json.loads((part / "memory" / "index.json").read_text())
     assert [s["name"] for s in idx2["shards"]] == [s["name"] for s in mem.index["shards"]]
+    # the log of the resumed iteration holds the means of all its steps, not only those after the kill
+    log_full = np.genfromtxt(full / "log.csv", delimiter=",", names=True)
+    log_part = np.genfromtxt(part / "log.csv", delimiter=",", names=True)
+    for col in ("new_samples", "replay_samples", "opt_steps"):
+        assert list(log_part[col]) == list(log_full[col])
+    assert np.allclose(log_part["train_loss"], log_full["train_loss"], atol=5e-3)
 
     # A finished run extended on resume: only stopping / running settings may change.
     with pytest.raises(NbpError, match="cannot change lr"):
@@ -358,3 +364,32 @@ def test_checkpoints_chosen_by_exploration_on_selection_scenes(tmp_path, tiny_sc
     assert (run / "final.pt").read_bytes() == (run / "best_explore.pt").read_bytes()
     meta = read_checkpoint(run / "final.pt")["meta"]
     assert meta["iteration"] == best["iteration"] and meta["select"]["coverage"] == pytest.approx(best["coverage"])
+
+
+def test_train_refuses_bad_settings_and_broken_run_folders_in_one_line(tmp_path, tiny_scenes, capsys):
+    from nbp.cli import main
+
+    base = ["train", "--scenes", tiny_scenes[0], "--preset", "tiny", "--sim-preset", "tiny", "--no-progress",
+            "--iterations", "1"]
+    for extra, message in ((["--train-set", "lr=abc"], "must be a number"),
+                           (["--train-set", "seed=-1"], "seed must be an integer >= 0"),
+                           (["--train-set", "save_every=0"], "save_every must be an integer >= 1"),
+                           (["--train-set", "replay_ratio=-1"], "replay_ratio"),
+                           (["--train-set", "sim_overrides=camera.width=abc"], "must be a list"),
+                           (["--model-set", "channels=3"], "must be a list"),
+                           (["--device", "meta"], "runs on cpu or cuda")):
+        out = tmp_path / f"bad{len(extra[1])}"
+        assert main(base + extra + ["--out", str(out)]) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and message in err and "\n" not in err, err
+        assert not (out / "state.json").exists()  # a corrected retry is not blocked
+    run = tmp_path / "run"
+    assert main(base + ["--out", str(run)]) == 0
+    (run / "state.json").write_text("{garbage")
+    assert main(base + ["--out", str(run), "--resume"]) == 2
+    assert "state.json is damaged" in capsys.readouterr().err
+    (run / "state.json").write_text(json.dumps({"iteration": 2, "phase": "collect", "epoch": 0, "opt_step": 0,
+                                                "best_val": 1.0, "bad_iterations": 0, "done": True}))
+    (run / "memory" / "index.json").unlink()
+    assert main(base + ["--out", str(run), "--resume", "--iterations", "2"]) == 2
+    assert "memory/index.json is missing" in capsys.readouterr().err

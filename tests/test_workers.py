@@ -43,3 +43,20 @@ def test_a_pool_worker_exits_when_its_parent_is_killed(tmp_path):
         assert not _alive(worker), "the orphaned worker went on running"
     finally:
         parent.kill()
+
+
+def _square_or_die(x):
+    if x == 3:
+        os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer would
+    return x * x
+
+
+def test_ordered_map_keeps_the_order_and_a_dead_worker_is_an_error():
+    import pytest
+
+    from nbp.errors import NbpError
+    from nbp.workers import ordered_map
+
+    assert list(ordered_map(_square_or_die, [5, 1, 4, 2], 2)) == [25, 1, 16, 4]
+    with pytest.raises(NbpError, match="worker process died during a test item"):
+        list(ordered_map(_square_or_die, [1, 2, 3, 4, 5], 2, what="test item"))

@@ -191,14 +191,14 @@ def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
             value = raw
         sections = {"camera": CameraConfig, "agent": AgentConfig, "coverage": CoverageConfig}
         section = sections.get(parts[0], SimConfig) if len(parts) > 1 else SimConfig
-        target[parts[-1]] = _typed(section, parts[-1], value, key.strip())
+        target[parts[-1]] = typed_field(section, parts[-1], value, key.strip())
     try:
         return SimConfig.from_dict(d)
     except TypeError as exc:
         raise NbpError(f"bad override: {exc}") from None
 
 
-def _typed(cls, name: str, value, key: str):
+def typed_field(cls, name: str, value, key: str):
     """``value`` as the type of field ``name`` of dataclass ``cls`` declares, or a one-line error."""
     hint = typing.get_type_hints(cls)[name]
     kinds = set(typing.get_args(hint) or (hint,))

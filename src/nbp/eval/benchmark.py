@@ -18,7 +18,6 @@ Episodes of a policy whose options or checkpoint *content* changed since are not
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,11 +82,7 @@ def episode_file(out: Path, task: Task) -> Path:
 _worker_state: dict = {}
 
 
-def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None = None, pool: bool = False) -> None:
-    if pool:
-        from nbp.workers import init_worker_process
-
-        init_worker_process()
+def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None = None) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     _worker_state.clear()
     _worker_state["sim"] = SimConfig.from_dict(sim_dict)
@@ -267,13 +262,11 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
         if workers == 1:
             _init_worker(sim.to_dict(), policy_kwargs, mesh_options)
             iterator = map(_run_task_safe, [(t, str(out)) for t in todo])
-            pool = None
         else:
-            ctx = mp.get_context("spawn")
-            pool = ctx.Pool(workers, initializer=_init_worker,
-                            initargs=(sim.to_dict(), policy_kwargs, mesh_options, True))
-            # Group by scene so that each worker loads a scene once.
-            iterator = pool.imap(_run_task_safe, [(t, str(out)) for t in todo], chunksize=1)
+            from nbp.workers import ordered_map
+
+            iterator = ordered_map(_run_task_safe, [(t, str(out)) for t in todo], workers, _init_worker,
+                                   (sim.to_dict(), policy_kwargs, mesh_options), what="benchmark episode")
         try:
             for res, err in iterator:
                 if err:
@@ -282,13 +275,9 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
                     results.append(res)
                     bar.set_postfix(last=f"{res['policy']} {res['final_coverage']:.3f}")
                 bar.update(1)
-            if pool is not None:  # let the workers exit on their own: no leaked semaphores
-                pool.close()
-                pool.join()
         finally:
-            if pool is not None:
-                pool.terminate()
-                pool.join()  # reaped, so that no semaphore is left behind on an interrupt
+            if workers > 1:
+                iterator.close()  # stops the workers now, also on Ctrl-C
     bar.close()
     if errors:
         raise NbpError(f"{len(errors)} episode(s) failed; first: {errors[0]}")

@@ -39,6 +39,8 @@ def resolve_device(device: torch.device | str | None) -> torch.device:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
         raise NbpError(f"unknown torch device {device!r} (e.g. cpu, cuda, cuda:1)") from None
+    if dev.type not in ("cpu", "cuda"):  # the code is run and tested on these two only
+        raise NbpError(f"device {device!r}: nbp runs on cpu or cuda (e.g. cuda:0), not {dev.type}")
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             raise NbpError(f"device {device!r}: CUDA is not available on this machine (use cpu)")

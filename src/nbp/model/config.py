@@ -14,6 +14,7 @@ Presets:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -199,6 +200,25 @@ class TrainConfig:
             raise NbpError("train: select_trajectories must be >= 1 and select_seed >= 0")
         if self.augment not in ("none", "dihedral"):
             raise NbpError(f"train: augment must be 'none' or 'dihedral', got {self.augment!r}")
+        at_least = {"trajectories_first": 1, "trajectories": 1, "episode_steps": 1, "val_samples": 1,
+                    "save_every": 1, "early_stop_patience": 1, "seed": 0, "easy_iterations": 0,
+                    "easy_skip_steps": 0, "lr_patience": 0, "workers": 0, "threads": 0}
+        for name, low in at_least.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise NbpError(f"train: {name} must be an integer >= {low}, got {value!r}")
+        if self.max_train_samples is not None and not (isinstance(self.max_train_samples, int)
+                                                       and self.max_train_samples >= 1):
+            raise NbpError(f"train: max_train_samples must be an integer >= 1 or null, got {self.max_train_samples!r}")
+        if not (self.lr > 0 and self.min_lr >= 0 and self.weight_decay >= 0 and self.replay_ratio >= 0
+                and all(math.isfinite(v) for v in (self.lr, self.min_lr, self.weight_decay, self.replay_ratio))):
+            raise NbpError("train: lr must be > 0; min_lr, weight_decay and replay_ratio finite and >= 0")
+        if not 0 < self.lr_factor < 1:
+            raise NbpError(f"train: lr_factor must be in (0, 1), got {self.lr_factor}")
+        if not 0 < self.stop_coverage <= 1:
+            raise NbpError(f"train: stop_coverage must be in (0, 1], got {self.stop_coverage}")
+        if not isinstance(self.epochs, int) or not isinstance(self.iterations, int):
+            raise NbpError("train: iterations and epochs must be integers")
 
     @property
     def effective_batch(self) -> int:

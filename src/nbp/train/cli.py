@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 from nbp.errors import NbpError
@@ -73,8 +74,34 @@ def _parse_settings(cfg, items: list[str], flag: str = "--train-set") -> dict:
                 v = json.loads(f"[{raw}]") if "," in raw else raw
             except json.JSONDecodeError:
                 v = raw
-        changes[k] = tuple(v) if isinstance(v, list) else v
+        changes[k] = _checked(type(cfg), k, v, f"{flag} {k}")
     return changes
+
+
+def _checked(cls, name: str, value, key: str):
+    """``value`` of the type that field ``name`` of ``cls`` declares (a list for a tuple field,
+    each item typed), or a one-line error."""
+    import typing
+
+    from nbp.config import typed_field
+
+    hint = typing.get_type_hints(cls)[name]
+    if typing.get_origin(hint) is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise NbpError(f"{key} must be a list, e.g. {key.split()[-1]}=[a,b], got {value!r}")
+        item = typing.get_args(hint)[0]
+        checked = []
+        for v in value:
+            if item is str and not isinstance(v, str):
+                raise NbpError(f"{key} must be a list of strings, got {value!r}")
+            if item is int and (isinstance(v, bool) or not isinstance(v, int)):
+                raise NbpError(f"{key} must be a list of integers, got {value!r}")
+            checked.append(v)
+        return tuple(checked)
+    value = typed_field(cls, name, value, key)
+    if isinstance(value, float) and not math.isfinite(value):
+        raise NbpError(f"{key} must be a finite number, got {value!r}")
+    return value
 
 
 def run_train(args) -> int:
@@ -86,11 +113,12 @@ def run_train(args) -> int:
 
     mcfg, tcfg = preset(args.preset)
     # The settings given on the command line: they shape a new run, or change a resumed one.
+    # (paths absolute, as the run stores them: the same command repeated with --resume changes nothing)
     changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers),
-                                 ("init_checkpoint", args.init)) if v is not None}
+                                 ("init_checkpoint", args.init and str(Path(args.init).resolve()))) if v is not None}
     changes.update(_parse_settings(tcfg, args.train_set))
     if args.select_scenes is not None:
-        changes["select_scenes"] = tuple(str(p) for p in discover_scenes(args.select_scenes))
+        changes["select_scenes"] = tuple(str(p.resolve()) for p in discover_scenes(args.select_scenes))
     if args.select_trajectories is not None:
         changes["select_trajectories"] = args.select_trajectories
     tcfg = replace(tcfg, **changes)

@@ -103,12 +103,7 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
 _state: dict = {}
 
 
-def worker_init(sim_dict: dict, threads: int = 1, pool: bool = False) -> None:
-    """Set up collection in this process; ``pool``: it is a pool worker (:func:`nbp.workers.init_worker_process`)."""
-    if pool:
-        from nbp.workers import init_worker_process
-
-        init_worker_process()
+def worker_init(sim_dict: dict, threads: int = 1) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     torch.set_num_threads(threads)
     _state.clear()

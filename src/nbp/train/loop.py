@@ -23,6 +23,7 @@ is lost or seen twice.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -37,7 +38,7 @@ from tqdm import tqdm
 from nbp.config import SimConfig, parse_overrides
 from nbp.errors import NbpError
 from nbp.model.checkpoint import resolve_device, save_checkpoint
-from nbp.model.config import ModelConfig, TrainConfig
+from nbp.model.config import ModelConfig, TrainConfig, replace
 from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
 from nbp.train import collect
@@ -79,6 +80,19 @@ def _write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def _read_json(path: Path) -> dict:
+    """A run file's JSON, or a one-line error naming the file (a run folder edited or damaged by hand)."""
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise NbpError(f"{path} is missing: the run folder is incomplete") from None
+    except (OSError, ValueError) as exc:
+        raise NbpError(f"{path} is damaged ({exc}); the run cannot be resumed") from None
+    if not isinstance(d, dict):
+        raise NbpError(f"{path} is damaged (not a JSON object); the run cannot be resumed")
+    return d
+
+
 def _append_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
     new = not path.exists()
     with path.open("a", newline="") as f:
@@ -105,8 +119,11 @@ def _trim_csv(path: Path, keep) -> None:
 
 
 def _step_done(row: dict, state: dict) -> bool:
-    """Whether a ``steps.csv`` row is covered by the saved ``state``."""
-    it, ep, st = int(row["iteration"]), int(row["epoch"]), int(row["opt_step"])
+    """Whether a ``steps.csv`` row is covered by the saved ``state`` (a torn last row is not)."""
+    try:
+        it, ep, st = int(row["iteration"]), int(row["epoch"]), int(row["opt_step"])
+    except (TypeError, ValueError):
+        return False
     n = state["iteration"]
     if it != n:
         return it < n
@@ -210,7 +227,11 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     # Selection episodes run like the benchmark's: the simulator as given, without the collection overrides.
     select_sim = sim.replace(max_steps=tcfg.episode_steps)
     sim = parse_overrides(sim, list(tcfg.sim_overrides)).replace(max_steps=tcfg.episode_steps)
-    config = {"model": mcfg.to_dict(), "train": tcfg.to_dict(), "sim": sim.to_dict(), "scenes": [str(s) for s in scenes]}
+    # absolute: a run resumed from another working directory finds its scenes and checkpoints
+    scenes = [str(Path(s).resolve()) for s in scenes]
+    tcfg = replace(tcfg, select_scenes=tuple(str(Path(p).resolve()) for p in tcfg.select_scenes),
+                   init_checkpoint=str(Path(tcfg.init_checkpoint).resolve()) if tcfg.init_checkpoint else None)
+    config = {"model": mcfg.to_dict(), "train": tcfg.to_dict(), "sim": sim.to_dict(), "scenes": scenes}
     if tcfg.select_scenes:
         overlap = {str(Path(p).resolve()) for p in tcfg.select_scenes} & {str(Path(p).resolve()) for p in scenes}
         if overlap:
@@ -224,12 +245,12 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         raise NbpError(f"nothing to resume in {out} (no state.json)")
     init_state = None  # read before anything is written: a bad path leaves no half-made run
     if not (out / "train_state.pt").exists():
-        init_cfg = tcfg if not resume else TrainConfig.from_dict(json.loads((out / "config.json").read_text())["train"])
+        init_cfg = tcfg if not resume else TrainConfig.from_dict(_read_json(out / "config.json")["train"])
         if init_cfg.init_checkpoint:
             init_state = read_init_checkpoint(init_cfg.init_checkpoint, mcfg)
     out.mkdir(parents=True, exist_ok=True)
     if resume:
-        saved = json.loads((out / "config.json").read_text())
+        saved = _read_json(out / "config.json")
         if _trained_settings(saved["model"]) != _trained_settings(config["model"]):
             raise NbpError(f"{out} was started with another model config (preset {saved['model'].get('preset')})")
         config = saved
@@ -240,15 +261,19 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             raise NbpError(f"cannot change {', '.join(bad)} of the run in {out} on resume (only "
                            f"{', '.join(sorted(RESUME_CHANGEABLE))}); start a new run with another --out")
         if changes:
-            from nbp.model.config import replace
-
             tcfg = replace(tcfg, **changes)
             config["train"] = tcfg.to_dict()
             _write_json(out / "config.json", config)
         sim = SimConfig.from_dict(saved["sim"])
         select_sim = SimConfig.from_dict(saved["select_sim"]) if "select_sim" in saved else None
         scenes = saved["scenes"]
-        state = json.loads(state_path.read_text())
+        state = _read_json(state_path)
+        started = state.get("iteration", 1) > 1 or state.get("phase", "collect") != "collect"
+        # after the first collection these are the run: never start them again silently
+        for needed in ("train_state.pt", "memory/index.json"):
+            if started and not (out / needed).exists():
+                raise NbpError(f"{out / needed} is missing: the run cannot be resumed (its state says iteration "
+                               f"{state.get('iteration')}, {state.get('phase')}); start a new run with another --out")
     else:
         _write_json(out / "config.json", config)
         state = {"iteration": 1, "phase": "collect", "epoch": 0, "opt_step": 0, "best_val": None,
@@ -279,7 +304,10 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         if init_state[1]:
             loss_fn.load_state_dict(init_state[1])
     if ckpt_state.exists():
-        saved = torch.load(ckpt_state, map_location=device, weights_only=True)
+        try:
+            saved = torch.load(ckpt_state, map_location=device, weights_only=True)
+        except Exception as exc:  # a truncated or foreign file: torch raises several kinds
+            raise NbpError(f"{ckpt_state} is damaged ({type(exc).__name__}); the run cannot be resumed") from None
         model.load_state_dict(saved["model"])
         loss_fn.load_state_dict(saved["loss"])
         opt.load_state_dict(saved["opt"])
@@ -295,13 +323,15 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         save_checkpoint(out / "model_iter0.pt", model, loss_fn, meta={"iteration": 0})
 
     def save_state(pending_steps: list[dict]) -> None:
+        # The rows first, the commit point second: rows past a save that never happened are trimmed
+        # on resume; rows of a save that happened are never lost.
+        _append_csv(out / "steps.csv", STEP_COLUMNS, pending_steps)
+        pending_steps.clear()
         tmp = ckpt_state.with_name(".train_state.pt.tmp")
         torch.save({"model": model.state_dict(), "loss": loss_fn.state_dict(), "opt": opt.state_dict(),
                     "sched": sched.state_dict(), "state": json.dumps(state)}, tmp)
         os.replace(tmp, ckpt_state)
         _write_json(state_path, state)
-        _append_csv(out / "steps.csv", STEP_COLUMNS, pending_steps)
-        pending_steps.clear()
 
     done_now = 0
     while not state["done"] and state["iteration"] <= tcfg.iterations:
@@ -325,13 +355,14 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                                       "iteration": n, "trajectory": s, "tcfg": tcfg.to_dict(), "sim": sim.to_dict()})
             min_step = tcfg.easy_skip_steps if easy else 0
             bar = tqdm(total=len(tasks), desc=f"iter {n} collect", unit="traj", disable=not progress)
-            for result in _run_tasks(tasks, tcfg.workers, sim):
-                t = result["task"]
-                memory.commit(result["name"], result["arrays"], n, t["scene"], t["trajectory"], min_step,
-                              extra={"final_coverage": result["stats"]["final_coverage"],
-                                     "seconds": round(result["stats"]["seconds"], 2)})
-                bar.update(1)
-                bar.set_postfix(coverage=f"{result['stats']['final_coverage']:.3f}")
+            with contextlib.closing(_run_tasks(tasks, tcfg.workers, sim)) as results:  # closed: workers stop now
+                for result in results:
+                    t = result["task"]
+                    memory.commit(result["name"], result["arrays"], n, t["scene"], t["trajectory"], min_step,
+                                  extra={"final_coverage": result["stats"]["final_coverage"],
+                                         "seconds": round(result["stats"]["seconds"], 2)})
+                    bar.update(1)
+                    bar.set_postfix(coverage=f"{result['stats']['final_coverage']:.3f}")
             bar.close()
             if n == 1 and not memory.index["val"]:
                 rows = memory.rows({1}, exclude_val=False)
@@ -348,13 +379,18 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         # ---- 2. train on new + replayed samples ------------------------------------------------
         if state["phase"] == "train":
             t0 = time.perf_counter()
+            if tcfg.threads > 0:  # collection in this process (numba's OpenMP layer) can change it
+                torch.set_num_threads(tcfg.threads)
             new, replay = training_rows(memory, n, tcfg)
             data = memory.gather(new + replay)
             n_train = len(new) + len(replay)
             eff = tcfg.effective_batch
             steps_per_epoch = max(1, math.ceil(n_train / eff))
             pending: list[dict] = []
-            sums = {"loss": 0.0, "mse": 0.0, "bce": 0.0, "k": 0}
+            # the iteration's running sums travel with the state: a resumed iteration logs the same means
+            if state["epoch"] == 0 and state["opt_step"] == 0 or "train_sums" not in state:
+                state["train_sums"] = {"loss": 0.0, "mse": 0.0, "bce": 0.0, "k": 0}
+            sums = state["train_sums"]
             bar = tqdm(total=steps_per_epoch * tcfg.epochs, initial=state["epoch"] * steps_per_epoch + state["opt_step"],
                        desc=f"iter {n} train", unit="step", disable=not progress)
             model.train()
@@ -398,7 +434,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             timing[f"train_{n}"] = timing.get(f"train_{n}", 0.0) + time.perf_counter() - t0
             k = max(sums["k"], 1)
             state["train_summary"] = {"loss": sums["loss"] / k, "mse": sums["mse"] / k, "bce": sums["bce"] / k,
-                                      "new": len(new), "replay": len(replay)} if sums["k"] else state.get("train_summary", {})
+                                      "new": len(new), "replay": len(replay)}
             state["phase"] = "validate"
             save_state(pending)
 
@@ -485,11 +521,12 @@ def _run_tasks(tasks: list[dict], workers: int, sim: SimConfig):
         for t in tasks:
             yield collect.run_task(t)
         return
-    import multiprocessing as mp
+    from nbp.workers import ordered_map
 
-    ctx = mp.get_context("spawn")  # no forked copies of torch / numba / OpenMP state
-    with ctx.Pool(workers, initializer=collect.worker_init, initargs=(sim.to_dict(), 1, True)) as pool:
-        yield from pool.imap_unordered(collect.run_task, tasks)
+    # spawned (no forked copies of torch / numba / OpenMP state), in task order: the memory's shard
+    # order, and with it the validation pick and the replay draws, must not depend on timing
+    yield from ordered_map(collect.run_task, tasks, workers, collect.worker_init, (sim.to_dict(), 1),
+                           what="collection")
 
 
 def _plot(out: Path) -> None:

@@ -143,16 +143,12 @@ def generate_dataset(jobs: list[MapJob], workers: int | None = None, progress: b
         bar = tqdm(total=len(todo), desc=f"generating {jobs[0].level}", unit="map")
     done = 0
     try:
-        pool = None
         if workers == 1:
             results = map(_run, todo)
         else:
-            import multiprocessing as mp
+            from nbp.workers import ordered_map
 
-            from nbp.workers import init_worker_process
-
-            pool = mp.get_context("spawn").Pool(workers, initializer=init_worker_process)
-            results = pool.imap(_run, todo)
+            results = ordered_map(_run, todo, workers, what="map generation")
         for res, err in results:
             if err is not None:
                 raise NbpError(err)
@@ -163,9 +159,8 @@ def generate_dataset(jobs: list[MapJob], workers: int | None = None, progress: b
     finally:
         if bar is not None:
             bar.close()
-        if pool is not None:  # maps in progress are temporaries, removed by the next run
-            pool.terminate()
-            pool.join()
+        if workers > 1:  # stops the workers at once; maps in progress are temporaries, removed by the next run
+            results.close()
     return done, kept
 
 
