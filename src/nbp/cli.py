@@ -154,16 +154,6 @@ def _write_ply(path: Path, points) -> None:
     atomic_write_bytes(path, header + pts.astype("<f4").tobytes())
 
 
-def _read_run_config(path: Path) -> dict:
-    try:
-        old = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise NbpError(f"{path} is damaged ({exc}); choose another --out") from None
-    if not isinstance(old, dict):
-        raise NbpError(f"{path} is not a results folder's config; choose another --out")
-    return old
-
-
 def _same_setting(key: str, old, new) -> bool:
     if key == "scenes" and isinstance(old, str):  # the same folder written another way
         return Path(old).resolve() == Path(new).resolve()
@@ -173,7 +163,7 @@ def _same_setting(key: str, old, new) -> bool:
 def cmd_evaluate(args) -> int:
     from nbp.eval.benchmark import check_fingerprints, check_run, discover_scenes, evaluate
     from nbp.eval.report import write_reports
-    from nbp.io import output_folder, write_json
+    from nbp.io import output_folder, read_json_object, write_json
     from nbp.eval.metrics import padded_curve
     from nbp.scenes.scene import find_mesh, read_meta
     from nbp.viz.topdown import coverage_plot
@@ -199,7 +189,7 @@ def cmd_evaluate(args) -> int:
     # A folder whose runs all failed before finishing an episode holds nothing to protect.
     if previous.exists() and any((out / "episodes").rglob("*.json")):
         # Adding policies to a results folder is fine; changing anything that shapes the episodes is not.
-        old = _read_run_config(previous)
+        old = read_json_object(previous, "choose another --out")
         volatile = ("policies", "checkpoint")
         differ = sorted(k for k in set(old) | set(run_config)
                         if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))

@@ -62,3 +62,18 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 def write_json(path: str | Path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def read_json_object(path: str | Path, advice: str) -> dict:
+    """The JSON object in ``path``, or a one-line ``NbpError`` naming the file (missing, damaged,
+    or not an object) followed by ``advice`` (what the user can do)."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise NbpError(f"{path} is missing; {advice}") from None
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or bad UTF-8
+        raise NbpError(f"{path} is damaged ({exc}); {advice}") from None
+    if not isinstance(d, dict):
+        raise NbpError(f"{path} is damaged (not a JSON object); {advice}")
+    return d

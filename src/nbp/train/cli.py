@@ -129,7 +129,9 @@ def run_train(args) -> int:
         if args.model_set:
             raise NbpError("--model-set cannot change the model of a run being resumed; start a new run with another "
                            "--out")
-        mcfg = ModelConfig.from_dict(json.loads(saved_config.read_text())["model"])
+        from nbp.io import read_json_object
+
+        mcfg = ModelConfig.from_dict(read_json_object(saved_config, "the run cannot be resumed")["model"])
     elif args.model_set:
         mcfg = replace(mcfg, **_parse_settings(mcfg, args.model_set, "--model-set"))
     if args.max_scenes is not None and args.max_scenes < 1:

@@ -38,6 +38,7 @@ from tqdm import tqdm
 from nbp.config import SimConfig, parse_overrides
 from nbp.errors import NbpError
 from nbp.model.checkpoint import resolve_device, save_checkpoint
+from nbp.io import read_json_object
 from nbp.model.config import ModelConfig, TrainConfig, replace
 from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
@@ -81,16 +82,7 @@ def _write_json(path: Path, obj) -> None:
 
 
 def _read_json(path: Path) -> dict:
-    """A run file's JSON, or a one-line error naming the file (a run folder edited or damaged by hand)."""
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise NbpError(f"{path} is missing: the run folder is incomplete") from None
-    except (OSError, ValueError) as exc:
-        raise NbpError(f"{path} is damaged ({exc}); the run cannot be resumed") from None
-    if not isinstance(d, dict):
-        raise NbpError(f"{path} is damaged (not a JSON object); the run cannot be resumed")
-    return d
+    return read_json_object(path, "the run cannot be resumed")
 
 
 def _append_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
