@@ -393,3 +393,29 @@ def test_train_refuses_bad_settings_and_broken_run_folders_in_one_line(tmp_path,
     (run / "memory" / "index.json").unlink()
     assert main(base + ["--out", str(run), "--resume", "--iterations", "2"]) == 2
     assert "memory/index.json is missing" in capsys.readouterr().err
+
+
+def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_path, tiny_scenes, capsys):
+    import shutil
+
+    from nbp.cli import main
+
+    plain = tmp_path / "plain"  # a folder of scenes, no dataset layout: every scene is trained on
+    shutil.copytree(tiny_scenes[0], plain / "a")
+    run = tmp_path / "run"
+    base = ["train", "--preset", "tiny", "--sim-preset", "tiny", "--no-progress", "--out", str(run)]
+    assert main(base + ["--scenes", str(plain), "--iterations", "1"]) == 0
+    assert json.loads((run / "config.json").read_text())["scenes"] == [str((plain / "a").resolve())]
+    for extra, message in ((["--preset", "cpu"], "--preset (the run's is tiny)"),
+                           (["--sim-preset", "aimdoom"], "--sim-preset"),
+                           (["--scenes", str(tiny_scenes[1])], "the training scenes"),
+                           (["--iterations", "0"], "iterations")):
+        args = [a for a in base if a not in ("--preset", "tiny", "--sim-preset")] + ["--resume"] + extra
+        assert main(args) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and message in err and "\n" not in err, err
+    assert main(["train", "--out", str(run), "--resume", "--iterations", "1", "--no-progress"]) == 0
+    test_only = tmp_path / "ds" / "simple" / "test"
+    shutil.copytree(tiny_scenes[0], test_only / "a")
+    assert main(base[:-1] + [str(tmp_path / "other"), "--scenes", str(tmp_path / "ds")]) == 2
+    assert "has no train split" in capsys.readouterr().err

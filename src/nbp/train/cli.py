@@ -19,13 +19,15 @@ def register(subparsers) -> None:
                     "steps.csv, training.png, memory/, model_iter<N>.pt, best.pt (lowest validation loss), "
                     "best_explore.pt (with --select-scenes) and final.pt. Killed at any point, run again with "
                     "--resume to continue from the last completed step.")
-    p.add_argument("--level", default="simple", help="scenes DIR/<level>/<split> of a generated dataset "
+    # Defaults are filled in by run_train: a resumed run refuses what was given and differs from its own.
+    p.add_argument("--level", default=None, help="scenes DIR/<level>/<split> of a generated dataset "
                    "[default: simple]")
-    p.add_argument("--scenes", default="data/aimdoom", help="dataset folder, or a folder of scenes "
+    p.add_argument("--scenes", default=None, help="dataset folder, or a folder of scenes "
                    "[default: data/aimdoom]")
-    p.add_argument("--split", default="train", help="split of the dataset [default: train]")
-    p.add_argument("--preset", default="cpu", help="model/training preset: cpu, paper, tiny [default: cpu]")
-    p.add_argument("--sim-preset", default="aimdoom", help="simulator preset [default: aimdoom]")
+    p.add_argument("--split", default=None, help="split of the dataset [default: train, or every scene of a "
+                   "folder that has no train split]")
+    p.add_argument("--preset", default=None, help="model/training preset: cpu, paper, tiny [default: cpu]")
+    p.add_argument("--sim-preset", default=None, help="simulator preset [default: aimdoom]")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue the run in --out with its saved settings; "
                    "--iterations, --workers and --train-set early_stop_patience/threads/save_every given with it "
@@ -104,6 +106,60 @@ def _checked(cls, name: str, value, key: str):
     return value
 
 
+DEFAULTS = {"level": "simple", "scenes": "data/aimdoom", "preset": "cpu", "sim_preset": "aimdoom"}
+
+
+def _training_scenes(args) -> list[str]:
+    """The scenes ``--scenes``/``--level``/``--split``/``--max-scenes`` select (absolute paths)."""
+    from nbp.config import STEP_BUDGETS
+    from nbp.eval.benchmark import discover_scenes
+
+    if args.max_scenes is not None and args.max_scenes < 1:
+        raise NbpError(f"--max-scenes must be at least 1, got {args.max_scenes}")
+    root = Path(args.scenes)
+    level_root = root / args.level if args.level and (root / args.level).is_dir() else root
+    if level_root == root and args.level:
+        others = sorted(lv for lv in STEP_BUDGETS if (root / lv).is_dir())
+        if others:  # a dataset without that level: never fall back to all of its levels
+            raise NbpError(f"no level {args.level!r} in {root} (it has {', '.join(others)})")
+    split = args.split
+    if split is None:  # a dataset's train split, or a plain folder of scenes as it is
+        parts = {part for p in (discover_scenes(level_root) if level_root.exists() else [])
+                 for part in Path(p).relative_to(level_root).parts[:-1]}
+        if level_root.name == "train" or "train" in parts:
+            split = "train"
+        elif parts & {"test", "val"} or level_root.name in ("test", "val"):
+            only = ", ".join(sorted(parts & {"test", "val"}) or [level_root.name])
+            raise NbpError(f"{level_root} has no train split (only {only}): never train on test maps; give --split "
+                           "to choose a split on purpose")
+    scenes = [str(p.resolve()) for p in discover_scenes(level_root, split)]
+    return scenes[: args.max_scenes] if args.max_scenes is not None else scenes
+
+
+def _check_resume_arguments(args, explicit: set, saved: dict) -> None:
+    """Refuse a --resume whose explicitly given scenes or presets are not those of the saved run
+    (they were ignored before: the run goes on with its own)."""
+    from nbp.config import parse_overrides, sim_preset
+    from nbp.model.config import TrainConfig
+
+    differ = []
+    if "preset" in explicit and saved.get("model", {}).get("preset") != args.preset:
+        differ.append(f"--preset (the run's is {saved.get('model', {}).get('preset')})")
+    if "sim_preset" in explicit and "train" in saved and "sim" in saved:
+        tcfg = TrainConfig.from_dict(saved["train"])
+        sim = parse_overrides(sim_preset(args.sim_preset), list(tcfg.sim_overrides)).replace(
+            max_steps=tcfg.episode_steps)
+        if sim.to_dict() != saved["sim"]:
+            differ.append("--sim-preset")
+    if explicit & {"scenes", "level", "split", "max_scenes"} and "scenes" in saved:
+        given = _training_scenes(args)
+        if given != [str(Path(p).resolve()) for p in saved["scenes"]]:
+            differ.append(f"the training scenes ({len(given)} given, the run has {len(saved['scenes'])})")
+    if differ:
+        raise NbpError(f"--resume continues the run in {args.out} with its own settings; these differ: "
+                       f"{'; '.join(differ)}. Leave them out, or start a new run with another --out")
+
+
 def run_train(args) -> int:
     from nbp.config import sim_preset
     from nbp.eval.benchmark import discover_scenes
@@ -111,6 +167,10 @@ def run_train(args) -> int:
     from nbp.model.config import ModelConfig, preset, replace
     from nbp.train.loop import train
 
+    explicit = {k for k in (*DEFAULTS, "split", "max_scenes") if getattr(args, k) is not None}
+    for k, v in DEFAULTS.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
     mcfg, tcfg = preset(args.preset)
     # The settings given on the command line: they shape a new run, or change a resumed one.
     # (paths absolute, as the run stores them: the same command repeated with --resume changes nothing)
@@ -131,26 +191,16 @@ def run_train(args) -> int:
                            "--out")
         from nbp.io import read_json_object
 
-        mcfg = ModelConfig.from_dict(read_json_object(saved_config, "the run cannot be resumed")["model"])
+        saved = read_json_object(saved_config, "the run cannot be resumed")
+        _check_resume_arguments(args, explicit, saved)
+        mcfg = ModelConfig.from_dict(saved["model"])
     elif args.model_set:
         mcfg = replace(mcfg, **_parse_settings(mcfg, args.model_set, "--model-set"))
-    if args.max_scenes is not None and args.max_scenes < 1:
-        raise NbpError(f"--max-scenes must be at least 1, got {args.max_scenes}")
-    root = Path(args.scenes)
-    level_root = root / args.level if args.level and (root / args.level).is_dir() else root
-    if level_root == root and args.level:
-        from nbp.config import STEP_BUDGETS
-
-        others = sorted(lv for lv in STEP_BUDGETS if (root / lv).is_dir())
-        if others:  # a dataset without that level: never fall back to all of its levels
-            raise NbpError(f"no level {args.level!r} in {root} (it has {', '.join(others)})")
+    resuming = args.resume and saved_config.exists()
+    scenes = [] if resuming else _training_scenes(args)
     output_folder(args.out)
-    scenes = [str(p) for p in discover_scenes(level_root, args.split)] if not args.resume or not (
-        Path(args.out) / "config.json").exists() else []
-    if args.max_scenes is not None:
-        scenes = scenes[: args.max_scenes]
-    if not scenes and not args.resume:
-        raise NbpError(f"no training scenes under {level_root}")
+    if not scenes and not resuming:
+        raise NbpError(f"no training scenes under {args.scenes}")
     state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume, device=args.device,
                   progress=not args.no_progress, resume_changes=changes if args.resume else None)
     chosen = state.get("best_select")

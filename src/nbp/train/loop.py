@@ -248,6 +248,10 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         config = saved
         tcfg = TrainConfig.from_dict(saved["train"])
         changes = {k: v for k, v in (resume_changes or {}).items() if getattr(tcfg, k, None) != v}
+        done_iterations = _read_json(state_path).get("iteration", 1) - 1
+        if "iterations" in changes and changes["iterations"] < done_iterations:
+            raise NbpError(f"the run in {out} has done {done_iterations} iterations: --iterations {changes['iterations']} "
+                           "would undo nothing; give at least that many (more extends it)")
         bad = sorted(set(changes) - RESUME_CHANGEABLE)
         if bad:
             raise NbpError(f"cannot change {', '.join(bad)} of the run in {out} on resume (only "
@@ -359,7 +363,11 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             if n == 1 and not memory.index["val"]:
                 rows = memory.rows({1}, exclude_val=False)
                 rng = np.random.default_rng([tcfg.seed, 0])
-                pick = rng.choice(len(rows), min(tcfg.val_samples, len(rows) // 5), replace=False)
+                if len(rows) < 2:
+                    raise NbpError(f"iteration 1 collected {len(rows)} sample(s): too few to hold some out for "
+                                   "validation (more scenes, trajectories_first or episode_steps)")
+                # at most a fifth of them, at least one: a run is never validated on nothing
+                pick = rng.choice(len(rows), min(tcfg.val_samples, max(1, len(rows) // 5)), replace=False)
                 val: dict[str, list[int]] = {}
                 for i in pick:
                     val.setdefault(rows[i][0], []).append(rows[i][1])

@@ -77,6 +77,8 @@ class ReplayMemory:
     def __init__(self, root: str | Path, sizes: dict):
         self.root = Path(root)
         (self.root / "shards").mkdir(parents=True, exist_ok=True)
+        for tmp in (self.root / "shards").glob(".*.tmp.npz"):  # a shard write killed half-way
+            tmp.unlink(missing_ok=True)
         self.sizes = dict(sizes)
         path = self.root / "index.json"
         if path.exists():
@@ -177,7 +179,8 @@ class ReplayMemory:
         return {"inputs": inputs, "obstacle": obstacle, "labels": labels, "step": step, "uid": uid}
 
     def bytes_on_disk(self) -> int:
-        return sum(p.stat().st_size for p in (self.root / "shards").glob("*.npz"))
+        """Bytes of the committed shards (not the temporaries of a write in progress or killed)."""
+        return sum(p.stat().st_size for p in (self.root / "shards").glob("*.npz") if not p.name.startswith("."))
 
     def __len__(self) -> int:
         return sum(s["n"] for s in self.index["shards"])
