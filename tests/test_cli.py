@@ -255,3 +255,16 @@ def test_train_model_set_changes_the_model_of_a_new_run_only(small_scene_dir, tm
     assert main(base + ["--resume"]) == 0 and seen[-1].channels == (4, 8, 8)
     assert main(base + ["--resume", "--model-set", "channels=4,8,16"]) != 0
     assert "cannot change the model" in capsys.readouterr().err
+
+
+def test_a_results_folder_in_use_is_refused(small_scene_dir, tmp_path, capsys):
+    from nbp.io import folder_lock
+
+    out = tmp_path / "res"
+    out.mkdir()
+    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "1",
+            "--out", str(out), "--workers", "1", "--no-progress"] + TINY
+    with folder_lock(out, "nbp evaluate"):  # as another process running on it would
+        assert main(args) == 2
+        assert "another nbp evaluate is using" in capsys.readouterr().err
+    assert main(args) == 0

@@ -163,7 +163,7 @@ def _same_setting(key: str, old, new) -> bool:
 def cmd_evaluate(args) -> int:
     from nbp.eval.benchmark import check_fingerprints, check_run, discover_scenes, evaluate
     from nbp.eval.report import write_reports
-    from nbp.io import output_folder, read_json_object, write_json
+    from nbp.io import folder_lock, output_folder, read_json_object, write_json
     from nbp.eval.metrics import padded_curve
     from nbp.scenes.scene import find_mesh, read_meta
     from nbp.viz.topdown import coverage_plot
@@ -181,51 +181,52 @@ def cmd_evaluate(args) -> int:
     sim = _level_budget(sim, args, {read_meta(find_mesh(p)).get("level") for p in scenes})
     check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies))
     out = output_folder(args.out)
-    run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": args.split, "policies": policies,
-                  "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint,
-                  "policy_options": sorted(args.policy_option)}
-    run_config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
-    previous = out / "config.json"
-    # A folder whose runs all failed before finishing an episode holds nothing to protect.
-    if previous.exists() and any((out / "episodes").rglob("*.json")):
-        # Adding policies to a results folder is fine; changing anything that shapes the episodes is not.
-        old = read_json_object(previous, "choose another --out")
-        volatile = ("policies", "checkpoint")
-        differ = sorted(k for k in set(old) | set(run_config)
-                        if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
-        if differ:
-            raise NbpError(f"{out} holds results of a different configuration ({', '.join(differ)} differ); "
-                           "choose another --out")
-        # A learned policy's checkpoint is checked by content (policies.json); a folder written
-        # before that file existed has only the checkpoint's path to go by.
-        learned = [p for p in policies if p.startswith("nbp")]
-        if not (out / "policies.json").exists() and learned and old.get("checkpoint") not in (None, args.checkpoint) \
-                and any(p in old.get("policies", []) for p in learned):
-            raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint {old['checkpoint']}; "
-                           "choose another --out")
-        # The tables cover every policy of the folder: the earlier ones are evaluated again (their
-        # finished episodes are kept), with the folder's checkpoint unless another is given.
-        old_policies = [p for p in old.get("policies", []) if isinstance(p, str)]
-        run_config["policies"] = list(dict.fromkeys(old_policies + policies))
-        run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
-    policies = run_config["policies"]
-    if args.reference is not None and args.reference not in policies:
-        raise NbpError(f"--reference {args.reference} is not one of the policies ({', '.join(policies)})")
-    kwargs = _policy_kwargs(argparse.Namespace(policy_option=args.policy_option,
-                                               checkpoint=run_config["checkpoint"]), policies)
-    check_fingerprints(out, policies, kwargs)  # before config.json is touched
-    write_json(previous, run_config)
-    print(f"{len(scenes)} scene(s) x {args.trajectories} start pose(s) x {len(policies)} polic(ies), "
-          f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
-    results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
-                       policy_kwargs=kwargs, progress=not args.no_progress, up=args.up, scale=args.scale)
-    table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference)
-    curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
-              for p in policies}
-    coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png",
-                  title=f"{len(scenes)} scene(s), epsilon {sim.coverage.epsilon:g} m")
-    print(table)
-    print(f"results in {out}/ (summary.md/csv/json, episodes.csv/json, coverage.png)")
+    with folder_lock(out, "nbp evaluate"):  # a second evaluate on the folder would interleave its writes
+        run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": args.split, "policies": policies,
+                      "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint,
+                      "policy_options": sorted(args.policy_option)}
+        run_config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
+        previous = out / "config.json"
+        # A folder whose runs all failed before finishing an episode holds nothing to protect.
+        if previous.exists() and any((out / "episodes").rglob("*.json")):
+            # Adding policies to a results folder is fine; changing anything that shapes the episodes is not.
+            old = read_json_object(previous, "choose another --out")
+            volatile = ("policies", "checkpoint")
+            differ = sorted(k for k in set(old) | set(run_config)
+                            if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
+            if differ:
+                raise NbpError(f"{out} holds results of a different configuration ({', '.join(differ)} differ); "
+                               "choose another --out")
+            # A learned policy's checkpoint is checked by content (policies.json); a folder written
+            # before that file existed has only the checkpoint's path to go by.
+            learned = [p for p in policies if p.startswith("nbp")]
+            if (not (out / "policies.json").exists() and learned and old.get("checkpoint") not in (None, args.checkpoint)
+                    and any(p in old.get("policies", []) for p in learned)):
+                raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint {old['checkpoint']}; "
+                               "choose another --out")
+            # The tables cover every policy of the folder: the earlier ones are evaluated again (their
+            # finished episodes are kept), with the folder's checkpoint unless another is given.
+            old_policies = [p for p in old.get("policies", []) if isinstance(p, str)]
+            run_config["policies"] = list(dict.fromkeys(old_policies + policies))
+            run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
+        policies = run_config["policies"]
+        if args.reference is not None and args.reference not in policies:
+            raise NbpError(f"--reference {args.reference} is not one of the policies ({', '.join(policies)})")
+        kwargs = _policy_kwargs(argparse.Namespace(policy_option=args.policy_option,
+                                                   checkpoint=run_config["checkpoint"]), policies)
+        check_fingerprints(out, policies, kwargs)  # before config.json is touched
+        write_json(previous, run_config)
+        print(f"{len(scenes)} scene(s) x {args.trajectories} start pose(s) x {len(policies)} polic(ies), "
+              f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
+        results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
+                           policy_kwargs=kwargs, progress=not args.no_progress, up=args.up, scale=args.scale)
+        table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference)
+        curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
+                  for p in policies}
+        coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png",
+                      title=f"{len(scenes)} scene(s), epsilon {sim.coverage.epsilon:g} m")
+        print(table)
+        print(f"results in {out}/ (summary.md/csv/json, episodes.csv/json, coverage.png)")
     return 0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -77,3 +78,22 @@ def read_json_object(path: str | Path, advice: str) -> dict:
     if not isinstance(d, dict):
         raise NbpError(f"{path} is damaged (not a JSON object); {advice}")
     return d
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | Path, what: str):
+    """Hold an exclusive lock on ``folder`` (a ``.lock`` file in it) while the block runs: a second
+    process on the same run or results folder is refused in one line instead of interleaving its
+    writes. The lock goes with the process (a killed run leaves nothing to clean up)."""
+    import fcntl
+
+    path = Path(folder) / ".lock"
+    with open(path, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise NbpError(f"another {what} is using {folder} now; wait for it or choose another --out") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

@@ -201,8 +201,12 @@ def run_train(args) -> int:
     output_folder(args.out)
     if not scenes and not resuming:
         raise NbpError(f"no training scenes under {args.scenes}")
-    state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume, device=args.device,
-                  progress=not args.no_progress, resume_changes=changes if args.resume else None)
+    from nbp.io import folder_lock
+
+    with folder_lock(args.out, "nbp train"):
+        state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume,
+                      device=args.device, progress=not args.no_progress,
+                      resume_changes=changes if args.resume else None)
     chosen = state.get("best_select")
     explored = (f"; best exploration: iteration {chosen['iteration']}, final coverage {chosen['coverage']:.3f}"
                 if chosen else "")
