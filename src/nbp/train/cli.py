@@ -15,9 +15,10 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "train", help="train the next-best-path model online (Algorithm 1 of the paper)",
         description="Collect trajectories with the current model on every training scene, label them, mix them 1:1 "
-                    "with the replay memory, train, validate; repeat. Writes OUT/config.json, state.json, log.csv, "
-                    "steps.csv, training.png, memory/, model_iter<N>.pt, best.pt (lowest validation loss), "
-                    "best_explore.pt (with --select-scenes) and final.pt. Killed at any point, run again with "
+                    "with the replay memory, train, validate; repeat. Writes OUT/config.json, state.json, train_state.pt "
+                    "(the resume point), log.csv, steps.csv, training.png, memory/, model_iter<N>.pt (0: the "
+                    "untrained model), best.pt (lowest validation loss), best_explore.pt and select/it<N>/ (with "
+                    "--select-scenes) and final.pt. Killed at any point, run again with "
                     "--resume to continue from the last completed step.")
     # Defaults are filled in by run_train: a resumed run refuses what was given and differs from its own.
     p.add_argument("--level", default=None, help="scenes DIR/<level>/<split> of a generated dataset "

@@ -38,7 +38,7 @@ from tqdm import tqdm
 from nbp.config import SimConfig, parse_overrides
 from nbp.errors import NbpError
 from nbp.model.checkpoint import resolve_device, save_checkpoint
-from nbp.io import read_json_object
+from nbp.io import atomic_write_bytes, read_json_object
 from nbp.model.config import ModelConfig, TrainConfig, replace
 from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
@@ -493,7 +493,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     if state["done"]:
         best = out / ("best_explore.pt" if (out / "best_explore.pt").exists() else "best.pt")
         if best.exists():
-            (out / "final.pt").write_bytes(best.read_bytes())
+            atomic_write_bytes(out / "final.pt", best.read_bytes())  # a kill never leaves half a model
     return state
 
 
