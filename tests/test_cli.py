@@ -80,6 +80,15 @@ def test_evaluate_tables_cover_every_policy_of_the_folder(small_scene_dir, tmp_p
     summary = json.loads((out / "summary.json").read_text())
     assert [p["policy"] for p in summary["policies"]] == ["random", "fbe"] and summary["paired"]
     assert "random,fbe" in (out / "paired.csv").read_text()
+    # more start poses: only the new episodes are run, the first ones are kept as they were
+    first = {f: f.stat().st_mtime_ns for f in (out / "episodes").rglob("*.json")}
+    more = base[:base.index("--trajectories") + 1] + ["2"] + base[base.index("--trajectories") + 2:]
+    assert main(more + ["--policies", "fbe"]) == 0
+    rows = json.loads((out / "episodes.json").read_text())
+    assert sorted((r["policy"], r["trajectory_index"]) for r in rows) == [("fbe", 0), ("fbe", 1), ("random", 0),
+                                                                        ("random", 1)]
+    assert all(f.stat().st_mtime_ns == t for f, t in first.items())
+    assert json.loads((out / "config.json").read_text())["trajectories"] == 2
 
 
 def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, tmp_path, capsys):

@@ -189,9 +189,10 @@ def cmd_evaluate(args) -> int:
         previous = out / "config.json"
         # A folder whose runs all failed before finishing an episode holds nothing to protect.
         if previous.exists() and any((out / "episodes").rglob("*.json")):
-            # Adding policies to a results folder is fine; changing anything that shapes the episodes is not.
+            # Adding policies or start poses to a results folder is fine (start k and its episode seed do not
+            # depend on how many are asked for); changing anything that shapes the episodes is not.
             old = read_json_object(previous, "choose another --out")
-            volatile = ("policies", "checkpoint")
+            volatile = ("policies", "checkpoint", "trajectories")
             differ = sorted(k for k in set(old) | set(run_config)
                             if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
             if differ:
