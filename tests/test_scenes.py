@@ -166,6 +166,9 @@ def test_start_poses_deterministic_and_free(small_scene):
     c = small_scene.start_poses(5, seed=4)
     assert a == b and a != c
     assert all(small_scene.free.is_free(np.array([[p.x, p.z]]))[0] for p in a)
+    # start k does not depend on how many are asked for: nbp evaluate can add start poses to a folder
+    assert small_scene.start_poses(2, seed=3) == a[:2]
+    assert small_scene.start_poses(7, seed=3, recorded=False)[:3] == small_scene.start_poses(3, seed=3, recorded=False)
 
 
 def test_recorded_start_just_inside_the_body_margin_is_moved_onto_the_free_space():
