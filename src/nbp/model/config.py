@@ -200,7 +200,7 @@ class TrainConfig:
             raise NbpError("train: select_trajectories must be >= 1 and select_seed >= 0")
         if self.augment not in ("none", "dihedral"):
             raise NbpError(f"train: augment must be 'none' or 'dihedral', got {self.augment!r}")
-        at_least = {"trajectories_first": 1, "trajectories": 1, "episode_steps": 1, "val_samples": 1,
+        at_least = {"iterations": 1, "epochs": 1, "trajectories_first": 1, "trajectories": 1, "episode_steps": 1, "val_samples": 1,
                     "save_every": 1, "early_stop_patience": 1, "seed": 0, "easy_iterations": 0,
                     "easy_skip_steps": 0, "lr_patience": 0, "workers": 0, "threads": 0}
         for name, low in at_least.items():
@@ -217,8 +217,6 @@ class TrainConfig:
             raise NbpError(f"train: lr_factor must be in (0, 1), got {self.lr_factor}")
         if not 0 < self.stop_coverage <= 1:
             raise NbpError(f"train: stop_coverage must be in (0, 1], got {self.stop_coverage}")
-        if not isinstance(self.epochs, int) or not isinstance(self.iterations, int):
-            raise NbpError("train: iterations and epochs must be integers")
 
     @property
     def effective_batch(self) -> int:

@@ -123,17 +123,18 @@ def _training_scenes(args) -> list[str]:
         others = sorted(lv for lv in STEP_BUDGETS if (root / lv).is_dir())
         if others:  # a dataset without that level: never fall back to all of its levels
             raise NbpError(f"no level {args.level!r} in {root} (it has {', '.join(others)})")
-    split = args.split
-    if split is None:  # a dataset's train split, or a plain folder of scenes as it is
-        parts = {part for p in (discover_scenes(level_root) if level_root.exists() else [])
-                 for part in Path(p).relative_to(level_root).parts[:-1]}
+    if args.split is not None:
+        found = discover_scenes(level_root, args.split)
+    else:  # a dataset's train split, or a plain folder of scenes as it is
+        found = discover_scenes(level_root)
+        parts = {part for p in found for part in Path(p).relative_to(level_root).parts[:-1]}
         if level_root.name == "train" or "train" in parts:
-            split = "train"
+            found = discover_scenes(level_root, "train")
         elif parts & {"test", "val"} or level_root.name in ("test", "val"):
             only = ", ".join(sorted(parts & {"test", "val"}) or [level_root.name])
             raise NbpError(f"{level_root} has no train split (only {only}): never train on test maps; give --split "
                            "to choose a split on purpose")
-    scenes = [str(p.resolve()) for p in discover_scenes(level_root, split)]
+    scenes = [str(p.resolve()) for p in found]
     return scenes[: args.max_scenes] if args.max_scenes is not None else scenes
 
 

@@ -225,7 +225,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                    init_checkpoint=str(Path(tcfg.init_checkpoint).resolve()) if tcfg.init_checkpoint else None)
     config = {"model": mcfg.to_dict(), "train": tcfg.to_dict(), "sim": sim.to_dict(), "scenes": scenes}
     if tcfg.select_scenes:
-        overlap = {str(Path(p).resolve()) for p in tcfg.select_scenes} & {str(Path(p).resolve()) for p in scenes}
+        overlap = set(tcfg.select_scenes) & set(scenes)  # both resolved above
         if overlap:
             raise NbpError(f"{len(overlap)} selection scene(s) are training scenes, e.g. {sorted(overlap)[0]}: "
                            "choose checkpoints on scenes the model never trains on")
@@ -248,7 +248,8 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         config = saved
         tcfg = TrainConfig.from_dict(saved["train"])
         changes = {k: v for k, v in (resume_changes or {}).items() if getattr(tcfg, k, None) != v}
-        done_iterations = _read_json(state_path).get("iteration", 1) - 1
+        state = _read_json(state_path)
+        done_iterations = state.get("iteration", 1) - 1
         if "iterations" in changes and changes["iterations"] < done_iterations:
             raise NbpError(f"the run in {out} has done {done_iterations} iterations: --iterations {changes['iterations']} "
                            "would undo nothing; give at least that many (more extends it)")
@@ -263,7 +264,6 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         sim = SimConfig.from_dict(saved["sim"])
         select_sim = SimConfig.from_dict(saved["select_sim"]) if "select_sim" in saved else None
         scenes = saved["scenes"]
-        state = _read_json(state_path)
         started = state.get("iteration", 1) > 1 or state.get("phase", "collect") != "collect"
         # after the first collection these are the run: never start them again silently
         for needed in ("train_state.pt", "memory/index.json"):
