@@ -67,10 +67,11 @@ def test_memory_round_trip_and_validation(tmp_path):
     mem.commit("a", arrays, iteration=1, scene="s", trajectory=0, min_step=2)
     mem.commit("a", arrays, iteration=1, scene="s", trajectory=0, min_step=2)  # committed once only
     mem.commit("b", _fake_shard(seed=1)[0], iteration=2, scene="s", trajectory=0, min_step=0)
-    assert len(mem) == 10 and mem.rows({1}) == [("a", 2), ("a", 3), ("a", 4)]
+    assert mem.rows({1}) == [("a", 2), ("a", 3), ("a", 4)]
+    assert len(mem) == 8  # the samples training can draw: not a's skipped steps 0, 1
     mem.set_validation({"b": [1, 3]})
     back = ReplayMemory(tmp_path / "m", sizes)  # reopened from disk
-    assert [r for r in back.rows() if r[0] == "b"] == [("b", 0), ("b", 2), ("b", 4)]
+    assert [r for r in back.rows() if r[0] == "b"] == [("b", 0), ("b", 2), ("b", 4)] and len(back) == 6
     d = back.gather([("a", 3), ("b", 1)])
     assert np.array_equal(d["inputs"][0], inputs[3].astype(np.uint16)) and np.array_equal(d["obstacle"][0], obst[3])
     assert d["labels"][0][0].tolist() == [3, 4] and len(set(d["uid"].tolist())) == 2
@@ -227,6 +228,10 @@ def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_sce
     uids = np.concatenate([mem.load(s["name"])["uid"] for s in mem.index["shards"]])
     assert len(np.unique(uids)) == len(uids)
     assert mem.val_rows() and not set(mem.val_rows()) & set(mem.rows())
+    # log.csv's memory size is what training draws from: iteration 1's skipped first steps are not in it
+    log = np.genfromtxt(full / "log.csv", delimiter=",", names=True)
+    assert list(log["memory_samples"]) == [len(mem.rows({1})), len(mem.rows())]
+    assert sum(s["n"] for s in mem.index["shards"]) - len(mem.val_rows()) > len(mem.rows())
 
     # The same run killed in the middle of iteration 2's training, then resumed.
     part = tmp_path / "part"
@@ -415,6 +420,22 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and message in err and "\n" not in err, err
     assert main(["train", "--out", str(run), "--resume", "--iterations", "1", "--no-progress"]) == 0
+    # The run as if early stopping had ended it: more iterations alone would run nothing, so they are
+    # refused up front, with the setting that lets it continue.
+    patience = json.loads((run / "config.json").read_text())["train"]["early_stop_patience"]
+    saved = torch.load(run / "train_state.pt", weights_only=True)
+    state = dict(json.loads(saved["state"]), bad_iterations=patience)
+    torch.save(dict(saved, state=json.dumps(state)), run / "train_state.pt")
+    (run / "state.json").write_text(json.dumps(state))
+    extend = ["train", "--out", str(run), "--resume", "--iterations", "2", "--no-progress"]
+    for extra in ([], ["--train-set", f"early_stop_patience={patience}"]):
+        assert main(extend + extra) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "stopped early" in err and "\n" not in err, err
+        assert f"early_stop_patience=P with P > {patience}" in err, err
+    assert json.loads((run / "config.json").read_text())["train"]["iterations"] == 1  # nothing changed
+    assert main(extend + ["--train-set", f"early_stop_patience={patience + 1}"]) == 0
+    assert (run / "model_iter2.pt").exists()
     test_only = tmp_path / "ds" / "simple" / "test"
     shutil.copytree(tiny_scenes[0], test_only / "a")
     assert main(base[:-1] + [str(tmp_path / "other"), "--scenes", str(tmp_path / "ds")]) == 2

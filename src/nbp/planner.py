@@ -25,6 +25,10 @@ OpenCV's (x right, y down, z forward), z-depth. Positions live on a lattice of
 yaw angles, heading ``k`` looking along ``(cos 2 pi k / n, 0, sin 2 pi k / n)``. A robot whose world
 is Z up maps its points with ``(x, y, z) -> (x, z, -y)``. Fed the simulator's own frames, the
 planner makes the decisions :func:`nbp.eval.episode.run_episode` makes (``tests/test_planner.py``).
+
+The shipped NBP checkpoint learnt with the ``aimdoom`` agent (1.5 m moves, camera 1.65 m above the
+floor, 8 headings) on Doom-like levels: other moves, heights or surroundings run, outside what it
+learnt; FBE has no such limit.
 """
 
 from __future__ import annotations

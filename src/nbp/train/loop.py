@@ -213,7 +213,8 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
 
     A resumed run keeps its saved settings; ``resume_changes`` changes those of
     :data:`RESUME_CHANGEABLE` (e.g. ``{"iterations": 30}`` extends a finished run: it continues if
-    the new limits let it, with its memory, optimiser and scheduler as they were)."""
+    the new limits let it, with its memory, optimiser and scheduler as they were; an early-stopped run
+    given more iterations but no ``early_stop_patience`` above its ``bad_iterations`` is refused)."""
     out = Path(out)
     device = resolve_device(device)
     # Selection episodes run like the benchmark's: the simulator as given, without the collection overrides.
@@ -257,6 +258,15 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         if bad:
             raise NbpError(f"cannot change {', '.join(bad)} of the run in {out} on resume (only "
                            f"{', '.join(sorted(RESUME_CHANGEABLE))}); start a new run with another --out")
+        bad_its = state.get("bad_iterations", 0)
+        patience = changes.get("early_stop_patience", tcfg.early_stop_patience)
+        # more iterations asked for, none would run: say why before changing anything
+        if "iterations" in changes and state.get("done") and done_iterations < changes["iterations"] and (
+                bad_its >= patience):
+            raise NbpError(f"the run in {out} stopped early after iteration {done_iterations} ({bad_its} iteration(s) "
+                           f"without a lower validation loss, early_stop_patience {patience}): --iterations "
+                           f"{changes['iterations']} would run nothing; give --train-set early_stop_patience=P with "
+                           f"P > {bad_its} to continue it")
         if changes:
             tcfg = replace(tcfg, **changes)
             config["train"] = tcfg.to_dict()

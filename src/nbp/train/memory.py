@@ -183,4 +183,6 @@ class ReplayMemory:
         return sum(p.stat().st_size for p in (self.root / "shards").glob("*.npz") if not p.name.startswith("."))
 
     def __len__(self) -> int:
-        return sum(s["n"] for s in self.index["shards"])
+        """The samples training can draw (:meth:`rows`): not the held-out validation ones, nor the
+        curriculum's skipped first steps, which the shard files hold but no iteration ever draws."""
+        return len(self.rows())
