@@ -12,9 +12,13 @@ def init_worker_process(poll_seconds: float = 1.0) -> None:
     """Call first in a pool worker's initializer. Ctrl-C reaches the whole process group: the
     worker ignores it and the parent stops the pool (no half-written result, no traceback per
     worker). A parent killed outright (SIGKILL, a closed terminal) cannot stop its pool: the
-    worker notices it is orphaned within ``poll_seconds`` and exits instead of finishing its queue
-    beside a resumed run."""
+    worker notices it is orphaned within ``poll_seconds`` (or at its next write to the parent) and
+    exits instead of finishing its queue beside a resumed run."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The result pipe of a parent killed outright is broken: a worker that finishes an item then
+    # dies of SIGPIPE, silently, instead of printing a BrokenPipeError traceback (Python ignores
+    # SIGPIPE by default). A live parent reads every pipe, so this changes nothing else.
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     # A worker stopped by the pool (SIGTERM) runs no clean-up: a multiprocessing lock it made (tqdm
     # makes one for its bars) would stay registered and be reported as a "leaked semaphore".
     from tqdm import tqdm

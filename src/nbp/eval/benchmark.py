@@ -17,6 +17,8 @@ Episodes of a policy whose options or checkpoint *content* changed since are not
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -140,8 +142,6 @@ def _run_task_safe(args):
 def policy_fingerprint(name: str, kwargs: dict) -> dict:
     """What decides a policy's episodes besides the simulator: its options (the checkpoint by the
     SHA-256 of its content, so a file replaced in place is noticed and a moved one is not)."""
-    import hashlib
-
     fp = {k: str(v) for k, v in sorted(kwargs.items()) if k != "checkpoint"}
     ckpt = kwargs.get("checkpoint")
     if ckpt is None and name.startswith("nbp"):
@@ -149,12 +149,20 @@ def policy_fingerprint(name: str, kwargs: dict) -> dict:
 
         ckpt = SHIPPED
     if ckpt is not None and Path(ckpt).is_file():
-        h = hashlib.sha256()
-        with open(ckpt, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        fp["checkpoint_sha256"] = h.hexdigest()
+        st = Path(ckpt).stat()
+        fp["checkpoint_sha256"] = _file_sha256(str(Path(ckpt).resolve()), st.st_mtime_ns, st.st_size)
     return fp
+
+
+@functools.lru_cache(maxsize=16)
+def _file_sha256(path: str, mtime_ns: int, size: int) -> str:
+    """Keyed on the file's stamp too: the same checkpoint serves several policies and checks, and
+    is read once; a file replaced in place has a new stamp."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _stored_fingerprints(out: Path) -> dict:
