@@ -7,7 +7,7 @@ from nbp.errors import NbpError
 from nbp.eval.episode import run_episode
 from nbp.planner import Planner
 from nbp.policies.registry import make_policy
-from nbp.pose import Pose
+from nbp.pose import Pose, Z_UP_TO_Y_UP, camera_to_world, from_z_up, pose_from_z_up, pose_to_z_up
 from nbp.sim.env import ExplorationEnv
 from nbp.sim.motion import move_between
 
@@ -76,40 +76,156 @@ def test_depth_without_a_reading_is_nan_zero_or_negative(tiny_sim):
     depth[1] = -1.0
     depth[2] = np.inf
     depth[3] = cam.max_range * 2
-    m = np.eye(4)
+    m = camera_to_world(start.position, start.yaw)
     a = Planner("fbe", tiny_sim)
     a.reset(start)
     a.observe(depth, m)
     depth[:4] = np.nan
     b = Planner("fbe", tiny_sim)
     b.reset(start)
-    b.observe(depth, m)
+    b.observe(depth[:, :, None].astype(np.float64), m)  # (H, W, 1) float64 is the same image
     assert len(a.reconstruction) == len(b.reconstruction) > 0
     assert np.array_equal(a.reconstruction.points, b.reconstruction.points)
 
 
+def test_a_z_up_robot_converted_with_the_helpers_makes_the_same_episode(small_scene, tiny_sim):
+    """The robot speaks ROS (Z up, yaw counter-clockwise about +Z): its frames, start and targets go
+    through nbp.pose's conversions, and the episode is the Y-up one."""
+    sim = tiny_sim.replace(max_steps=15)
+    env = ExplorationEnv(small_scene, sim)
+    start = small_scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
+    reference = run_episode(env, make_policy("fbe"), start, seed=0).trajectory
+    to_z = np.eye(4)
+    to_z[:3, :3] = Z_UP_TO_Y_UP.T  # Y-up -> Z-up: what the robot's own localisation reports
+    obs, info = env.reset(start=start)
+    x, y, z, yaw = pose_to_z_up(env.pose)
+    planner = Planner("fbe", sim)
+    planner.reset(pose_from_z_up(x, y, z, yaw))
+    for _ in range(sim.max_steps):
+        for f in obs["frames"]:
+            planner.observe(points=from_z_up(f.points @ Z_UP_TO_Y_UP), cam_to_world=from_z_up(to_z @ f.cam_to_world))
+        tx, ty, tz, tyaw = pose_to_z_up(planner.next_pose())
+        target = pose_from_z_up(tx, ty, tz, tyaw)  # the robot drives there, in its world
+        obs, _, _, _, info = env.step((move_between(env.pose.xz, target.xz, sim.agent.move_step), target.heading))
+        if info["blocked"]:
+            planner.report(reached=False)
+    assert [[p.x, p.z, p.heading] for p in env.trajectory] == reference
+
+
+def test_frames_in_the_wrong_convention_are_refused(tiny_sim):
+    cam = tiny_sim.camera
+    start = Pose(5.0, 1.65, -3.0, 2)  # world-to-camera is caught by where it puts the camera: not near the origin
+    good = camera_to_world(start.position, start.yaw)
+    depth = np.full((cam.height, cam.width), 2.0, np.float32)
+    p = Planner("fbe", tiny_sim)
+    p.reset(start)
+    p.observe(depth, good)
+    opengl = good.copy()
+    opengl[:3, 1:3] *= -1  # y up, z backwards
+    zup = np.eye(4)
+    zup[:3, :3] = Z_UP_TO_Y_UP.T
+    mm = good.copy()
+    mm[:3, 3] *= 1000
+    scaled = good.copy()
+    scaled[:3, :3] *= 2
+    for bad, match in ((opengl, "OpenGL"), (zup @ good, "Z-up"), (np.linalg.inv(good), "world-to-camera"),
+                       (mm, "millimetres"), (scaled, "rigid")):
+        with pytest.raises(NbpError, match=match):
+            p.observe(depth, bad)
+    with pytest.raises(NbpError, match="millimetres"):
+        p.observe((depth * 1000).astype(np.uint16), good)
+    with pytest.raises(NbpError, match="transposed"):
+        p.observe(np.ascontiguousarray(depth.T), good)
+    assert len(p.policy.grid.state) and p.steps == 0
+
+
 def test_bad_use_is_one_line_errors(tiny_sim):
+    from nbp.config import CameraConfig
+    from nbp.policies.fbe import FrontierPolicy
+
     with pytest.raises(NbpError, match="oracle"):
         Planner("nbp-oracle-obstacles", tiny_sim)
     with pytest.raises(NbpError, match="unknown policy"):
         Planner("nope", tiny_sim)
+    with pytest.raises(NbpError, match="SimConfig"):
+        Planner("fbe", CameraConfig())
+    with pytest.raises(NbpError, match="policy name or a Policy"):
+        Planner(FrontierPolicy, tiny_sim)
+    with pytest.raises(NbpError, match="seed"):
+        Planner("fbe", tiny_sim, seed="x")
+    with pytest.raises(NbpError, match="with a policy name"):
+        Planner(FrontierPolicy(), tiny_sim, goal_radius=2.0)
     p = Planner("fbe", tiny_sim)
     with pytest.raises(NbpError, match="reset"):
         p.next_pose()
     with pytest.raises(NbpError, match="reset"):
         p.observe(np.zeros((2, 2)), np.eye(4))
-    p.reset(Pose(0.0, 1.0, 0.0, 0))
-    with pytest.raises(NbpError, match="W x H"):
-        p.observe(np.zeros((5, 7), np.float32), np.eye(4))
+    with pytest.raises(NbpError, match="Pose"):
+        p.reset((0.0, 1.0, 0.0, 0))
+    with pytest.raises(NbpError, match="not an angle"):
+        p.reset(Pose(0.0, 1.0, 0.0, 1.57))
+    with pytest.raises(NbpError, match="4 headings"):
+        p.reset(Pose(0.0, 1.0, 0.0, 1, n_headings=4))
+    with pytest.raises(NbpError, match="finite"):
+        p.reset(Pose(float("nan"), 1.0, 0.0, 0))
+    start = Pose(0.0, 1.0, 0.0, 0)
+    p.reset(start)
+    m = camera_to_world(start.position, start.yaw)
+    shape = (tiny_sim.camera.height, tiny_sim.camera.width)
+    with pytest.raises(NbpError, match="rows, columns"):
+        p.observe(np.zeros((5, 7), np.float32), m)
     with pytest.raises(NbpError, match="4, 4"):
-        p.observe(np.zeros((tiny_sim.camera.height, tiny_sim.camera.width)), np.eye(3))
+        p.observe(np.zeros(shape, np.float32), np.eye(3))
     with pytest.raises(NbpError, match="either"):
-        p.observe(cam_to_world=np.eye(4))
+        p.observe(cam_to_world=m)
     with pytest.raises(NbpError, match=r"\(M, 3\)"):
-        p.observe(points=np.zeros((4, 2)), cam_to_world=np.eye(4))
+        p.observe(points=np.zeros((4, 2)), cam_to_world=m)
+    with pytest.raises(NbpError, match="numeric"):
+        p.observe("depth.png", m)
     with pytest.raises(NbpError, match="report"):
         p.report(reached=False)
     with pytest.raises(NbpError, match="5 booleans"):
         p.next_pose(np.ones(4, bool))
-    with pytest.raises(NbpError, match="non-finite"):
-        p.reset(Pose(float("nan"), 1.0, 0.0, 0))
+    allowed = np.array([False, True, True, True, True])
+    p.next_pose(allowed)
+    assert not allowed[0]  # the caller's array is left alone
+    with pytest.raises(NbpError, match="True or False"):
+        p.report("no")
+
+
+def test_policy_options_reach_the_policy_and_mismatches_are_refused(tiny_sim):
+    from nbp.config import AgentConfig
+
+    assert Planner("fbe", tiny_sim, goal_radius=2.0).policy.cfg.goal_radius == 2.0
+    assert Planner("nbp", tiny_sim, rate_offset=3).policy.rate_offset == 3.0
+    with pytest.raises(NbpError, match="no option bananas"):
+        Planner("fbe", tiny_sim, bananas=1)
+    four = tiny_sim.replace(agent=AgentConfig(n_headings=4))
+    with pytest.raises(NbpError, match="8 headings, the agent has 4"):
+        Planner("nbp", four).reset(Pose(0.0, 1.65, 0.0, 0, n_headings=4))
+    with pytest.raises(NbpError, match="below the floor"):
+        AgentConfig(camera_height=0.5, body_below=0.6)
+
+
+@pytest.mark.parametrize("clear", [True, False])
+def test_fbe_clears_the_rays_that_saw_nothing_within_range(tiny_sim, clear):
+    """A camera looking into a void (all depth missing, range 5 m): FBE's map is free along the
+    rays up to 5 m, and nowhere beyond, unless that is turned off."""
+    from dataclasses import replace
+
+    from nbp.mapping.occupancy import FREE, OCCUPIED
+
+    sim = tiny_sim.replace(camera=replace(tiny_sim.camera, max_range=5.0))
+    start = Pose(0.0, 1.65, 0.0, 0)
+    p = Planner("fbe", sim, clear_no_return=clear)
+    p.reset(start)
+    p.observe(np.full((sim.camera.height, sim.camera.width), np.nan, np.float32), camera_to_world(start.position, 0.0))
+    p.next_pose()
+    grid = p.policy.grid
+    iz, ix = np.nonzero(grid.state == FREE)
+    x, z = grid.frame.x0 + (ix + 0.5) * grid.frame.cell, grid.frame.z0 + (iz + 0.5) * grid.frame.cell
+    assert not np.any(grid.state == OCCUPIED)
+    if clear:
+        assert x.max() > 4.5 and np.hypot(x, z).max() < 5.0 / np.cos(np.radians(60)) and x.min() > -0.5
+    else:
+        assert np.hypot(x, z).max() < 0.5  # only the agent's own cell

@@ -65,6 +65,9 @@ class AgentConfig:
                 raise NbpError(f"agent: {name} must be >= 0, got {getattr(self, name)}")
         if self.n_headings < 1 or self.interp_frames < 0:
             raise NbpError("agent: n_headings must be >= 1 and interp_frames >= 0")
+        if not self.body_below < self.camera_height:
+            raise NbpError(f"agent: body_below ({self.body_below} m under the camera) must be less than "
+                           f"camera_height ({self.camera_height} m): the body would reach below the floor")
 
 
 @dataclass(frozen=True)

@@ -23,8 +23,16 @@ Conventions are the simulator's (docs/conventions.md): metres, world Y up, the c
 OpenCV's (x right, y down, z forward), z-depth. Positions live on a lattice of
 ``config.agent.move_step`` metres anchored at the start; headings are ``config.agent.n_headings``
 yaw angles, heading ``k`` looking along ``(cos 2 pi k / n, 0, sin 2 pi k / n)``. A robot whose world
-is Z up maps its points with ``(x, y, z) -> (x, z, -y)``. Fed the simulator's own frames, the
-planner makes the decisions :func:`nbp.eval.episode.run_episode` makes (``tests/test_planner.py``).
+is Z up (ROS) converts with :func:`nbp.pose.from_z_up` (its matrices and points),
+:func:`nbp.pose.pose_from_z_up` (its start) and :func:`nbp.pose.pose_to_z_up` (each target). Set
+``config.agent`` to the robot: ``camera_height`` above the floor, the body's ``body_radius`` /
+``body_below`` / ``body_above`` around the camera, ``move_step``. Fed the simulator's own frames,
+the planner makes the decisions :func:`nbp.eval.episode.run_episode` makes (``tests/test_planner.py``).
+
+The planner never ends an episode: the caller keeps its own step budget. FBE takes a pixel without
+depth for "nothing within ``camera.max_range``" and clears its ray (``clear_no_return``, an FBE
+option): right for a sensor whose only misses are far ones; pass ``clear_no_return=False`` for one
+that also drops out on near or dark surfaces.
 
 The shipped NBP checkpoint learnt with the ``aimdoom`` agent (1.5 m moves, camera 1.65 m above the
 floor, 8 headings) on Doom-like levels: other moves, heights or surroundings run, outside what it
@@ -56,11 +64,17 @@ class Planner:
     def __init__(self, policy: str | Policy = "nbp", config: SimConfig | None = None, seed: int = 0, **options):
         from nbp.policies.registry import make_policy
 
+        if config is not None and not isinstance(config, SimConfig):
+            raise NbpError(f"config must be a SimConfig (nbp.config.sim_preset(...)), got {type(config).__name__}")
         self.config = config or SimConfig()
         if isinstance(policy, str):
             policy = make_policy(policy, **options)
+        elif not isinstance(policy, Policy):
+            raise NbpError(f"policy must be a policy name or a Policy object, got {policy!r}")
         elif options:
             raise NbpError("policy options go with a policy name, not with a Policy object")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise NbpError(f"seed must be an integer, got {seed!r}")
         if policy.oracle:
             raise NbpError(f"policy {policy.name!r} is an oracle: it needs the scene's ground truth, which only "
                            "the simulator has (use nbp.sim.env.ExplorationEnv)")
@@ -78,10 +92,20 @@ class Planner:
         """Start an episode at ``start`` (world metres; ``y`` the camera's height, kept for the
         episode). The observations and the map of the previous episode are dropped."""
         n = self.config.agent.n_headings
-        values = np.array([start.x, start.y, start.z], dtype=float)
+        if not isinstance(start, Pose):
+            raise NbpError(f"start must be an nbp.pose.Pose(x, y, z, heading), got {type(start).__name__}")
+        try:
+            values = np.array([start.x, start.y, start.z], dtype=float)
+        except (TypeError, ValueError):
+            values = np.array([np.nan])
         if not np.all(np.isfinite(values)):
-            raise NbpError(f"start pose has a non-finite coordinate: {start}")
-        self.pose = Pose(float(start.x), float(start.y), float(start.z), int(start.heading) % n, n)
+            raise NbpError(f"start pose needs finite numbers for x, y, z: {start}")
+        if isinstance(start.heading, bool) or not isinstance(start.heading, (int, np.integer)):
+            raise NbpError(f"start heading must be an integer index in 0..{n - 1} (not an angle), got "
+                           f"{start.heading!r}; nbp.pose.pose_from_z_up turns a yaw into a pose")
+        if start.n_headings != n:
+            raise NbpError(f"start pose counts {start.n_headings} headings, config.agent.n_headings is {n}")
+        self.pose = Pose(float(values[0]), float(values[1]), float(values[2]), int(start.heading) % n, n)
         self.target = None
         self.steps = 0
         self._frames = []
@@ -101,36 +125,67 @@ class Planner:
         with ``cam_to_world`` placing the sensor (its translation is where the rays start)."""
         if self.pose is None:
             raise NbpError("call reset(start) before observe()")
-        if cam_to_world is None:
-            raise NbpError("observe() needs the frame's cam_to_world (4, 4) matrix")
-        m = np.asarray(cam_to_world, dtype=np.float64)
-        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-            raise NbpError(f"cam_to_world must be a finite (4, 4) matrix, got shape {m.shape}")
+        m = self._checked_matrix(cam_to_world)
         if (depth is None) == (points is None):
             raise NbpError("observe() takes either a depth image or world points, not both or neither")
         if depth is not None:
             cam = self.config.camera
-            d = np.asarray(depth, dtype=np.float32)
+            d = _numeric(depth, "depth")
+            if not np.issubdtype(d.dtype, np.floating):
+                raise NbpError(f"depth must be float metres, got {d.dtype} (millimetres? divide by 1000)")
+            if d.ndim == 3 and d.shape[2] == 1:
+                d = d[:, :, 0]
             if d.shape != (cam.height, cam.width):
-                raise NbpError(f"depth image is {d.shape[::-1] if d.ndim == 2 else d.shape} (W x H), the camera of "
-                               f"the config is {cam.width} x {cam.height}: set config.camera to your camera")
+                hint = " (transposed?)" if d.shape == (cam.width, cam.height) else ""
+                raise NbpError(f"depth image has shape {d.shape} (rows, columns), the camera of the config gives "
+                               f"({cam.height}, {cam.width}){hint}: set config.camera to your camera")
+            d = d.astype(np.float32)
             d = np.where((d > 0) & (d <= cam.max_range), d, np.float32(np.nan))
             p = backproject_fast(np.ascontiguousarray(d.reshape(-1)), self._rays, m,
                                  self.config.coverage.pixel_stride)
         else:
             d = None
-            p = np.asarray(points, dtype=np.float32)
+            p = _numeric(points, "points").astype(np.float32)
             if p.ndim != 2 or p.shape[1] != 3:
                 raise NbpError(f"points must be (M, 3) world coordinates, got shape {p.shape}")
             p = np.ascontiguousarray(p[np.all(np.isfinite(p), axis=1)])
         self.reconstruction.add(p)
         self._frames.append(Frame(d, m, p))
 
+    def _checked_matrix(self, cam_to_world) -> np.ndarray:
+        """``cam_to_world`` as a float64 (4, 4), refusing what cannot be a camera-to-world matrix of
+        this planner's world: the usual mix-ups (world-to-camera, OpenGL camera axes, a Z-up world,
+        millimetres) each fail one of these checks."""
+        if cam_to_world is None:
+            raise NbpError("observe() needs the frame's cam_to_world (4, 4) matrix")
+        m = _numeric(cam_to_world, "cam_to_world").astype(np.float64)
+        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+            raise NbpError(f"cam_to_world must be a finite (4, 4) matrix, got shape {m.shape}")
+        r = m[:3, :3]
+        if not (np.allclose(m[3], [0, 0, 0, 1], atol=1e-6) and np.allclose(r.T @ r, np.eye(3), atol=1e-3)
+                and np.linalg.det(r) > 0):
+            raise NbpError("cam_to_world is not a rigid transform (its 3 x 3 part must be a rotation, its last row "
+                           "0 0 0 1)")
+        if not r[1, 1] < 0:
+            raise NbpError("cam_to_world's camera y axis does not point down in the world: nbp's world is Y up and "
+                           "its camera axes are OpenCV's (x right, y down, z forward); an OpenGL camera or a Z-up "
+                           "world? (nbp.pose.from_z_up converts the latter)")
+        offset = m[:3, 3] - self.pose.position
+        reach = 2 * self.config.agent.move_step + 1.0
+        if np.hypot(offset[0], offset[2]) > reach or abs(offset[1]) > 1.0:
+            raise NbpError(f"the frame's camera is at {np.round(m[:3, 3], 2).tolist()}, the agent at "
+                           f"{np.round(self.pose.position, 2).tolist()}: frames come from the current pose or the "
+                           f"way to the target (within {reach:.1f} m, and 1 m of its height); cam_to_world given "
+                           "as world-to-camera, in millimetres, or in a Z-up world?")
+        return m
+
     def report(self, reached: bool) -> None:
         """Say whether the robot made the last move of :meth:`next_pose` (``False``: it stayed
         where it was, turned to the asked heading). Not calling it means the move was made."""
         if self.target is None:
             raise NbpError("report() follows next_pose(): there is no move to report on")
+        if not isinstance(reached, (bool, np.bool_)):
+            raise NbpError(f"report(reached=...) takes True or False, got {reached!r}")
         self._blocked = not reached
 
     def next_pose(self, allowed_moves: np.ndarray | None = None) -> Pose:
@@ -147,7 +202,7 @@ class Planner:
         if allowed_moves is None:
             allowed = np.ones(len(MOVES), dtype=bool)
         else:
-            allowed = np.asarray(allowed_moves, dtype=bool).reshape(-1)
+            allowed = np.array(allowed_moves, dtype=bool).reshape(-1)  # a copy: the caller's array stays
             if allowed.shape != (len(MOVES),):
                 raise NbpError(f"allowed_moves must be {len(MOVES)} booleans (stay, +X, -X, +Z, -Z), "
                                f"got shape {np.shape(allowed_moves)}")
@@ -159,3 +214,10 @@ class Planner:
         self._blocked = False
         self.target = moved(self.pose, int(move), int(heading), self.config.agent.move_step)
         return self.target
+
+
+def _numeric(value, name: str) -> np.ndarray:
+    a = np.asarray(value)
+    if not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+        raise NbpError(f"{name} must be a numeric array, got {type(value).__name__} of {a.dtype}")
+    return a

@@ -62,3 +62,37 @@ def interpolate(a: Pose, b: Pose, n_between: int) -> list[tuple[np.ndarray, floa
         t = i / (n_between + 1)
         out.append((a.position + t * (b.position - a.position), a.yaw + t * da))
     return out
+
+
+# -- worlds with Z up (ROS REP-103, many scans and CAD files) -----------------------------------
+#: Rotation taking a Z-up world to nbp's Y-up one: ``(x, y, z) -> (x, z, -y)`` (as ``--up z``).
+Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def from_z_up(a: np.ndarray) -> np.ndarray:
+    """Points ``(N, 3)`` or a ``(4, 4)`` camera-to-world matrix of a Z-up world, in the Y-up world.
+    A matrix keeps its camera axes (OpenCV's): only the world it maps into turns."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape == (4, 4):
+        out = a.copy()
+        out[:3] = Z_UP_TO_Y_UP @ a[:3]
+        return out
+    if a.ndim == 2 and a.shape[1] == 3:
+        return np.stack([a[:, 0], a[:, 2], -a[:, 1]], axis=1)  # exact: no products with 0
+    raise ValueError(f"from_z_up takes (N, 3) points or a (4, 4) matrix, got shape {a.shape}")
+
+
+def pose_from_z_up(x: float, y: float, z: float, yaw: float, n_headings: int = 8) -> Pose:
+    """The pose of a camera at ``(x, y, z)`` of a Z-up world (``z`` its height) looking along
+    ``yaw`` radians counter-clockwise about +Z from +X, at the nearest of ``n_headings`` headings.
+    (Seen from above, the turn from +X to +Y of a Z-up world is the turn from +X to -Z here.)"""
+    heading = int(round(-yaw * n_headings / (2 * math.pi))) % n_headings
+    return Pose(float(x), float(z), float(-y), heading, n_headings)
+
+
+def pose_to_z_up(pose: Pose) -> tuple[float, float, float, float]:
+    """``(x, y, z, yaw)`` of ``pose`` in the Z-up world of :func:`pose_from_z_up` (yaw in radians,
+    counter-clockwise about +Z, in (-pi, pi])."""
+    yaw = -pose.yaw
+    yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+    return pose.x, -pose.z, pose.y, yaw

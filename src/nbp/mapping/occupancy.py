@@ -2,8 +2,10 @@
 
 Each depth hit defines a ray from the camera. The part of the ray that stays inside the body's
 height band ``[y - below, y + above]`` marks the cells it crosses *free*; a hit inside the band
-marks its cell *occupied* (occupied is sticky: later free rays never clear it). Everything else
-is *unknown*. Grid indexing ``[iz, ix]`` as in :mod:`nbp.scenes.freespace`.
+marks its cell *occupied* (occupied is sticky: later free rays never clear it). A ray without a
+return (nothing within the camera's range) may be given by its far end: it clears its cells and
+marks none occupied. Everything else is *unknown*. Grid indexing ``[iz, ix]`` as in
+:mod:`nbp.scenes.freespace`.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 
 
 @numba.njit(cache=True)
-def _integrate(state, x0, z0, cell, nz, nx, cx, cy, cz, pts, below, above, stride):
+def _integrate(state, x0, z0, cell, nz, nx, cx, cy, cz, pts, below, above, stride, hits):
     flat = state.ravel()
     lo, hi = cy - below, cy + above
     for k in range(0, pts.shape[0], stride):
@@ -40,7 +42,7 @@ def _integrate(state, x0, z0, cell, nz, nx, cx, cy, cz, pts, below, above, strid
             j = iz * nx + ix
             if flat[j] == 0:
                 flat[j] = 1
-        if inside:
+        if inside and hits:
             ix = int(np.floor((px - x0) / cell))
             iz = int(np.floor((pz - z0) / cell))
             if 0 <= ix < nx and 0 <= iz < nz:
@@ -62,14 +64,16 @@ class OccupancyGrid:
         self.plane_y = plane_y
         self.below, self.above, self.ray_stride = below, above, ray_stride
 
-    def integrate(self, camera_position: np.ndarray, points: np.ndarray) -> None:
-        """Add one frame: ``camera_position`` ``(3,)``, ``points`` ``(M, 3)`` float32 world hits."""
-        if len(points) == 0:
-            return
+    def integrate(self, camera_position: np.ndarray, points: np.ndarray, open_ends: np.ndarray | None = None) -> None:
+        """Add one frame: ``camera_position`` ``(3,)``, ``points`` ``(M, 3)`` float32 world hits
+        (every ``ray_stride``-th used), ``open_ends`` ``(K, 3)`` the far ends of rays that returned
+        nothing (all used: the caller picks them)."""
         f = self.frame
         c = np.asarray(camera_position, dtype=np.float64)
-        _integrate(self.state, f.x0, f.z0, f.cell, f.shape[0], f.shape[1], c[0], c[1], c[2],
-                   np.ascontiguousarray(points, dtype=np.float32), self.below, self.above, self.ray_stride)
+        for pts, stride, hits in ((points, self.ray_stride, True), (open_ends, 1, False)):
+            if pts is not None and len(pts):
+                _integrate(self.state, f.x0, f.z0, f.cell, f.shape[0], f.shape[1], c[0], c[1], c[2],
+                           np.ascontiguousarray(pts, dtype=np.float32), self.below, self.above, stride, hits)
 
     def mark_free(self, xz: np.ndarray) -> None:
         """Cells the agent has stood on are free, whatever the sensor said."""
@@ -87,3 +91,12 @@ class OccupancyGrid:
         near[:, 1:] |= unknown[:, :-1]
         near[:, :-1] |= unknown[:, 1:]
         return (s == FREE) & near
+
+
+def no_return_ends(depth: np.ndarray, rays: np.ndarray, cam_to_world: np.ndarray, max_range: float) -> np.ndarray:
+    """``(K, 3)`` float32 world points at z-depth ``max_range`` along the rays whose ``depth`` is
+    not finite: ``depth`` ``(N,)`` z-depths of some pixels, ``rays`` ``(N, 3)`` their directions
+    (z = 1, :func:`nbp.sim.camera.pixel_rays`), ``cam_to_world`` ``(4, 4)``."""
+    miss = ~np.isfinite(depth)
+    ends = rays[miss] * max_range
+    return (ends @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]).astype(np.float32)

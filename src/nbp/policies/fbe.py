@@ -1,7 +1,8 @@
 """Frontier-based exploration (Yamauchi 1997), the paper's strong baseline.
 
 The agent keeps a 2D occupancy grid of the moving plane from its own depth frames
-(:class:`nbp.mapping.occupancy.OccupancyGrid`). Frontiers are known-free cells next to unknown
+(:class:`nbp.mapping.occupancy.OccupancyGrid`; a pixel without depth saw nothing within the
+camera's range, and its ray clears cells too: ``clear_no_return``). Frontiers are known-free cells next to unknown
 cells, grouped into 8-connected clusters (small ones dropped). The goal is the lattice point
 nearest along the path (scipy Dijkstra over moves whose sweep crosses only known-free cells
 clear of observed obstacles; if no frontier is reachable that way, also through unknown cells;
@@ -20,15 +21,18 @@ optimistic plan safe (a refused move costs one step and removes that edge).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
-from nbp.mapping.occupancy import FREE, OCCUPIED, OccupancyGrid
+from nbp.errors import NbpError
+from nbp.mapping.occupancy import FREE, OCCUPIED, OccupancyGrid, no_return_ends
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.policies.planning import Lattice, path_to, shortest_paths
 from nbp.scenes.freespace import GridFrame
+from nbp.sim.camera import pixel_rays
 from nbp.sim.motion import move_between
 
 
@@ -41,13 +45,21 @@ class FBEConfig:
     goal_radius: float = 1.2  # a lattice point this close to a frontier cell serves it
     view_radius: float = 8.0  # frontier cells counted for choosing headings
     clearance_slack: float = 0.1  # wall clearance (m) the last-resort plan gives up: one cell
+    # A pixel without depth saw nothing within camera.max_range: its ray clears the cells it crosses.
+    # Exact in the simulator; turn it off for a sensor that also drops out on near or dark surfaces.
+    clear_no_return: bool = True
 
 
 class FrontierPolicy(Policy):
     name = "fbe"
 
-    def __init__(self, config: FBEConfig | None = None, **_):
-        self.cfg = config or FBEConfig()
+    def __init__(self, config: FBEConfig | None = None, **options):
+        """``config``, or single :class:`FBEConfig` fields as keywords (``goal_radius=2.0``)."""
+        fields = {f.name for f in dataclasses.fields(FBEConfig)}
+        unknown = sorted(set(options) - fields)
+        if unknown:
+            raise NbpError(f"policy 'fbe' has no option {', '.join(unknown)} (options: {', '.join(sorted(fields))})")
+        self.cfg = dataclasses.replace(config or FBEConfig(), **options)
 
     def reset(self, context: EpisodeContext) -> None:
         super().reset(context)
@@ -59,6 +71,10 @@ class FrontierPolicy(Policy):
         stride = max(1, n_pixels // self.cfg.rays_per_frame)
         self.grid = OccupancyGrid(context.start.xz, context.start.y, self.cfg.extent, self.cfg.cell,
                                   agent.body_below, agent.body_above, stride)
+        # the pixels whose missing depth is used: about as many as the hits
+        self._miss_pixels = np.arange(0, n_pixels, stride)
+        self._miss_rays = pixel_rays(context.config.camera)[self._miss_pixels]
+        self._max_range = context.config.camera.max_range
         self.lattice = Lattice(context.start.xz, self.step, int(self.cfg.extent / 2 / self.step) - 1)
         self.visited: set[int] = set()
         self.blocked_edges: set[tuple[int, int]] = set()
@@ -80,7 +96,11 @@ class FrontierPolicy(Policy):
         a policy that moves the agent itself calls ``observe`` every step and ``moved_to`` after
         each move it makes, so that the map stays whole and a refused move is blamed on its edge)."""
         for frame in obs["frames"]:
-            self.grid.integrate(frame.cam_to_world[:3, 3], frame.points)
+            ends = None
+            if self.cfg.clear_no_return and frame.depth is not None:
+                ends = no_return_ends(frame.depth.reshape(-1)[self._miss_pixels], self._miss_rays,
+                                      frame.cam_to_world, self._max_range)
+            self.grid.integrate(frame.cam_to_world[:3, 3], frame.points, ends)
         pose = obs["pose"]
         here = self.lattice.node_of(pose.xz)
         self.grid.mark_free(pose.xz)

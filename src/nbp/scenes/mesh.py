@@ -9,6 +9,7 @@ import numpy as np
 import trimesh
 
 from nbp.errors import NbpError
+from nbp.pose import from_z_up
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 
@@ -61,7 +62,7 @@ def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray, up: str = "y", sca
         faces = np.searchsorted(used, faces)
         vertices = vertices[used]
     if up == "z":
-        vertices = np.stack([vertices[:, 0], vertices[:, 2], -vertices[:, 1]], axis=1)
+        vertices = from_z_up(vertices)
     vertices = vertices * scale
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
     # Degenerate triangles add nothing to rendering or sampling.
