@@ -229,3 +229,16 @@ def test_fbe_clears_the_rays_that_saw_nothing_within_range(tiny_sim, clear):
         assert x.max() > 4.5 and np.hypot(x, z).max() < 5.0 / np.cos(np.radians(60)) and x.min() > -0.5
     else:
         assert np.hypot(x, z).max() < 0.5  # only the agent's own cell
+
+
+def test_points_take_the_sensor_position_whatever_its_axes(tiny_sim):
+    start = Pose(0.0, 1.65, 0.0, 0)
+    lidar = np.eye(4)  # x forward, y left, z up: not a camera's axes, and not needed for points
+    lidar[:3, :3] = [[0, 0, 1], [1, 0, 0], [0, 1, 0]]
+    lidar[:3, 3] = start.position
+    p = Planner("fbe", tiny_sim)
+    p.reset(start)
+    p.observe(points=np.array([[3.0, 1.5, 0.0], [0.0, 1.5, 2.0]]), cam_to_world=lidar)
+    assert len(p.reconstruction) == 2
+    with pytest.raises(NbpError, match="OpenGL"):
+        p.observe(np.full((tiny_sim.camera.height, tiny_sim.camera.width), 2.0, np.float32), lidar)

@@ -122,12 +122,13 @@ class Planner:
         negative = no depth; farther than ``camera.max_range`` dropped). ``cam_to_world``: ``(4, 4)``
         camera-to-world matrix of that frame (OpenCV camera axes, world Y up). Or, from a sensor
         that gives points (a lidar, a camera of another model): ``points`` ``(M, 3)`` world metres
-        with ``cam_to_world`` placing the sensor (its translation is where the rays start)."""
+        with ``cam_to_world`` placing the sensor (its translation is where the rays start; its axes
+        are not used)."""
         if self.pose is None:
             raise NbpError("call reset(start) before observe()")
-        m = self._checked_matrix(cam_to_world)
         if (depth is None) == (points is None):
             raise NbpError("observe() takes either a depth image or world points, not both or neither")
+        m = self._checked_matrix(cam_to_world, camera_axes=depth is not None)
         if depth is not None:
             cam = self.config.camera
             d = _numeric(depth, "depth")
@@ -152,10 +153,11 @@ class Planner:
         self.reconstruction.add(p)
         self._frames.append(Frame(d, m, p))
 
-    def _checked_matrix(self, cam_to_world) -> np.ndarray:
+    def _checked_matrix(self, cam_to_world, camera_axes: bool) -> np.ndarray:
         """``cam_to_world`` as a float64 (4, 4), refusing what cannot be a camera-to-world matrix of
         this planner's world: the usual mix-ups (world-to-camera, OpenGL camera axes, a Z-up world,
-        millimetres) each fail one of these checks."""
+        millimetres) each fail one of these checks. Without ``camera_axes`` (points given: only the
+        sensor's position is used) its axes may be any."""
         if cam_to_world is None:
             raise NbpError("observe() needs the frame's cam_to_world (4, 4) matrix")
         m = _numeric(cam_to_world, "cam_to_world").astype(np.float64)
@@ -166,7 +168,7 @@ class Planner:
                 and np.linalg.det(r) > 0):
             raise NbpError("cam_to_world is not a rigid transform (its 3 x 3 part must be a rotation, its last row "
                            "0 0 0 1)")
-        if not r[1, 1] < 0:
+        if camera_axes and not r[1, 1] < 0:
             raise NbpError("cam_to_world's camera y axis does not point down in the world: nbp's world is Y up and "
                            "its camera axes are OpenCV's (x right, y down, z forward); an OpenGL camera or a Z-up "
                            "world? (nbp.pose.from_z_up converts the latter)")
