@@ -81,6 +81,25 @@ def _add_mesh_options(p: argparse.ArgumentParser) -> None:
                    help="multiply mesh coordinates into metres, over meta.json's 'scale' [default: that, else 1]")
 
 
+def _add_policy_module_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy-module", action="append", default=[], metavar="FILE.py|MODULE",
+                   help="a Python file or module defining policies of your own (subclasses of "
+                   "nbp.policies.base.Policy with a class attribute `name`, implementing reset and act), then "
+                   "named like the built-in ones; repeatable")
+
+
+def _load_policy_modules(specs: list[str]) -> list[str]:
+    """Load ``specs`` (:func:`nbp.policies.registry.load_policy_module`); returns them as stored
+    (files as absolute paths)."""
+    from nbp.policies.registry import USER_POLICIES, load_policy_module
+
+    loaded = []
+    for spec in specs:
+        names = load_policy_module(spec)
+        loaded.append(USER_POLICIES[names[0]][2])
+    return loaded
+
+
 def _add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="aimdoom", help="simulator preset: aimdoom (456x256, vFOV 60), mp3d "
                    "(256x256, hFOV 90), tiny (tests) [default: aimdoom]")
@@ -110,6 +129,7 @@ def cmd_explore(args) -> int:
     from nbp.viz.topdown import episode_picture
 
     sim = _sim_config(args)
+    modules = _load_policy_modules(args.policy_module)
     policy = make_policy(args.policy, **_policy_kwargs(args, [args.policy]).get(args.policy, {}))
     if args.seed < 0:
         raise NbpError("--seed must be non-negative")
@@ -126,6 +146,8 @@ def cmd_explore(args) -> int:
               "start_index": args.start_index, "checkpoint": args.checkpoint,
               "policy_options": sorted(args.policy_option)}
     config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
+    if modules:
+        config["policy_modules"] = modules
     write_json(out / "config.json", config)
     write_json(out / "trajectory.json", {"scene": scene.name, "policy": args.policy, "start": result.start,
                                          "poses": result.trajectory, "final_coverage": result.final_coverage,
@@ -179,6 +201,7 @@ def cmd_evaluate(args) -> int:
     scenes = discover_scenes(root, args.split)
     sim = _sim_config(args)
     sim = _level_budget(sim, args, {read_meta(find_mesh(p)).get("level") for p in scenes})
+    modules = _load_policy_modules(args.policy_module)
     check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies))
     out = output_folder(args.out)
     with folder_lock(out, "nbp evaluate"):  # a second evaluate on the folder would interleave its writes
@@ -186,13 +209,15 @@ def cmd_evaluate(args) -> int:
                       "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint,
                       "policy_options": sorted(args.policy_option)}
         run_config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
+        if modules:
+            run_config["policy_modules"] = modules
         previous = out / "config.json"
         # A folder whose runs all failed before finishing an episode holds nothing to protect.
         if previous.exists() and any((out / "episodes").rglob("*.json")):
             # Adding policies or start poses to a results folder is fine (start k and its episode seed do not
             # depend on how many are asked for); changing anything that shapes the episodes is not.
             old = read_json_object(previous, "choose another --out")
-            volatile = ("policies", "checkpoint", "trajectories")
+            volatile = ("policies", "checkpoint", "trajectories", "policy_modules")
             differ = sorted(k for k in set(old) | set(run_config)
                             if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
             if differ:
@@ -209,6 +234,11 @@ def cmd_evaluate(args) -> int:
             # finished episodes are kept), with the folder's checkpoint unless another is given.
             old_policies = [p for p in old.get("policies", []) if isinstance(p, str)]
             run_config["policies"] = list(dict.fromkeys(old_policies + policies))
+            # so are the earlier policies of the user's files: their files are loaded again
+            old_modules = [m for m in old.get("policy_modules", []) if isinstance(m, str) and m not in modules]
+            modules += _load_policy_modules(old_modules)
+            if modules:
+                run_config["policy_modules"] = modules
             run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
         policies = run_config["policies"]
         if args.reference is not None and args.reference not in policies:
@@ -250,12 +280,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run one episode and write trajectory.json, coverage.csv, "
                        "reconstruction.ply and topdown.png into --out.")
     p.add_argument("--scene", required=True, help="mesh file (OBJ/PLY/GLB/STL/OFF) or scene folder")
-    p.add_argument("--policy", default="fbe", help=f"{', '.join(policy_names())} [default: fbe]")
+    p.add_argument("--policy", default="fbe", help=f"{', '.join(policy_names())}, or one of --policy-module "
+                   "[default: fbe]")
     p.add_argument("--seed", type=int, default=0, help="seed of the start pose and the policy [default: 0]; "
                    "--seed S --start-index K replays episode K of `nbp evaluate --seed S` on the scene")
     p.add_argument("--start-index", type=int, default=0, help="which of the seed's start poses [default: 0]")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
+    _add_policy_module_option(p)
     _add_mesh_options(p)
     _add_sim_options(p)
     p.set_defaults(handler=cmd_explore, on_interrupt="nothing was written")
@@ -267,7 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", required=True, help="a scene, or a folder of scenes / a generated dataset")
     p.add_argument("--split", default=None, help="only scenes of this split (train/test) of a dataset")
     p.add_argument("--policies", default="random,fbe",
-                   help=f"comma-separated names of {', '.join(policy_names())} [default: random,fbe]")
+                   help=f"comma-separated names of {', '.join(policy_names())}, and of the policies of "
+                   "--policy-module [default: random,fbe]")
     p.add_argument("--trajectories", type=int, default=5, help="start poses per scene [default: 5]")
     p.add_argument("--seed", type=int, default=0, help="seed of the start poses [default: 0]")
     p.add_argument("--out", required=True, help="results folder")
@@ -275,6 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="policy the others are paired against [default: fbe if evaluated, else the first]")
     p.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
+    _add_policy_module_option(p)
     _add_mesh_options(p)
     _add_sim_options(p)
     p.set_defaults(handler=cmd_evaluate, on_interrupt="finished episodes are kept; run the same command again "

@@ -84,8 +84,14 @@ def episode_file(out: Path, task: Task) -> Path:
 _worker_state: dict = {}
 
 
-def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None = None) -> None:
+def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None = None,
+                 policy_modules: tuple[str, ...] = ()) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from nbp.policies.registry import USER_POLICIES, load_policy_module
+
+    for spec in policy_modules:  # a spawned worker starts without the parent's loaded modules
+        if not any(loaded == spec for _, _, loaded in USER_POLICIES.values()):
+            load_policy_module(spec)
     _worker_state.clear()
     _worker_state["sim"] = SimConfig.from_dict(sim_dict)
     _worker_state["policy_kwargs"] = policy_kwargs
@@ -141,8 +147,16 @@ def _run_task_safe(args):
 # -- driver ----------------------------------------------------------------------------------
 def policy_fingerprint(name: str, kwargs: dict) -> dict:
     """What decides a policy's episodes besides the simulator: its options (the checkpoint by the
-    SHA-256 of its content, so a file replaced in place is noticed and a moved one is not)."""
+    SHA-256 of its content, so a file replaced in place is noticed and a moved one is not; a policy of
+    :func:`nbp.policies.registry.load_policy_module` by its source file's)."""
+    from nbp.policies.registry import USER_POLICIES
+
     fp = {k: str(v) for k, v in sorted(kwargs.items()) if k != "checkpoint"}
+    if name in USER_POLICIES:  # a policy of the user's own file: an edit of that file is a new policy
+        source = Path(USER_POLICIES[name][1])
+        if source.is_file():
+            st = source.stat()
+            fp["source_sha256"] = _file_sha256(str(source.resolve()), st.st_mtime_ns, st.st_size)
     ckpt = kwargs.get("checkpoint")
     if ckpt is None and name.startswith("nbp"):
         from nbp.policies.nbp import SHIPPED
@@ -188,8 +202,8 @@ def check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, fing
     """Refuse (``NbpError``) a run whose policies' episodes in ``out`` were made otherwise."""
     changed = changed_policies(out, policies, policy_kwargs, fingerprints)
     if changed:
-        raise NbpError(f"{out} holds {', '.join(changed)} episodes made with other options or another checkpoint; "
-                       "choose another --out")
+        raise NbpError(f"{out} holds {', '.join(changed)} episodes made with other options, another checkpoint or "
+                       "another version of the policy's file; choose another --out")
 
 
 def _check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, on_change: str) -> None:
@@ -245,7 +259,9 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
     """Run every (scene, start pose, policy) episode not already in ``out``; return all results.
     ``on_change``: what to do with a policy's episodes when its options or checkpoint changed
     (``"error"`` or ``"redo"``). ``up`` / ``scale``: of every mesh, over those of its meta.json
-    (:func:`nbp.scenes.scene.load_scene`)."""
+    (:func:`nbp.scenes.scene.load_scene`). Policies of the user's files
+    (:func:`nbp.policies.registry.load_policy_module`, loaded before) run too: the workers load
+    the same files."""
     check_run(policies, trajectories, workers, policy_kwargs)
     out.mkdir(parents=True, exist_ok=True)
     policy_kwargs = policy_kwargs or {}
@@ -264,17 +280,20 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
             results.append(done)
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
     mesh_options = {"up": up, "scale": scale}
+    from nbp.policies.registry import USER_POLICIES
+
+    modules = tuple(dict.fromkeys(USER_POLICIES[p][2] for p in policies if p in USER_POLICIES))
     errors = []
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="episodes", unit="ep", disable=not progress)
     if todo:
         if workers == 1:
-            _init_worker(sim.to_dict(), policy_kwargs, mesh_options)
+            _init_worker(sim.to_dict(), policy_kwargs, mesh_options, modules)
             iterator = map(_run_task_safe, [(t, str(out)) for t in todo])
         else:
             from nbp.workers import ordered_map
 
             iterator = ordered_map(_run_task_safe, [(t, str(out)) for t in todo], workers, _init_worker,
-                                   (sim.to_dict(), policy_kwargs, mesh_options), what="benchmark episode")
+                                   (sim.to_dict(), policy_kwargs, mesh_options, modules), what="benchmark episode")
         try:
             for res, err in iterator:
                 if err:

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import hashlib
+import re
+import sys
 from importlib import import_module
+from pathlib import Path
 
 from nbp.errors import NbpError
 
@@ -19,19 +23,76 @@ POLICIES = {
 }
 
 
+#: name -> (class, its source file, the spec it was loaded by) of the policies of :func:`load_policy_module`.
+USER_POLICIES: dict[str, tuple[type, str, str]] = {}
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # it names result files
+
+
 def policy_names() -> list[str]:
-    return list(POLICIES)
+    return list(POLICIES) + list(USER_POLICIES)
+
+
+def load_policy_module(spec: str) -> list[str]:
+    """Import ``spec``, a Python file (``my_policy.py``) or an importable module
+    (``package.module``), and register every :class:`nbp.policies.base.Policy` subclass it defines
+    under its ``name``, for :func:`make_policy` (and so ``nbp explore`` / ``nbp evaluate``). Returns
+    the names. Loading the same file again registers it again (worker processes load it too)."""
+    import importlib.util
+    import inspect
+
+    from nbp.policies.base import Policy
+
+    path = Path(spec)
+    try:
+        if spec.endswith(".py") or path.exists():  # a file; stored resolved, so workers find it from anywhere
+            if not path.is_file():
+                raise NbpError(f"policy module {spec}: no such file")
+            path = path.resolve()
+            spec = str(path)
+            digest = hashlib.sha256(str(path).encode()).hexdigest()[:12]
+            module_name = f"nbp_user_policies.{path.stem}_{digest}"
+            loader = importlib.util.spec_from_file_location(module_name, path)
+            module = importlib.util.module_from_spec(loader)
+            sys.modules[module_name] = module  # dataclasses and pickling look the module up by name
+            loader.loader.exec_module(module)
+        else:
+            module = import_module(spec)
+    except NbpError:
+        raise
+    except Exception as exc:  # the user's code: any error it raises on import is theirs to see in one line
+        sys.modules.pop(locals().get("module_name", ""), None)
+        raise NbpError(f"policy module {spec} could not be imported: {type(exc).__name__}: {exc}") from None
+    source = getattr(module, "__file__", None) or spec
+    names = []
+    for _, cls in inspect.getmembers(module, inspect.isclass):
+        if not issubclass(cls, Policy) or cls.__module__ != module.__name__ or inspect.isabstract(cls):
+            continue
+        name = cls.name
+        if name == Policy.name or not isinstance(name, str) or not _NAME.match(name):
+            raise NbpError(f"policy class {cls.__name__} of {spec} needs a class attribute `name` of letters, "
+                           f"digits, '_', '-' or '.' (got {name!r})")
+        if name in POLICIES:
+            raise NbpError(f"policy {name!r} of {spec} has the name of a built-in policy; rename it")
+        USER_POLICIES[name] = (cls, str(source), spec)
+        names.append(name)
+    if not names:
+        raise NbpError(f"policy module {spec} defines no subclass of nbp.policies.base.Policy")
+    return names
 
 
 def make_policy(name: str, **kwargs):
     """Instantiate policy ``name``; keyword arguments go to its constructor (e.g. ``checkpoint``)."""
-    if name not in POLICIES:
-        raise NbpError(f"unknown policy {name!r} (choose from {', '.join(POLICIES)})")
-    module, cls = POLICIES[name].split(":")
-    try:
-        factory = getattr(import_module(module), cls)
-    except (ImportError, AttributeError) as exc:
-        raise NbpError(f"policy {name!r} is not available: {exc}") from None
+    if name in USER_POLICIES:
+        factory = USER_POLICIES[name][0]
+    elif name not in POLICIES:
+        raise NbpError(f"unknown policy {name!r} (choose from {', '.join(policy_names())}; a policy of your own: "
+                       "--policy-module FILE.py)")
+    else:
+        module, cls = POLICIES[name].split(":")
+        try:
+            factory = getattr(import_module(module), cls)
+        except (ImportError, AttributeError) as exc:
+            raise NbpError(f"policy {name!r} is not available: {exc}") from None
     import inspect
 
     params = inspect.signature(factory).parameters
