@@ -88,16 +88,35 @@ def _add_policy_module_option(p: argparse.ArgumentParser) -> None:
                    "named like the built-in ones; repeatable")
 
 
-def _load_policy_modules(specs: list[str]) -> list[str]:
-    """Load ``specs`` (:func:`nbp.policies.registry.load_policy_module`); returns them as stored
-    (files as absolute paths)."""
+def _load_policy_modules(specs: list[str]) -> None:
+    from nbp.policies.registry import load_policy_module
+
+    for spec in specs:
+        load_policy_module(spec)
+
+
+def _load_folder_policies(folder: Path, stored, names: list[str]) -> None:
+    """Load the files that a results folder's config.json (``stored``: policy name -> file or
+    module) says its policies ``names`` came from, unless a given --policy-module provides them."""
     from nbp.policies.registry import USER_POLICIES, load_policy_module
 
-    loaded = []
-    for spec in specs:
-        names = load_policy_module(spec)
-        loaded.append(USER_POLICIES[names[0]][2])
-    return loaded
+    stored = stored if isinstance(stored, dict) else {}
+    for name in names:
+        spec = stored.get(name)
+        if name in USER_POLICIES or not isinstance(spec, str):
+            continue
+        try:
+            load_policy_module(spec)
+        except NbpError as exc:
+            raise NbpError(f"{exc}; the policy {name!r} of {folder} came from there (its config.json): pass "
+                           "--policy-module with where it is now") from None
+
+
+def _user_policy_sources(policies: list[str]) -> dict:
+    """policy name -> the file (absolute) or module it was loaded from, for the user's policies."""
+    from nbp.policies.registry import USER_POLICIES
+
+    return {p: USER_POLICIES[p][2] for p in policies if p in USER_POLICIES}
 
 
 def _add_sim_options(p: argparse.ArgumentParser) -> None:
@@ -129,7 +148,7 @@ def cmd_explore(args) -> int:
     from nbp.viz.topdown import episode_picture
 
     sim = _sim_config(args)
-    modules = _load_policy_modules(args.policy_module)
+    _load_policy_modules(args.policy_module)
     policy = make_policy(args.policy, **_policy_kwargs(args, [args.policy]).get(args.policy, {}))
     if args.seed < 0:
         raise NbpError("--seed must be non-negative")
@@ -146,8 +165,8 @@ def cmd_explore(args) -> int:
               "start_index": args.start_index, "checkpoint": args.checkpoint,
               "policy_options": sorted(args.policy_option)}
     config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
-    if modules:
-        config["policy_modules"] = modules
+    if _user_policy_sources([args.policy]):
+        config["policy_modules"] = _user_policy_sources([args.policy])
     write_json(out / "config.json", config)
     write_json(out / "trajectory.json", {"scene": scene.name, "policy": args.policy, "start": result.start,
                                          "poses": result.trajectory, "final_coverage": result.final_coverage,
@@ -201,7 +220,13 @@ def cmd_evaluate(args) -> int:
     scenes = discover_scenes(root, args.split)
     sim = _sim_config(args)
     sim = _level_budget(sim, args, {read_meta(find_mesh(p)).get("level") for p in scenes})
-    modules = _load_policy_modules(args.policy_module)
+    _load_policy_modules(args.policy_module)
+    previous = Path(args.out) / "config.json"
+    if previous.is_file():  # the folder's own policies may be named without their --policy-module
+        try:
+            _load_folder_policies(Path(args.out), json.loads(previous.read_text()).get("policy_modules"), policies)
+        except (OSError, ValueError, AttributeError):
+            pass  # a damaged config.json is reported below, inside the lock
     check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies))
     out = output_folder(args.out)
     with folder_lock(out, "nbp evaluate"):  # a second evaluate on the folder would interleave its writes
@@ -209,8 +234,6 @@ def cmd_evaluate(args) -> int:
                       "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint,
                       "policy_options": sorted(args.policy_option)}
         run_config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
-        if modules:
-            run_config["policy_modules"] = modules
         previous = out / "config.json"
         # A folder whose runs all failed before finishing an episode holds nothing to protect.
         if previous.exists() and any((out / "episodes").rglob("*.json")):
@@ -234,13 +257,11 @@ def cmd_evaluate(args) -> int:
             # finished episodes are kept), with the folder's checkpoint unless another is given.
             old_policies = [p for p in old.get("policies", []) if isinstance(p, str)]
             run_config["policies"] = list(dict.fromkeys(old_policies + policies))
-            # so are the earlier policies of the user's files: their files are loaded again
-            old_modules = [m for m in old.get("policy_modules", []) if isinstance(m, str) and m not in modules]
-            modules += _load_policy_modules(old_modules)
-            if modules:
-                run_config["policy_modules"] = modules
+            _load_folder_policies(out, old.get("policy_modules"), old_policies)  # so are those of the user's files
             run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
         policies = run_config["policies"]
+        if _user_policy_sources(policies):
+            run_config["policy_modules"] = _user_policy_sources(policies)
         if args.reference is not None and args.reference not in policies:
             raise NbpError(f"--reference {args.reference} is not one of the policies ({', '.join(policies)})")
         kwargs = _policy_kwargs(argparse.Namespace(policy_option=args.policy_option,

@@ -138,10 +138,24 @@ def run_task(task: Task, out: str) -> dict:
 
 def _run_task_safe(args):
     task, out = args
+    from nbp.policies.registry import USER_POLICIES
+
     try:
         return run_task(task, out), None
     except NbpError as exc:
         return None, f"{task.scene_name} / {task.policy} #{task.trajectory_index}: {exc}"
+    except Exception as exc:
+        if task.policy not in USER_POLICIES:
+            raise
+        # A bug in the user's policy: this episode fails, the others run; say where, and how to replay it.
+        import traceback
+
+        source = USER_POLICIES[task.policy][1]
+        frames = [f for f in traceback.extract_tb(exc.__traceback__) if f.filename == source]
+        where = f" at {Path(source).name}:{frames[-1].lineno}" if frames else ""
+        return None, (f"{task.scene_name} / {task.policy} #{task.trajectory_index}: {type(exc).__name__}: {exc}{where} "
+                      f"(replay: nbp explore --scene {task.scene_path} --policy-module {USER_POLICIES[task.policy][2]} "
+                      f"--policy {task.policy} --seed {task.seed} --start-index {task.trajectory_index})")
 
 
 # -- driver ----------------------------------------------------------------------------------

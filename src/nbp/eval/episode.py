@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from tqdm import tqdm
 
+from nbp.errors import NbpError
 from nbp.eval.metrics import coverage_auc, final_coverage
 from nbp.mapping.coverage import completeness
 from nbp.policies.base import EpisodeContext, Policy
@@ -62,7 +63,11 @@ def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, tra
     truncated = False
     while not truncated:
         action = policy.act(obs, info)
-        obs, _, _, truncated, info = env.step(action)
+        try:
+            move, heading = env.decode_action(action)
+        except ValueError as exc:  # a policy's bug, reported with where it happened
+            raise NbpError(f"policy {policy.name!r} returned {action!r} at step {env.step_count}: {exc}") from None
+        obs, _, _, truncated, info = env.step((move, heading))
         blocked += int(info["blocked"])
         bar.update(1)
         bar.set_postfix(coverage=f"{info['coverage']:.3f}")

@@ -35,23 +35,33 @@ def policy_names() -> list[str]:
 def load_policy_module(spec: str) -> list[str]:
     """Import ``spec``, a Python file (``my_policy.py``) or an importable module
     (``package.module``), and register every :class:`nbp.policies.base.Policy` subclass it defines
-    under its ``name``, for :func:`make_policy` (and so ``nbp explore`` / ``nbp evaluate``). Returns
-    the names. Loading the same file again registers it again (worker processes load it too)."""
+    with a ``name`` of its own (a base class without one is a helper, skipped) for
+    :func:`make_policy` (and so ``nbp explore`` / ``nbp evaluate``). Returns the names. A file's
+    folder goes on ``sys.path`` first, as ``python file.py`` would do, so that it can import its
+    neighbours. Loading the same file again registers it again (worker processes load it too); a
+    name another file already registered is an error."""
     import importlib.util
     import inspect
 
     from nbp.policies.base import Policy
 
     path = Path(spec)
+    module_name = None
     try:
         if spec.endswith(".py") or path.exists():  # a file; stored resolved, so workers find it from anywhere
+            if path.is_dir():
+                raise NbpError(f"policy module {spec} is a folder: give a .py file or an importable module name")
             if not path.is_file():
                 raise NbpError(f"policy module {spec}: no such file")
             path = path.resolve()
             spec = str(path)
-            digest = hashlib.sha256(str(path).encode()).hexdigest()[:12]
+            digest = hashlib.sha256(spec.encode()).hexdigest()[:12]
             module_name = f"nbp_user_policies.{path.stem}_{digest}"
             loader = importlib.util.spec_from_file_location(module_name, path)
+            if loader is None or loader.loader is None:
+                raise NbpError(f"policy module {spec} is not a Python source file (.py)")
+            if str(path.parent) not in sys.path:
+                sys.path.insert(0, str(path.parent))
             module = importlib.util.module_from_spec(loader)
             sys.modules[module_name] = module  # dataclasses and pickling look the module up by name
             loader.loader.exec_module(module)
@@ -60,24 +70,32 @@ def load_policy_module(spec: str) -> list[str]:
     except NbpError:
         raise
     except Exception as exc:  # the user's code: any error it raises on import is theirs to see in one line
-        sys.modules.pop(locals().get("module_name", ""), None)
+        sys.modules.pop(module_name or "", None)
         raise NbpError(f"policy module {spec} could not be imported: {type(exc).__name__}: {exc}") from None
     source = getattr(module, "__file__", None) or spec
-    names = []
+    found: dict[str, type] = {}
     for _, cls in inspect.getmembers(module, inspect.isclass):
-        if not issubclass(cls, Policy) or cls.__module__ != module.__name__ or inspect.isabstract(cls):
+        if (not issubclass(cls, Policy) or cls.__module__ != module.__name__ or inspect.isabstract(cls)
+                or "name" not in vars(cls)):
             continue
         name = cls.name
-        if name == Policy.name or not isinstance(name, str) or not _NAME.match(name):
-            raise NbpError(f"policy class {cls.__name__} of {spec} needs a class attribute `name` of letters, "
-                           f"digits, '_', '-' or '.' (got {name!r})")
-        if name in POLICIES:
-            raise NbpError(f"policy {name!r} of {spec} has the name of a built-in policy; rename it")
+        if not isinstance(name, str) or not _NAME.match(name) or name == Policy.name:
+            raise NbpError(f"policy class {cls.__name__} of {spec} needs a `name` of letters, digits, '_', '-' or "
+                           f"'.' (got {name!r})")
+        if name in POLICIES or name.startswith("nbp"):
+            raise NbpError(f"policy {name!r} of {spec}: the built-in policies' names (and 'nbp...', the learned "
+                           "ones') are taken; rename it")
+        if name in found:
+            raise NbpError(f"{spec} names two policy classes {name!r} ({found[name].__name__}, {cls.__name__})")
+        other = USER_POLICIES.get(name)
+        if other is not None and other[2] != spec:
+            raise NbpError(f"policy {name!r} is defined by both {other[2]} and {spec}; rename one")
+        found[name] = cls
+    if not found:
+        raise NbpError(f"policy module {spec} defines no subclass of nbp.policies.base.Policy with a `name` of its own")
+    for name, cls in found.items():
         USER_POLICIES[name] = (cls, str(source), spec)
-        names.append(name)
-    if not names:
-        raise NbpError(f"policy module {spec} defines no subclass of nbp.policies.base.Policy")
-    return names
+    return list(found)
 
 
 def make_policy(name: str, **kwargs):
@@ -104,4 +122,7 @@ def make_policy(name: str, **kwargs):
     try:
         return factory(**kwargs)
     except (TypeError, ValueError) as exc:  # e.g. --policy-option risk_threshold=abc
+        if name in USER_POLICIES and not kwargs:
+            raise NbpError(f"policy {name!r} could not be made without arguments, as the command line makes "
+                           f"policies of your own ({type(exc).__name__}: {exc})") from None
         raise NbpError(f"policy {name!r}: bad option value ({exc})") from None
