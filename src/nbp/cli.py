@@ -116,7 +116,7 @@ def _user_policy_sources(policies: list[str]) -> dict:
     """policy name -> the file (absolute) or module it was loaded from, for the user's policies."""
     from nbp.policies.registry import USER_POLICIES
 
-    return {p: USER_POLICIES[p][2] for p in policies if p in USER_POLICIES}
+    return {p: USER_POLICIES[p].spec for p in policies if p in USER_POLICIES}
 
 
 def _add_sim_options(p: argparse.ArgumentParser) -> None:
@@ -222,11 +222,15 @@ def cmd_evaluate(args) -> int:
     sim = _level_budget(sim, args, {read_meta(find_mesh(p)).get("level") for p in scenes})
     _load_policy_modules(args.policy_module)
     previous = Path(args.out) / "config.json"
-    if previous.is_file():  # the folder's own policies may be named without their --policy-module
+    if previous.is_file():  # the folder's policies of the user's files: named or not, the tables cover them
         try:
-            _load_folder_policies(Path(args.out), json.loads(previous.read_text()).get("policy_modules"), policies)
-        except (OSError, ValueError, AttributeError):
-            pass  # a damaged config.json is reported below, inside the lock
+            old = json.loads(previous.read_text())
+            stored, old_policies = old.get("policy_modules"), list(old.get("policies") or [])
+        except (OSError, ValueError, AttributeError, TypeError):
+            stored, old_policies = None, []  # a damaged config.json is reported below, inside the lock
+        if not any((Path(args.out) / "episodes").rglob("*.json")):
+            old_policies = []  # nothing finished: the folder's earlier policies are not run again
+        _load_folder_policies(Path(args.out), stored, policies + [p for p in old_policies if isinstance(p, str)])
     check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies))
     out = output_folder(args.out)
     with folder_lock(out, "nbp evaluate"):  # a second evaluate on the folder would interleave its writes
@@ -257,7 +261,6 @@ def cmd_evaluate(args) -> int:
             # finished episodes are kept), with the folder's checkpoint unless another is given.
             old_policies = [p for p in old.get("policies", []) if isinstance(p, str)]
             run_config["policies"] = list(dict.fromkeys(old_policies + policies))
-            _load_folder_policies(out, old.get("policy_modules"), old_policies)  # so are those of the user's files
             run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
         policies = run_config["policies"]
         if _user_policy_sources(policies):

@@ -90,7 +90,7 @@ def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None 
     from nbp.policies.registry import USER_POLICIES, load_policy_module
 
     for spec in policy_modules:  # a spawned worker starts without the parent's loaded modules
-        if not any(loaded == spec for _, _, loaded in USER_POLICIES.values()):
+        if not any(p.spec == spec for p in USER_POLICIES.values()):
             load_policy_module(spec)
     _worker_state.clear()
     _worker_state["sim"] = SimConfig.from_dict(sim_dict)
@@ -150,11 +150,11 @@ def _run_task_safe(args):
         # A bug in the user's policy: this episode fails, the others run; say where, and how to replay it.
         import traceback
 
-        source = USER_POLICIES[task.policy][1]
+        source = USER_POLICIES[task.policy].source
         frames = [f for f in traceback.extract_tb(exc.__traceback__) if f.filename == source]
         where = f" at {Path(source).name}:{frames[-1].lineno}" if frames else ""
         return None, (f"{task.scene_name} / {task.policy} #{task.trajectory_index}: {type(exc).__name__}: {exc}{where} "
-                      f"(replay: nbp explore --scene {task.scene_path} --policy-module {USER_POLICIES[task.policy][2]} "
+                      f"(replay: nbp explore --scene {task.scene_path} --policy-module {USER_POLICIES[task.policy].spec} "
                       f"--policy {task.policy} --seed {task.seed} --start-index {task.trajectory_index})")
 
 
@@ -167,7 +167,7 @@ def policy_fingerprint(name: str, kwargs: dict) -> dict:
 
     fp = {k: str(v) for k, v in sorted(kwargs.items()) if k != "checkpoint"}
     if name in USER_POLICIES:  # a policy of the user's own file: an edit of that file is a new policy
-        source = Path(USER_POLICIES[name][1])
+        source = Path(USER_POLICIES[name].source)
         if source.is_file():
             st = source.stat()
             fp["source_sha256"] = _file_sha256(str(source.resolve()), st.st_mtime_ns, st.st_size)
@@ -296,7 +296,7 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
     mesh_options = {"up": up, "scale": scale}
     from nbp.policies.registry import USER_POLICIES
 
-    modules = tuple(dict.fromkeys(USER_POLICIES[p][2] for p in policies if p in USER_POLICIES))
+    modules = tuple(dict.fromkeys(USER_POLICIES[p].spec for p in policies if p in USER_POLICIES))
     errors = []
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="episodes", unit="ep", disable=not progress)
     if todo:

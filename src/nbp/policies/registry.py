@@ -7,6 +7,7 @@ import re
 import sys
 from importlib import import_module
 from pathlib import Path
+from typing import NamedTuple
 
 from nbp.errors import NbpError
 
@@ -23,8 +24,17 @@ POLICIES = {
 }
 
 
-#: name -> (class, its source file, the spec it was loaded by) of the policies of :func:`load_policy_module`.
-USER_POLICIES: dict[str, tuple[type, str, str]] = {}
+class UserPolicy(NamedTuple):
+    """A policy of :func:`load_policy_module`: its class, the file it is defined in (fingerprinted
+    by the benchmark), and what it was loaded by (an absolute file path or a module name)."""
+
+    cls: type
+    source: str
+    spec: str
+
+
+#: name -> the policies of the user's files, registered by :func:`load_policy_module`.
+USER_POLICIES: dict[str, UserPolicy] = {}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # it names result files
 
 
@@ -88,20 +98,20 @@ def load_policy_module(spec: str) -> list[str]:
         if name in found:
             raise NbpError(f"{spec} names two policy classes {name!r} ({found[name].__name__}, {cls.__name__})")
         other = USER_POLICIES.get(name)
-        if other is not None and other[2] != spec:
-            raise NbpError(f"policy {name!r} is defined by both {other[2]} and {spec}; rename one")
+        if other is not None and other.spec != spec:
+            raise NbpError(f"policy {name!r} is defined by both {other.spec} and {spec}; rename one")
         found[name] = cls
     if not found:
         raise NbpError(f"policy module {spec} defines no subclass of nbp.policies.base.Policy with a `name` of its own")
     for name, cls in found.items():
-        USER_POLICIES[name] = (cls, str(source), spec)
+        USER_POLICIES[name] = UserPolicy(cls, str(source), spec)
     return list(found)
 
 
 def make_policy(name: str, **kwargs):
     """Instantiate policy ``name``; keyword arguments go to its constructor (e.g. ``checkpoint``)."""
     if name in USER_POLICIES:
-        factory = USER_POLICIES[name][0]
+        factory = USER_POLICIES[name].cls
     elif name not in POLICIES:
         raise NbpError(f"unknown policy {name!r} (choose from {', '.join(policy_names())}; a policy of your own: "
                        "--policy-module FILE.py)")
