@@ -202,7 +202,12 @@ def test_policy_options_reach_the_policy_and_mismatches_are_refused(tiny_sim):
         Planner("fbe", tiny_sim, bananas=1)
     four = tiny_sim.replace(agent=AgentConfig(n_headings=4))
     with pytest.raises(NbpError, match="8 headings, the agent has 4"):
-        Planner("nbp", four).reset(Pose(0.0, 1.65, 0.0, 0, n_headings=4))
+        Planner("nbp", four)
+    from nbp.eval.benchmark import check_run
+
+    check_run(["fbe", "nbp"], 1, sim=tiny_sim)
+    with pytest.raises(NbpError, match="8 headings, the agent has 4"):  # a benchmark: before any episode
+        check_run(["fbe", "nbp"], 1, sim=four)
     with pytest.raises(NbpError, match="below the floor"):
         AgentConfig(camera_height=0.5, body_below=0.6)
 

@@ -231,7 +231,7 @@ def cmd_evaluate(args) -> int:
         if not any((Path(args.out) / "episodes").rglob("*.json")):
             old_policies = []  # nothing finished: the folder's earlier policies are not run again
         _load_folder_policies(Path(args.out), stored, policies + [p for p in old_policies if isinstance(p, str)])
-    check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies))
+    check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies), sim)
     out = output_folder(args.out)
     with folder_lock(out, "nbp evaluate"):  # a second evaluate on the folder would interleave its writes
         run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": args.split, "policies": policies,

@@ -78,6 +78,7 @@ class Planner:
         if policy.oracle:
             raise NbpError(f"policy {policy.name!r} is an oracle: it needs the scene's ground truth, which only "
                            "the simulator has (use nbp.sim.env.ExplorationEnv)")
+        policy.check_config(self.config)
         self.policy = policy
         self.seed = int(seed)
         self.reconstruction = VoxelReconstruction(self.config.coverage.recon_voxel)

@@ -250,9 +250,10 @@ def _finished(path: Path, task: Task) -> dict | None:
 
 
 def check_run(policies: list[str], trajectories: int, workers: int | None = None,
-               policy_kwargs: dict | None = None) -> None:
+              policy_kwargs: dict | None = None, sim: SimConfig | None = None) -> None:
     """Refuse a benchmark that cannot run, before anything is written or any worker starts: bad
-    counts, a policy named twice, a bad policy name, option or checkpoint."""
+    counts, a policy named twice, a bad policy name, option or checkpoint, a policy that cannot
+    run with ``sim`` (:meth:`nbp.policies.base.Policy.check_config`)."""
     from nbp.policies.registry import make_policy
 
     if trajectories <= 0:
@@ -263,7 +264,9 @@ def check_run(policies: list[str], trajectories: int, workers: int | None = None
     if twice:
         raise NbpError(f"--policies names {', '.join(twice)} more than once")
     for name in policies:
-        make_policy(name, **(policy_kwargs or {}).get(name, {}))
+        policy = make_policy(name, **(policy_kwargs or {}).get(name, {}))
+        if sim is not None:
+            policy.check_config(sim)
 
 
 def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: int, seed: int, out: Path,
@@ -276,7 +279,7 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
     (:func:`nbp.scenes.scene.load_scene`). Policies of the user's files
     (:func:`nbp.policies.registry.load_policy_module`, loaded before) run too: the workers load
     the same files."""
-    check_run(policies, trajectories, workers, policy_kwargs)
+    check_run(policies, trajectories, workers, policy_kwargs, sim)
     out.mkdir(parents=True, exist_ok=True)
     policy_kwargs = policy_kwargs or {}
     _check_fingerprints(out, policies, policy_kwargs, on_change)

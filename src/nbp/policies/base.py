@@ -32,7 +32,12 @@ class Policy:
     name = "base"
     oracle = False
 
+    def check_config(self, config: SimConfig) -> None:
+        """Raise ``NbpError`` when the policy cannot run with ``config`` (called before any episode
+        of a benchmark, and by :meth:`reset`); the default accepts every config."""
+
     def reset(self, context: EpisodeContext) -> None:
+        self.check_config(context.config)
         self.context = context
 
     def act(self, obs: dict, info: dict) -> tuple[int, int]:

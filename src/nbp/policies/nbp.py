@@ -175,12 +175,14 @@ class NBPPolicy(Policy):
         self.stats: dict[str, int] = {}
 
     # -- episode ------------------------------------------------------------------------------
+    def check_config(self, config) -> None:
+        if config.agent.n_headings != self.cfg.n_headings:  # the value map has one channel per heading
+            raise NbpError(f"the NBP model plans over {self.cfg.n_headings} headings, the agent has "
+                           f"{config.agent.n_headings} (agent.n_headings)")
+
     def reset(self, context: EpisodeContext) -> None:
         super().reset(context)
         agent = context.config.agent
-        if agent.n_headings != self.cfg.n_headings:  # the value map has one channel per heading
-            raise NbpError(f"the NBP model plans over {self.cfg.n_headings} headings, the agent has "
-                           f"{agent.n_headings} (agent.n_headings)")
         self.step = agent.move_step
         self.agent = agent
         self.voxels = SubVoxels(self.cfg) if self.cfg.density_sub > 0 else None
