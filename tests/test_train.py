@@ -434,6 +434,12 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
         assert err.startswith("error: ") and "stopped early" in err and "\n" not in err, err
         assert f"early_stop_patience=P with P > {patience}" in err, err
     assert json.loads((run / "config.json").read_text())["train"]["iterations"] == 1  # nothing changed
+    config = json.loads((run / "config.json").read_text())
+    config["train"]["iterations"] = 3  # as if started for 3 iterations: resumed as it is, it says why it ends
+    (run / "config.json").write_text(json.dumps(config))
+    capsys.readouterr()
+    assert main(["train", "--out", str(run), "--resume", "--no-progress"]) == 0
+    assert f"iteration 1 done (stopped early: {patience} iterations" in capsys.readouterr().out
     assert main(extend + ["--train-set", f"early_stop_patience={patience + 1}"]) == 0
     assert (run / "model_iter2.pt").exists()
     test_only = tmp_path / "ds" / "simple" / "test"

@@ -212,6 +212,13 @@ def run_train(args) -> int:
     chosen = state.get("best_select")
     explored = (f"; best exploration: iteration {chosen['iteration']}, final coverage {chosen['coverage']:.3f}"
                 if chosen else "")
-    print(f"iteration {state['iteration'] - 1} done; best validation loss {state['best_val']}{explored}; "
+    from nbp.io import read_json_object
+
+    limits = read_json_object(Path(args.out) / "config.json", "the run folder is damaged").get("train", {})
+    early = ""
+    if state.get("done") and state["iteration"] - 1 < limits.get("iterations", state["iteration"]):
+        early = (f" (stopped early: {state['bad_iterations']} iterations without a lower validation loss, "
+                 f"early_stop_patience {limits.get('early_stop_patience')})")
+    print(f"iteration {state['iteration'] - 1} done{early}; best validation loss {state['best_val']}{explored}; "
           f"run folder {args.out}")
     return 0
