@@ -212,10 +212,11 @@ def run_train(args) -> int:
     chosen = state.get("best_select")
     explored = (f"; best exploration: iteration {chosen['iteration']}, final coverage {chosen['coverage']:.3f}"
                 if chosen else "")
-    from nbp.io import read_json_object
-
-    limits = read_json_object(Path(args.out) / "config.json", "the run folder is damaged").get("train", {})
     early = ""
+    if state.get("done"):  # the run's limits as they now are: its config.json, written by train()
+        from nbp.io import read_json_object
+
+        limits = read_json_object(Path(args.out) / "config.json", "the run folder is damaged").get("train", {})
     if state.get("done") and state["iteration"] - 1 < limits.get("iterations", state["iteration"]):
         early = (f" (stopped early: {state['bad_iterations']} iterations without a lower validation loss, "
                  f"early_stop_patience {limits.get('early_stop_patience')})")
