@@ -213,13 +213,13 @@ def run_train(args) -> int:
     explored = (f"; best exploration: iteration {chosen['iteration']}, final coverage {chosen['coverage']:.3f}"
                 if chosen else "")
     early = ""
-    if state.get("done"):  # the run's limits as they now are: its config.json, written by train()
+    if state.get("done"):  # finished before its iterations: stopped early; its limits are in its config.json
         from nbp.io import read_json_object
 
         limits = read_json_object(Path(args.out) / "config.json", "the run folder is damaged").get("train", {})
-    if state.get("done") and state["iteration"] - 1 < limits.get("iterations", state["iteration"]):
-        early = (f" (stopped early: {state['bad_iterations']} iterations without a lower validation loss, "
-                 f"early_stop_patience {limits.get('early_stop_patience')})")
+        if state["iteration"] - 1 < limits.get("iterations", state["iteration"]):
+            early = (f" (stopped early: {state['bad_iterations']} iterations without a lower validation loss, "
+                     f"early_stop_patience {limits.get('early_stop_patience')})")
     print(f"iteration {state['iteration'] - 1} done{early}; best validation loss {state['best_val']}{explored}; "
           f"run folder {args.out}")
     return 0
