@@ -247,3 +247,55 @@ def test_points_take_the_sensor_position_whatever_its_axes(tiny_sim):
     assert len(p.reconstruction) == 2
     with pytest.raises(NbpError, match="OpenGL"):
         p.observe(np.full((tiny_sim.camera.height, tiny_sim.camera.width), 2.0, np.float32), lidar)
+
+
+@pytest.mark.parametrize("name", ["fbe", "nbp"])
+def test_planned_path_starts_at_the_target_and_is_followed(small_scene, tiny_sim, name):
+    sim = tiny_sim.replace(max_steps=60)
+    env = ExplorationEnv(small_scene, sim)
+    start = small_scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
+    planner = Planner(name, sim)
+    assert planner.planned_path.shape == (0, 2)
+    obs, info = env.reset(start=start)
+    planner.reset(env.pose)
+    followed = chances = planned = 0
+    previous = np.zeros((0, 2))
+    for _ in range(sim.max_steps - 1):
+        for f in obs["frames"]:
+            planner.observe(f.depth, f.cam_to_world)
+        target = planner.next_pose(info["allowed_moves"])
+        path = planner.planned_path
+        if len(previous) > 1:
+            chances += 1
+            followed += bool(np.allclose(previous[1], target.xz))
+        if len(path):
+            planned += 1
+            assert np.allclose(path[0], target.xz)
+            steps = np.abs(np.diff(path, axis=0)).sum(axis=1)
+            assert np.allclose(steps, sim.agent.move_step)  # lattice neighbours, one move apart
+        previous = path
+        obs, _, _, _, info = env.step((move_between(env.pose.xz, target.xz, sim.agent.move_step), target.heading))
+    assert planned >= 10 and chances >= 5
+    assert followed >= 0.8 * chances  # the path is a plan: the next targets are its next points
+
+
+def test_fbe_is_done_once_the_scene_is_explored_and_stays_put(small_scene, tiny_sim):
+    sim = tiny_sim.replace(max_steps=80)
+    env = ExplorationEnv(small_scene, sim)
+    start = small_scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
+    planner = Planner("fbe", sim)
+    obs, info = env.reset(start=start)
+    planner.reset(env.pose)
+    done_poses = []
+    for _ in range(sim.max_steps - 1):
+        for f in obs["frames"]:
+            planner.observe(f.depth, f.cam_to_world)
+        assert not planner.done or len(planner.planned_path) == 0
+        target = planner.next_pose(info["allowed_moves"])
+        if planner.done:
+            done_poses.append(target)
+        obs, _, _, _, info = env.step((move_between(env.pose.xz, target.xz, sim.agent.move_step), target.heading))
+    assert done_poses, "FBE never ran out of frontiers in the small closed scene"
+    assert env.coverage.fraction > 0.95
+    assert len(set(done_poses)) == 1  # done: it stays where it is, facing one way
+    assert not Planner("nbp", sim).done

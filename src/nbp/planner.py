@@ -29,7 +29,9 @@ is Z up (ROS) converts with :func:`nbp.pose.from_z_up` (its matrices and points)
 ``body_below`` / ``body_above`` around the camera, ``move_step``. Fed the simulator's own frames,
 the planner makes the decisions :func:`nbp.eval.episode.run_episode` makes (``tests/test_planner.py``).
 
-The planner never ends an episode: the caller keeps its own step budget. FBE takes a pixel without
+The planner never ends an episode: the caller keeps its own step budget, and may stop earlier
+when :attr:`Planner.done` says the policy sees nothing left to explore (FBE);
+:attr:`Planner.planned_path` holds the points the policy means to pass on the way to its goal. FBE takes a pixel without
 depth for "nothing within ``camera.max_range``" and clears its ray (``clear_no_return``, an FBE
 option): right for a sensor whose only misses are far ones; pass ``clear_no_return=False`` for one
 that also drops out on near or dark surfaces.
@@ -217,6 +219,23 @@ class Planner:
         self._blocked = False
         self.target = moved(self.pose, int(move), int(heading), self.config.agent.move_step)
         return self.target
+
+    @property
+    def planned_path(self) -> np.ndarray:
+        """``(P, 2)`` float64 world x, z (metres) of the lattice points the policy means to pass
+        after the last :meth:`next_pose`: that pose's point first, the goal last (to draw the plan,
+        or to hand a local planner more than one step). ``(0, 2)`` when the policy follows no plan
+        (``random``; FBE or NBP turning on the spot). The policy may change it at any decision."""
+        if self.target is None:
+            return np.zeros((0, 2))
+        return self.policy.planned_path()
+
+    @property
+    def done(self) -> bool:
+        """``True`` once the policy finds nothing left to explore in what it has seen (FBE: no
+        reachable frontier after looking all round); ``next_pose`` then keeps the robot where it
+        is. The learned policies always pick a goal and are never done: stop them on a budget."""
+        return self.policy.done
 
 
 def _numeric(value, name: str) -> np.ndarray:

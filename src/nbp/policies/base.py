@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from nbp.config import SimConfig
 from nbp.pose import Pose
 
@@ -43,4 +45,17 @@ class Policy:
     def act(self, obs: dict, info: dict) -> tuple[int, int]:
         """Return ``(move, heading)``: move in 0..4 (stay, +X, -X, +Z, -Z), heading in 0..n-1."""
         raise NotImplementedError
+
+    def planned_path(self) -> np.ndarray:
+        """``(P, 2)`` float64 world x, z (metres) of the lattice points the policy means to pass
+        after its last :meth:`act`, the target of that action first and its goal last; ``(0, 2)``
+        when it follows no plan (the default: a policy that decides one step at a time)."""
+        return np.zeros((0, 2))
+
+    @property
+    def done(self) -> bool:
+        """``True`` once the policy finds nothing left to explore from what it has seen (FBE: no
+        reachable frontier after turning round on the spot). A benchmark runs its whole step
+        budget regardless; a robot may stop here. The default: never."""
+        return False
 

@@ -141,6 +141,17 @@ class FrontierPolicy(Policy):
         return move, self._best_heading(self.lattice.xz[nxt], frontier, self.lattice.xz[nxt] - self.lattice.xz[here])
 
 
+    def planned_path(self) -> np.ndarray:
+        if len(self.path) < 1:
+            return np.zeros((0, 2))
+        return self.lattice.xz[np.asarray(self.path)].astype(np.float64)
+
+    @property
+    def done(self) -> bool:
+        # choose() turns on the spot for n_headings idle decisions; one more without a frontier
+        # means it has looked all round and still sees none.
+        return self.idle_turns > self.n_headings
+
     # -- pieces ---------------------------------------------------------------------------
     def _set_window(self) -> None:
         """Work on the bounding box of the known cells (plus a margin): costs follow what was seen,

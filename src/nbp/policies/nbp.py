@@ -270,6 +270,13 @@ class NBPPolicy(Policy):
             self.frontier.moved_to(self.expected if move else None)
         return int(move), heading
 
+    def planned_path(self) -> np.ndarray:
+        if self.leg_goal is not None:
+            return self.frontier.planned_path()
+        if self.plan is None or self.k > len(self.plan.positions):
+            return np.zeros((0, 2))
+        return np.asarray(self.plan.positions[self.k - 1:], dtype=np.float64).reshape(-1, 2)
+
     def _frontier_move(self, pose, here: np.ndarray, allowed: np.ndarray, keep_goal: bool) -> tuple[int, int] | None:
         """The frontier policy's next move (starting a leg, or continuing the one towards
         ``leg_goal`` when ``keep_goal``), or ``None`` when it has no move to give: no reachable
