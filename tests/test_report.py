@@ -47,6 +47,22 @@ def test_reports_hold_the_paired_table_and_policy_counters(tmp_path):
     assert "Paired" not in single and not (tmp_path / "one" / "paired.csv").exists()
 
 
+def test_oracle_policies_are_marked_in_every_table(tmp_path):
+    from nbp.policies.registry import is_oracle
+
+    assert is_oracle("nbp-oracle-obstacles") and not is_oracle("nbp") and not is_oracle("fbe")
+    rows = [_row("a", 0, "fbe", 0.5, 0.3), _row("a", 0, "nbp-oracle-obstacles", 0.7, 0.4),
+            _row("a", 0, "nbp", 0.6, 0.35)]
+    md = write_reports(tmp_path, rows, ["fbe", "nbp-oracle-obstacles", "nbp"], 0.5, 10,
+                       oracles=["nbp-oracle-obstacles"])
+    assert md.count("| nbp-oracle-obstacles (oracle) |") == 2 and "| nbp |" in md
+    assert "(oracle): the policy is given the scene's ground truth" in md
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [p["oracle"] for p in summary["policies"]] == [False, True, False]
+    assert "oracle" in (tmp_path / "summary.csv").read_text().splitlines()[0].split(",")
+    assert "(oracle)" not in write_reports(tmp_path / "plain", rows, ["fbe", "nbp"], 0.5, 10)
+
+
 def test_topdown_heading_arrows_follow_the_downward_z_axis(small_scene, tmp_path, monkeypatch):
     import matplotlib.pyplot as plt
     from matplotlib.quiver import Quiver

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from nbp import __version__
 from nbp.errors import NbpError
-from nbp.policies.registry import policy_names
+from nbp.policies.registry import is_oracle, policy_names
 
 
 def _sim_config(args):
@@ -275,7 +275,8 @@ def cmd_evaluate(args) -> int:
               f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
         results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
                            policy_kwargs=kwargs, progress=not args.no_progress, up=args.up, scale=args.scale)
-        table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference)
+        table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference,
+                              oracles=[p for p in policies if is_oracle(p)])
         curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
                   for p in policies}
         coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png",

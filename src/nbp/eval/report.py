@@ -16,8 +16,9 @@ ROW_FIELDS = ["scene", "policy", "trajectory_index", "seed", "epsilon", "steps",
               "comp_ratio", "comp_distance_m", "blocked_moves", "seconds"]
 
 
-def summarize(results: list[dict], policies: list[str]) -> list[dict]:
-    """One row per policy (in the given order): episode count, mean and std of the metrics."""
+def summarize(results: list[dict], policies: list[str], oracles=()) -> list[dict]:
+    """One row per policy (in the given order): episode count, mean and std of the metrics;
+    ``oracle`` says whether the policy is among ``oracles`` (given the scene's ground truth)."""
     rows = []
     for pol in policies:
         rs = [r for r in results if r["policy"] == pol]
@@ -29,6 +30,7 @@ def summarize(results: list[dict], policies: list[str]) -> list[dict]:
             vals = vals[np.isfinite(vals)]
             row[f"{key}_mean"] = float(vals.mean()) if len(vals) else None
             row[f"{key}_std"] = float(vals.std()) if len(vals) else None
+        row["oracle"] = pol in oracles
         counters = sorted({k for r in rs for k in (r.get("policy_stats") or {})})
         if counters:  # the policy's own per-episode counters (e.g. NBP's decisions), as means
             row["policy_stats_mean"] = {k: float(np.mean([(r.get("policy_stats") or {}).get(k, 0) for r in rs]))
@@ -45,11 +47,11 @@ def default_reference(policies: list[str]) -> str | None:
     return "fbe" if "fbe" in policies else policies[0]
 
 
-def paired_differences(results: list[dict], policies: list[str], reference: str) -> list[dict]:
+def paired_differences(results: list[dict], policies: list[str], reference: str, oracles=()) -> list[dict]:
     """One row per policy other than ``reference``: over the (scene, start pose) pairs both ran, the mean
     difference ``policy - reference`` of final coverage and AUC with its standard error (sample std /
     sqrt(pairs); 0 for one pair), the episodes where the policy's final coverage is higher / lower, and
-    the scenes where its mean over the scene's starts is higher."""
+    the scenes where its mean over the scene's starts is higher; ``oracle`` as in :func:`summarize`."""
     def by_pair(pol):
         return {(r["scene"], r["trajectory_index"]): r for r in results if r["policy"] == pol}
 
@@ -74,6 +76,7 @@ def paired_differences(results: list[dict], policies: list[str], reference: str)
         for k, v in zip(keys, d):
             per_scene.setdefault(k[0], []).append(float(v))
         row["scenes_higher"] = int(sum(np.mean(v) > 0 for v in per_scene.values()))
+        row["oracle"] = pol in oracles
         rows.append(row)
     return rows
 
@@ -87,10 +90,21 @@ def paired_markdown(paired: list[dict]) -> str:
              "| Policy | Pairs | Final Cov. - ref | AUC - ref | Episodes higher / lower | Scenes higher |",
              "|---|---|---|---|---|---|"]
     for r in paired:
-        lines.append(f"| {r['policy']} | {r['pairs']} | {r['final_coverage_diff_mean']:+.3f} "
+        lines.append(f"| {_label(r)} | {r['pairs']} | {r['final_coverage_diff_mean']:+.3f} "
                      f"({r['final_coverage_diff_se']:.3f}) | {r['auc_diff_mean']:+.3f} ({r['auc_diff_se']:.3f}) | "
                      f"{r['episodes_higher']} / {r['episodes_lower']} | {r['scenes_higher']} of {r['scenes']} |")
     return "\n".join(lines) + "\n"
+
+
+def _label(row: dict) -> str:
+    return f"{row['policy']} (oracle)" if row.get("oracle") else row["policy"]
+
+
+def _oracle_note(rows: list[dict]) -> str:
+    if not any(r.get("oracle") for r in rows):
+        return "\n"
+    return ("\n\n(oracle): the policy is given the scene's ground truth (e.g. its free space), which no agent "
+            "exploring an unseen scene has: a diagnostic bound, not an entry to compare with the others.\n")
 
 
 def markdown_table(summary: list[dict], epsilon: float, budget: int, title: str | None = None) -> str:
@@ -107,9 +121,9 @@ def markdown_table(summary: list[dict], epsilon: float, budget: int, title: str 
               "points within 5 cm / mean distance to the reconstruction.", ""]
     lines += ["| Policy | Episodes | Final Cov. | AUC | Comp. (%) | Comp. (cm) |", "|---|---|---|---|---|---|"]
     for r in summary:
-        lines.append(f"| {r['policy']} | {r['episodes']} | {pm(r, 'final_coverage')} | {pm(r, 'auc')} | "
+        lines.append(f"| {_label(r)} | {r['episodes']} | {pm(r, 'final_coverage')} | {pm(r, 'auc')} | "
                      f"{pm(r, 'comp_ratio', 100, 2)} | {pm(r, 'comp_distance_m', 100, 2)} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + _oracle_note(summary)
 
 
 def _csv_text(rows: list[dict], fields: list[str]) -> str:
@@ -122,20 +136,21 @@ def _csv_text(rows: list[dict], fields: list[str]) -> str:
 
 
 def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: float, budget: int,
-                  reference: str | None = None) -> str:
+                  reference: str | None = None, oracles=()) -> str:
     """Write episodes.{csv,json}, summary.{md,csv,json} and (two policies or more) paired.csv; return the
     Markdown tables. ``reference``: the policy the others are paired against (default:
-    :func:`default_reference`)."""
+    :func:`default_reference`). ``oracles``: the policies given the scene's ground truth, marked
+    in every table."""
     results = sorted(results, key=lambda r: (r["scene"], r["trajectory_index"], policies.index(r["policy"])
                                              if r["policy"] in policies else 99))
     atomic_write_text(out / "episodes.csv", _csv_text(results, ROW_FIELDS))
     atomic_write_text(out / "episodes.json", json.dumps([{k: r.get(k) for k in ROW_FIELDS} for r in results]))
-    summary = summarize(results, policies)
+    summary = summarize(results, policies, oracles)
     per_scene = {}
     for scene in sorted({r["scene"] for r in results}):
-        per_scene[scene] = summarize([r for r in results if r["scene"] == scene], policies)
+        per_scene[scene] = summarize([r for r in results if r["scene"] == scene], policies, oracles)
     reference = reference or default_reference(policies)
-    paired = paired_differences(results, policies, reference) if reference else []
+    paired = paired_differences(results, policies, reference, oracles) if reference else []
     write_json(out / "summary.json", {"epsilon": epsilon, "step_budget": budget, "policies": summary,
                                       "paired": paired, "per_scene": per_scene})
     if paired:

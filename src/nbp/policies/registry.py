@@ -108,19 +108,28 @@ def load_policy_module(spec: str) -> list[str]:
     return list(found)
 
 
-def make_policy(name: str, **kwargs):
-    """Instantiate policy ``name``; keyword arguments go to its constructor (e.g. ``checkpoint``)."""
+def policy_class(name: str) -> type:
+    """The class of policy ``name`` (a built-in or one of :data:`USER_POLICIES`)."""
     if name in USER_POLICIES:
-        factory = USER_POLICIES[name].cls
-    elif name not in POLICIES:
+        return USER_POLICIES[name].cls
+    if name not in POLICIES:
         raise NbpError(f"unknown policy {name!r} (choose from {', '.join(policy_names())}; a policy of your own: "
                        "--policy-module FILE.py)")
-    else:
-        module, cls = POLICIES[name].split(":")
-        try:
-            factory = getattr(import_module(module), cls)
-        except (ImportError, AttributeError) as exc:
-            raise NbpError(f"policy {name!r} is not available: {exc}") from None
+    module, cls = POLICIES[name].split(":")
+    try:
+        return getattr(import_module(module), cls)
+    except (ImportError, AttributeError) as exc:
+        raise NbpError(f"policy {name!r} is not available: {exc}") from None
+
+
+def is_oracle(name: str) -> bool:
+    """Whether policy ``name`` declares ``oracle = True`` (it is given the scene's ground truth)."""
+    return bool(getattr(policy_class(name), "oracle", False))
+
+
+def make_policy(name: str, **kwargs):
+    """Instantiate policy ``name``; keyword arguments go to its constructor (e.g. ``checkpoint``)."""
+    factory = policy_class(name)
     import inspect
 
     params = inspect.signature(factory).parameters
