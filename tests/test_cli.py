@@ -277,3 +277,26 @@ def test_a_results_folder_in_use_is_refused(small_scene_dir, tmp_path, capsys):
         assert main(args) == 2
         assert "another nbp evaluate is using" in capsys.readouterr().err
     assert main(args) == 0
+
+
+def test_sigterm_stops_a_command_as_ctrl_c_does(tmp_path, monkeypatch, capsys):
+    """`kill PID` (or a job scheduler's stop) ends the work through the same path as Ctrl-C: the
+    one-line resume message, exit status 143, and the previous SIGTERM handler back afterwards."""
+    import os
+    import signal
+    import time
+
+    import nbp.cli as cli
+
+    def killed_midway(args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler interrupts this
+        return 0
+
+    monkeypatch.setattr(cli, "cmd_demo", killed_midway)
+    before = signal.getsignal(signal.SIGTERM)
+    started = time.monotonic()
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 143
+    assert time.monotonic() - started < 4
+    assert "interrupted: finished episodes are kept" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is before

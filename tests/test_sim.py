@@ -201,6 +201,48 @@ def test_gymnasium_make(small_scene_dir):
     assert truncated and info["step"] == 3
 
 
+def test_gymnasium_make_as_the_readme_does_it(small_scene_dir):
+    """A str path without max_steps (the budget then read from the scene's meta), settings as
+    --set strings, the depth image rendered, and bad arguments as one-line errors."""
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    import nbp.sim.gym_env as gym_env
+
+    env = gym.make(gym_env.ENV_ID, scene=str(small_scene_dir), preset="tiny", render_mode="rgb_array",
+                   overrides=["camera.width=32", "camera.height=24", "max_steps=7"])
+    assert env.unwrapped.max_steps == 7 and env.observation_space["depth"].shape == (24, 32)
+    check_env(env.unwrapped)
+    obs, _ = env.reset(seed=0)
+    image = env.render()
+    assert image.shape == (24, 32, 3) and image.dtype == np.uint8
+    assert ((image[:, :, 0] > 0) == (obs["depth"] > 0)).all()  # black exactly where there is no depth
+    with pytest.raises(ValueError, match="not in Discrete"):
+        env.step(True)
+    with pytest.raises(ValueError, match="integer >= 0"):
+        env.reset(options={"start_index": 1.7})
+    with pytest.raises(ValueError, match="Pose"):
+        env.reset(options={"start": (0.0, 0.0, 0.0)})
+    for bad, message in ((dict(render_mode="human"), "render_mode"), (dict(max_steps="10"), "max_steps"),
+                         (dict(scale="0.5"), "scale"), (dict(overrides="max_steps=3"), "overrides"),
+                         (dict(overrides=["camera.widht=3"]), "unknown setting")):
+        with pytest.raises(NbpError, match=message):
+            gym.make(gym_env.ENV_ID, scene=str(small_scene_dir), preset="tiny", **bad)
+    with pytest.raises(NbpError, match="scene must be a path"):
+        gym.make(gym_env.ENV_ID, scene=None)
+    plain = gym_env.make_env(str(small_scene_dir), preset="tiny", max_steps=2)
+    with pytest.raises(NbpError, match="render_mode"):
+        plain.render()
+
+
+def test_a_scene_loaded_for_another_agent_is_refused(small_scene, tiny_sim):
+    import dataclasses
+
+    with pytest.raises(NbpError, match=r"camera_height 1.65 \(config: 1\)"):
+        ExplorationEnv(small_scene, tiny_sim.replace(agent=dataclasses.replace(tiny_sim.agent, camera_height=1.0)))
+    ExplorationEnv(small_scene, tiny_sim.replace(agent=dataclasses.replace(tiny_sim.agent, move_step=1.0)))
+
+
 @pytest.mark.parametrize("action", [3.0, (1.9, 2.2), (1, 2, 3), True, "3"])
 def test_bad_actions_are_refused_not_truncated(small_scene, tiny_sim, action):
     env = ExplorationEnv(small_scene, tiny_sim)

@@ -6,7 +6,9 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from nbp import __version__
@@ -367,6 +369,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a job scheduler's stop): handled as Ctrl-C is."""
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     # Before numba / torch start OpenMP: idle worker threads must sleep, not spin, or two parallel
     # kernels on a 2-core machine starve each other (docs/coverage.md); one BLAS thread per process.
@@ -377,6 +387,18 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "handler", None):
         parser.print_help()
         return 2
+    # A `kill` stops the work as Ctrl-C does: worker pools shut down, nothing half-written, the same
+    # resume message (by default Python would die at once, leaving the pool's semaphores behind).
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    try:
+        return _run(args)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args) -> int:
     try:
         return int(args.handler(args) or 0)
     except NbpError as exc:
@@ -385,9 +407,9 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:  # a disk or permission problem met during the work: one line, not a traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print(f"interrupted: {getattr(args, 'on_interrupt', 'stopped')}", file=sys.stderr)
-        return 130
+        return 143 if isinstance(exc, _Terminated) else 130  # 128 + the signal, as a shell reports it
 
 
 if __name__ == "__main__":

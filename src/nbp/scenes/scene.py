@@ -41,6 +41,17 @@ class Scene:
     reference_start: tuple[float, float] | None = None
     meta: dict = field(default_factory=dict)
     path: Path | None = None
+    # the agent settings the free space and camera height were derived for (AgentConfig field -> value)
+    agent_shape: dict = field(default_factory=dict)
+
+    def check_agent(self, agent: AgentConfig) -> None:
+        """Raise ``NbpError`` when ``agent``'s body or camera height differ from those the scene
+        was loaded for: its free space and camera plane would be another agent's."""
+        differ = [f"{k} {v:g} (config: {getattr(agent, k):g})" for k, v in self.agent_shape.items()
+                  if abs(getattr(agent, k) - v) > 1e-9]
+        if differ:
+            raise NbpError(f"scene {self.name} was loaded for another agent ({', '.join(differ)} m): load it with "
+                           "the config's agent, load_scene(path, config.agent, config.coverage)")
 
     @property
     def bounds(self) -> np.ndarray:
@@ -183,7 +194,11 @@ def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageCon
     recorded = [_snap_start(free, (float(s[0]), float(s[1])), int(s[2])) for s in meta.get("start_poses", [])]
     return Scene(name=name, mesh=mesh, gt_points=gt_points, free=free, floor_y=floor_y, camera_y=camera_y,
                  recorded_starts=recorded, reference_start=None if start_xz is None else tuple(start_xz),
-                 meta=meta, path=path)
+                 meta=meta, path=path, agent_shape={k: float(getattr(agent, k)) for k in AGENT_SHAPE})
+
+
+#: The AgentConfig fields a scene's free space and camera plane are derived from.
+AGENT_SHAPE = ("camera_height", "body_radius", "body_below", "body_above", "grid_cell")
 
 
 #: A recorded start that is not free in this scene's free space moves to the nearest free cell within this

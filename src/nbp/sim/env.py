@@ -46,6 +46,7 @@ class ExplorationEnv:
     def __init__(self, scene: Scene, config: SimConfig | None = None, raycaster: RayCaster | None = None):
         self.scene = scene
         self.config = config or SimConfig()
+        scene.check_agent(self.config.agent)
         self.raycaster = raycaster or RayCaster(scene.mesh.vertices, scene.mesh.faces, backend=self.config.backend)
         self.coverage = CoverageTracker(scene.gt_points, self.config.coverage.epsilon)
         self.reconstruction = VoxelReconstruction(self.config.coverage.recon_voxel)

@@ -12,11 +12,21 @@ environment's random generator (different seeds, different starts; no seed, a fr
 recorded starts first, then ones sampled with the seed: episode k of ``nbp evaluate --seed s``);
 ``options={"start": pose}`` at a given :class:`nbp.pose.Pose`.
 
+Each step renders ``1 + agent.interp_frames`` frames (the way there and the target); the reward
+counts what all of them covered, ``depth`` is the last one. ``allowed_moves`` are the moves stay,
++X, -X, +Z, -Z (world axes) the body can make from the pose.
+
+Rendering: ``render_mode="rgb_array"`` makes :meth:`GymExplorationEnv.render` return the last depth
+image as ``(H, W, 3)`` uint8 (near bright, no depth black), e.g. for ``gymnasium.wrappers.RecordVideo``.
+
 Registered as ``nbp/Exploration-v0``: ``gymnasium.make("nbp/Exploration-v0", scene="path/to/mesh.obj")``
 (keywords of :func:`make_env`) once this module is imported.
 """
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -24,6 +34,7 @@ from gymnasium import spaces
 
 from nbp.config import SimConfig
 from nbp.errors import NbpError
+from nbp.pose import Pose
 from nbp.scenes.scene import Scene
 from nbp.sim.env import ExplorationEnv
 
@@ -31,11 +42,20 @@ ENV_ID = "nbp/Exploration-v0"
 
 
 class GymExplorationEnv(gym.Env):
-    metadata = {"render_modes": []}
+    """``scene`` must be loaded for ``config``'s agent (``load_scene(path, config.agent,
+    config.coverage)``; another agent is an error). The episode truncates itself at
+    ``config.max_steps`` (:attr:`max_steps`)."""
 
-    def __init__(self, scene: Scene, config: SimConfig | None = None):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(self, scene: Scene, config: SimConfig | None = None, render_mode: str | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise NbpError(f"render_mode {render_mode!r} is not supported (None or 'rgb_array': the depth image)")
+        self.render_mode = render_mode
         self.inner = ExplorationEnv(scene, config)
         cfg = self.inner.config
+        self.max_steps = cfg.max_steps
+        self._last_depth: np.ndarray | None = None
         lo, hi = scene.mesh.vertices.min(axis=0), scene.mesh.vertices.max(axis=0)  # the agent stays inside
         lo[1], hi[1] = min(lo[1], scene.camera_y), max(hi[1], scene.camera_y)
         self.action_space = spaces.Discrete(5 * cfg.agent.n_headings)
@@ -49,6 +69,7 @@ class GymExplorationEnv(gym.Env):
 
     def _obs(self, obs: dict, info: dict) -> dict:
         depth = np.nan_to_num(obs["frames"][-1].depth, nan=0.0)
+        self._last_depth = depth
         p = obs["pose"]
         return {"depth": depth.astype(np.float32), "pose": np.array([p.x, p.y, p.z, p.yaw], dtype=np.float32),
                 "allowed_moves": info["allowed_moves"].astype(np.int8)}
@@ -65,11 +86,14 @@ class GymExplorationEnv(gym.Env):
             raise ValueError(f"unknown reset options {sorted(unknown)}: 'start' (a Pose) or 'start_index' (an int)")
         agent = self.inner.config.agent
         start = options.get("start")
+        if start is not None and not isinstance(start, Pose):
+            raise ValueError(f"reset option 'start' must be an nbp.pose.Pose, got {type(start).__name__}")
         if start is None:
             if "start_index" in options:
-                k = int(options["start_index"])
-                if k < 0:
-                    raise ValueError(f"start_index must be >= 0, got {k}")
+                k = options["start_index"]
+                if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+                    raise ValueError(f"start_index must be an integer >= 0, got {k!r}")
+                k = int(k)
                 start = self.inner.scene.start_poses(k + 1, 0 if seed is None else seed, agent.n_headings,
                                                      agent.move_step)[k]
             else:
@@ -79,27 +103,51 @@ class GymExplorationEnv(gym.Env):
         return self._obs(obs, info), self._info(info)
 
     def step(self, action):
-        if not self.action_space.contains(action):
+        # Discrete.contains takes True for 1; the simulator refuses booleans, so does this
+        if isinstance(action, (bool, np.bool_)) or not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         obs, reward, terminated, truncated, info = self.inner.step(int(action))
         return self._obs(obs, info), float(reward), terminated, truncated, self._info(info)
 
+    def render(self):
+        """The last depth image as ``(H, W, 3)`` uint8 (``render_mode="rgb_array"``), or ``None``
+        before the first reset."""
+        if self.render_mode != "rgb_array":
+            raise NbpError("render() needs render_mode='rgb_array' (the depth image); this env was made without")
+        if self._last_depth is None:
+            return None
+        d = self._last_depth
+        grey = np.where(d > 0, 255.0 * (1.0 - np.clip(d / self.inner.config.camera.max_range, 0.0, 1.0)) ** 0.5, 0.0)
+        return np.repeat(grey.astype(np.uint8)[:, :, None], 3, axis=2)
 
-def make_env(scene: str, preset: str = "aimdoom", max_steps: int | None = None, up: str | None = None,
-             scale: float | None = None) -> GymExplorationEnv:
+
+def make_env(scene: str | os.PathLike, preset: str = "aimdoom", max_steps: int | None = None, up: str | None = None,
+             scale: float | None = None, overrides: list[str] | tuple[str, ...] = (),
+             render_mode: str | None = None) -> GymExplorationEnv:
     """The environment of ``nbp explore`` on the mesh file or scene folder ``scene``, with the
-    simulator preset ``preset`` (``aimdoom``, ``mp3d``, ``tiny``) and a step budget (default: the
-    scene's level's, else the preset's)."""
-    from nbp.config import STEP_BUDGETS, sim_preset
+    simulator preset ``preset`` (``aimdoom``, ``mp3d``, ``tiny``), its settings changed by
+    ``overrides`` (``nbp explore --set`` strings: ``["camera.width=128", "camera.height=72"]``) and
+    a step budget (default: the scene's level's, else the preset's)."""
+    from nbp.config import STEP_BUDGETS, parse_overrides, sim_preset
     from nbp.scenes.scene import find_mesh, load_scene, read_meta
 
-    sim = sim_preset(preset)
+    if not isinstance(scene, (str, os.PathLike)):
+        raise NbpError(f"scene must be a path to a mesh file or scene folder, got {type(scene).__name__}")
+    if isinstance(overrides, str) or not all(isinstance(o, str) for o in overrides):
+        raise NbpError(f"overrides must be a list of 'key=value' strings, got {overrides!r}")
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer))):
+        raise NbpError(f"max_steps must be an integer, got {max_steps!r}")
+    if scale is not None and (isinstance(scale, bool) or not isinstance(scale, (int, float, np.number))):
+        raise NbpError(f"scale must be a number, got {scale!r}")
+    scene = Path(scene)
+    sim = parse_overrides(sim_preset(preset), list(overrides))
     if max_steps is None:
         max_steps = STEP_BUDGETS.get(read_meta(find_mesh(scene)).get("level"), sim.max_steps)
     if max_steps < 1:
         raise NbpError(f"max_steps must be >= 1, got {max_steps}")
     sim = sim.replace(max_steps=int(max_steps))
-    return GymExplorationEnv(load_scene(scene, sim.agent, sim.coverage, up=up, scale=scale), sim)
+    return GymExplorationEnv(load_scene(scene, sim.agent, sim.coverage, up=up, scale=scale), sim,
+                             render_mode=render_mode)
 
 
 if ENV_ID not in gym.registry:
