@@ -114,9 +114,9 @@ def _softmax_sample(logits: np.ndarray, rng: np.random.Generator) -> int:
     return int(rng.choice(len(p), p=p))
 
 
-def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+def _reachable(lat: Lattice, graph, avoid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     source = lat.node_of(lat.origin)
-    dist, pred = shortest_paths(graph, source)
+    dist, pred = shortest_paths(graph, source, avoid)
     ok = np.isfinite(dist)
     ok[source] = False
     return ok, pred, source, dist
@@ -124,7 +124,8 @@ def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int, np.nda
 
 def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
                 penalty: np.ndarray | None = None, exclude: np.ndarray | None = None,
-                reach_weighted: bool = False, rate_offset: float | None = None) -> Plan:
+                reach_weighted: bool = False, rate_offset: float | None = None,
+                avoid: np.ndarray | None = None) -> Plan:
     """Inference: goal = reachable point and heading of maximum ``value`` ``(N_c, V, V)`` (minus
     ``penalty`` ``(V, V)`` if given); every point of the path gets its best heading.
 
@@ -137,8 +138,11 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
     other best and the agent shuttles between them); ignored when it excludes every reachable point.
 
     ``rate_offset`` (moves): rank the goals of positive score by gain per move instead,
-    ``score / (moves to the goal + rate_offset)``; goals of score <= 0 only when no other is left."""
-    ok, pred, source, dist = _reachable(lat, graph)
+    ``score / (moves to the goal + rate_offset)``; goals of score <= 0 only when no other is left.
+
+    ``avoid``: ``(n_nodes,)`` bool, points the path goes round where an equally short path exists
+    (:func:`nbp.policies.planning.shortest_paths`)."""
+    ok, pred, source, dist = _reachable(lat, graph, avoid)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)
     if reach_weighted:
@@ -165,7 +169,7 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
 def plan_approach(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
                   penalty: np.ndarray | None = None, candidates: np.ndarray | None = None,
                   used_targets: np.ndarray | None = None, margin: float = 0.0, max_gap: float | None = None,
-                  seen_clear: np.ndarray | None = None) -> tuple[Plan, int] | None:
+                  seen_clear: np.ndarray | None = None, avoid: np.ndarray | None = None) -> tuple[Plan, int] | None:
     """Inference, when the best goals are out of reach on the planning map: a path to the reachable
     point nearest (straight-line distance) to the best such goal, ending facing it, so that the
     camera looks at the unseen way there. Returns ``(plan, goal node)``, or ``None`` when no goal
@@ -174,8 +178,8 @@ def plan_approach(lat: Lattice, graph, value: np.ndarray, extent: float, current
     ``candidates``: ``(n_nodes,)`` bool, the points that may be the goal (e.g. not visited, not
     predicted surely blocked); ``used_targets``: ``(n_nodes,)`` bool, points not to approach from
     again (a goal behind a wall seen from there is skipped for the next best); scores as in
-    :func:`plan_greedy`."""
-    ok, pred, source, _ = _reachable(lat, graph)
+    :func:`plan_greedy`, ``avoid`` too."""
+    ok, pred, source, _ = _reachable(lat, graph, avoid)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)
     if penalty is not None:

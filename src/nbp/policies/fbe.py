@@ -48,6 +48,8 @@ class FBEConfig:
     # A pixel without depth saw nothing within camera.max_range: its ray clears the cells it crosses.
     # Exact in the simulator; turn it off for a sensor that also drops out on near or dark surfaces.
     clear_no_return: bool = True
+    # Of the equally short paths to the nearest frontier, one through lattice points not stood on yet.
+    prefer_new_points: bool = False
 
 
 class FrontierPolicy(Policy):
@@ -212,10 +214,14 @@ class FrontierPolicy(Policy):
             near[list(self.visited)] = False
         tiers = ((state == FREE) & far_from_walls, (state != OCCUPIED) & far_from_walls,
                  (state != OCCUPIED) & (wall_distance > self.radius - self.cfg.clearance_slack))
+        avoid = None
+        if self.cfg.prefer_new_points and self.visited:
+            avoid = np.zeros(len(self.lattice.xz), dtype=bool)
+            avoid[list(self.visited)] = True
         self.stats["plans"] += 1
         for tier, clear in enumerate(tiers if near.any() else ()):
             graph = self.lattice.graph(clear, self.win_frame, self.blocked_edges)
-            dist, pred = shortest_paths(graph, here)
+            dist, pred = shortest_paths(graph, here, avoid)
             candidates = near & np.isfinite(dist)
             if candidates.any():
                 ids = np.flatnonzero(candidates)

@@ -95,7 +95,9 @@ class NBPPolicy(Policy):
     (:func:`nbp.model.planning.plan_greedy`), so that a near goal can beat a better one far away.
     ``tta`` (test-time augmentation, off by default): run the model on the 8 quarter turns and
     mirrors of the scene about the agent (:mod:`nbp.train.augment`) and plan on the means of the
-    value and obstacle maps mapped back: 8 forward passes a decision.
+    value and obstacle maps mapped back: 8 forward passes a decision. ``prefer_new_points`` (off by
+    default): of the equally short paths to the goal, take one through points not stood on yet
+    (:func:`nbp.policies.planning.shortest_paths` with ``avoid``); the goal rule is unchanged.
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
@@ -114,7 +116,7 @@ class NBPPolicy(Policy):
                  risk_threshold: float = 0.9, replan_on_sight: bool = False, approach_unreachable: bool = False,
                  approach_max_obstacle: float = 0.9, approach_max_gap: float = 3.0,
                  frontier_fallback: float | None = None, remember_allowed: bool = True,
-                 rate_offset: float | None = None, tta: bool = False):
+                 rate_offset: float | None = None, tta: bool = False, prefer_new_points: bool = False):
         meta: dict = {}
         model_given = model is not None
         if model is None:
@@ -145,6 +147,7 @@ class NBPPolicy(Policy):
             rate_offset = self.default_rate_offset
         self.rate_offset = None if rate_offset is None else float(rate_offset)
         self.tta = _flag("tta", tta)
+        self.prefer_new_points = _flag("prefer_new_points", prefer_new_points)
         for name, value in (("obstacle_threshold", obstacle_threshold), ("risk_threshold", self.risk_threshold),
                             ("approach_max_obstacle", self.approach_max_obstacle)):
             if value is not None and not 0.0 <= float(value) <= 1.0:
@@ -429,9 +432,11 @@ class NBPPolicy(Policy):
         lat = window_lattice(here, self.step, self.cfg.extent)
         graph = self._graph(lat, pose, here, prob, allowed)
         self.timings["decisions"] += 1
-        exclude = None
-        if self.avoid_visited:
-            exclude = np.fromiter((self._key(p) in self.visited for p in lat.xz), dtype=bool, count=len(lat.xz))
+        visited = None
+        if self.avoid_visited or self.prefer_new_points:
+            visited = np.fromiter((self._key(p) in self.visited for p in lat.xz), dtype=bool, count=len(lat.xz))
+        exclude = visited if self.avoid_visited else None
+        avoid = visited if self.prefer_new_points else None
         penalty = self._penalty(here)
         plan = None
         if self.approach_unreachable:
@@ -441,14 +446,16 @@ class NBPPolicy(Policy):
             cand &= node_values(lat, prob[None], self.cfg.extent)[:, 0] <= self.approach_max_obstacle
             used = np.fromiter((self._key(p) in self.approached_from for p in lat.xz), dtype=bool, count=len(lat.xz))
             found = plan_approach(lat, graph, value, self.cfg.extent, pose.heading, penalty, cand, used,
-                                  max_gap=self.approach_max_gap, seen_clear=self._seen_clear(pose, here, allowed))
+                                  max_gap=self.approach_max_gap, seen_clear=self._seen_clear(pose, here, allowed),
+                                  avoid=avoid)
             if found is not None:
                 plan = found[0]
                 self.approached_from.add(self._key(plan.positions[-1]))
                 self.stats["approaches"] += 1
         if plan is None:
             plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, penalty, exclude,
-                               reach_weighted=self.reach_weighting and not self.oracle, rate_offset=self.rate_offset)
+                               reach_weighted=self.reach_weighting and not self.oracle, rate_offset=self.rate_offset,
+                               avoid=avoid)
         st = self.stats
         st["decisions"] += 1
         st["no_path"] += int(plan.reachable == 0)
