@@ -235,6 +235,22 @@ def test_gymnasium_make_as_the_readme_does_it(small_scene_dir):
         plain.render()
 
 
+def test_an_env_mid_episode_pickles_and_the_copy_goes_on_the_same(small_scene, tiny_sim):
+    import copy
+    import pickle
+
+    from nbp.sim.gym_env import GymExplorationEnv
+
+    env = GymExplorationEnv(small_scene, tiny_sim)
+    env.reset(seed=0)
+    env.step(9)
+    for other in (pickle.loads(pickle.dumps(env)), copy.deepcopy(env)):
+        mine, theirs = env.step(17), other.step(17)
+        assert np.array_equal(mine[0]["depth"], theirs[0]["depth"]) and mine[1] == theirs[1]
+        env.reset(seed=0)
+        env.step(9)
+
+
 def test_a_scene_loaded_for_another_agent_is_refused(small_scene, tiny_sim):
     import dataclasses
 

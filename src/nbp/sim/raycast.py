@@ -75,6 +75,14 @@ class RayCaster:
             raise NbpError(f"unknown ray-casting backend {backend!r} (auto, mitsuba, embree)")
         self.backend = backend
 
+    # The backends hold native scenes that cannot be pickled: a copy (pickle, deepcopy, a worker
+    # process) carries the mesh and builds its own.
+    def __getstate__(self) -> dict:
+        return {"vertices": self.vertices, "faces": self.faces, "backend": self.backend}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["vertices"], state["faces"], state["backend"])
+
     def intersect(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closest hits of rays ``(N, 3)`` with unit ``directions``.
 
