@@ -30,6 +30,27 @@ def test_load_mesh_up_axis_and_scale(tmp_path):
     assert np.allclose(z_up.extents, [1, 3, 2])  # (x, y, z) -> (x, z, -y)
 
 
+def test_a_z_up_mesh_read_y_up_is_warned_about(tmp_path):
+    import warnings
+
+    from nbp.errors import NbpWarning
+    from nbp.pose import Z_UP_TO_Y_UP
+
+    room = box_room(8.0, 8.0, 2.5)
+    room.export(tmp_path / "y_up.ply")
+    z_up = room.copy()
+    to_z_up = np.eye(4)
+    to_z_up[:3, :3] = Z_UP_TO_Y_UP.T
+    z_up.apply_transform(to_z_up)  # as a Z-up tool would save it
+    z_up.export(tmp_path / "z_up.ply")
+    with pytest.warns(NbpWarning, match="Z-up mesh read as Y up"):
+        load_scene(tmp_path / "z_up.ply", use_cache=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NbpWarning)
+        load_scene(tmp_path / "z_up.ply", up="z", use_cache=False)
+        load_scene(tmp_path / "y_up.ply", use_cache=False)
+
+
 @pytest.mark.parametrize("content, message", [
     (None, "not found"),
     (b"", "cannot read|no triangles"),

@@ -12,7 +12,7 @@ import threading
 from pathlib import Path
 
 from nbp import __version__
-from nbp.errors import NbpError
+from nbp.errors import NbpError, show_warnings_as_lines
 from nbp.policies.registry import is_oracle, policy_names
 
 
@@ -382,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     # kernels on a 2-core machine starve each other (docs/coverage.md); one BLAS thread per process.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    show_warnings_as_lines()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "handler", None):

@@ -15,6 +15,9 @@ def init_worker_process(poll_seconds: float = 1.0) -> None:
     worker notices it is orphaned within ``poll_seconds`` (or at its next write to the parent) and
     exits instead of finishing its queue beside a resumed run."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from nbp.errors import show_warnings_as_lines
+
+    show_warnings_as_lines()  # a scene's warning reads as in the parent
     # The result pipe of a parent killed outright is broken: a worker that finishes an item then
     # dies of SIGPIPE, silently, instead of printing a BrokenPipeError traceback (Python ignores
     # SIGPIPE by default). A live parent reads every pipe, so this changes nothing else.

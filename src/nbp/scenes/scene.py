@@ -14,12 +14,13 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+import warnings
 
 import numpy as np
 import trimesh
 
 from nbp.config import AgentConfig, CoverageConfig
-from nbp.errors import NbpError
+from nbp.errors import NbpError, NbpWarning
 from nbp.pose import Pose
 from nbp.scenes.freespace import FreeSpace, GridFrame, compute_free_space
 from nbp.scenes.mesh import MESH_SUFFIXES, load_mesh, mesh_digest
@@ -150,8 +151,27 @@ def load_scene(path: str | Path, agent: AgentConfig | None = None, coverage: Cov
     meta = read_meta(mesh_path)
     mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"),
                      scale=float(meta.get("scale", 1.0)) if scale is None else scale)
+    if up is None and "up" not in meta:
+        _warn_if_z_up(mesh, mesh_path)
     return build_scene(mesh, agent, coverage, meta=meta, name=mesh_path.parent.name if mesh_path.stem == "mesh"
                        else mesh_path.stem, cache_dir=_cache_dir(mesh_path) if use_cache else None, path=mesh_path)
+
+
+def _warn_if_z_up(mesh: trimesh.Trimesh, path: Path) -> None:
+    """Warn when a mesh read Y up looks Z up: in a building, floors and ceilings (normals along the
+    up axis) outweigh the walls facing any one horizontal direction, so far more surface facing
+    +-Z than +-Y means Z is up. Generated and Doom levels have 0.5-0.9 times the area, a Z-up room
+    read Y up about 2."""
+    normals, areas = mesh.face_normals, mesh.area_faces
+    facing_y = areas[np.abs(normals[:, 1]) > 0.9].sum()
+    facing_z = areas[np.abs(normals[:, 2]) > 0.9].sum()
+    if facing_z > Z_UP_HINT * facing_y:
+        warnings.warn(f"{path}: {facing_z / max(facing_y, 1e-12):.1f} times more surface faces +-Z than +-Y: "
+                      "a Z-up mesh read as Y up? (--up z, or \"up\": \"z\" in meta.json)", NbpWarning, stacklevel=3)
+
+
+#: :func:`_warn_if_z_up` warns above this ratio of +-Z-facing to +-Y-facing surface area.
+Z_UP_HINT = 1.4
 
 
 def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageConfig, meta: dict | None = None,
