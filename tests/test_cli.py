@@ -61,7 +61,7 @@ def test_evaluate_refuses_a_different_config_in_the_same_folder(small_scene_dir,
             "--out", str(out), "--workers", "1", "--preset", "tiny"]
     assert main(base + ["--steps", "3"]) == 0
     assert main(base + ["--steps", "4"]) == 2
-    assert "different configuration (sim differ)" in capsys.readouterr().err
+    assert "different configuration (sim.max_steps: 3 -> 4)" in capsys.readouterr().err
     # the same folder of scenes written another way is the same configuration
     moved = base[:2] + [str(small_scene_dir) + "/"] + base[3:]
     assert main(moved + ["--steps", "3"]) == 0
@@ -89,6 +89,33 @@ def test_evaluate_tables_cover_every_policy_of_the_folder(small_scene_dir, tmp_p
                                                                         ("random", 1)]
     assert all(f.stat().st_mtime_ns == t for f, t in first.items())
     assert json.loads((out / "config.json").read_text())["trajectories"] == 2
+    # fewer start poses asked for (the default of a later command): the folder keeps its 2, no table shrinks
+    capsys.readouterr()
+    assert main(base + ["--policies", "fbe"]) == 0
+    assert "holds 2 start poses a scene" in capsys.readouterr().out
+    assert len(json.loads((out / "episodes.json").read_text())) == 4
+    assert json.loads((out / "config.json").read_text())["trajectories"] == 2
+
+
+def test_a_policy_whose_first_run_finished_nothing_is_forgotten(small_scene_dir, tmp_path, monkeypatch):
+    import nbp.eval.benchmark as benchmark
+
+    out = tmp_path / "res"
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--trajectories", "1", "--out", str(out),
+            "--workers", "1", "--no-progress"] + TINY
+    assert main(base + ["--policies", "random"]) == 0
+    real = benchmark.evaluate
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(benchmark, "evaluate", interrupted)
+    assert main(base + ["--policies", "fbe"]) == 130  # stopped before fbe finished an episode
+    assert "fbe" in json.loads((out / "config.json").read_text())["policies"]
+    monkeypatch.setattr(benchmark, "evaluate", real)
+    assert main(base + ["--policies", "random"]) == 0
+    assert json.loads((out / "config.json").read_text())["policies"] == ["random"]
+    assert {r["policy"] for r in json.loads((out / "episodes.json").read_text())} == {"random"}
 
 
 def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, tmp_path, capsys):
@@ -300,3 +327,15 @@ def test_sigterm_stops_a_command_as_ctrl_c_does(tmp_path, monkeypatch, capsys):
     assert time.monotonic() - started < 4
     assert "interrupted: finished episodes are kept" in capsys.readouterr().err
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_evaluate_says_when_the_seed_cannot_change_the_starts(small_scene_dir, tmp_path, capsys):
+    meta = json.loads((small_scene_dir / "meta.json").read_text())
+    meta["start_poses"] = [[1.5, 1.5, 0], [3.0, 1.5, 2]]
+    (small_scene_dir / "meta.json").write_text(json.dumps(meta))
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--workers", "1",
+            "--no-progress"] + TINY
+    assert main(base + ["--trajectories", "2", "--seed", "3", "--out", str(tmp_path / "a")]) == 0
+    assert "--seed 3 does not change them" in capsys.readouterr().out
+    assert main(base + ["--trajectories", "3", "--seed", "3", "--out", str(tmp_path / "b")]) == 0
+    assert "does not change" not in capsys.readouterr().out  # the third start is drawn with the seed

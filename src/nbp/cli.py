@@ -132,7 +132,8 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
                    "(aimdoom preset: 0.5, mp3d: 0.05)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any simulator setting, e.g. camera.width=128 or agent.move_step=1.0")
-    p.add_argument("--backend", choices=["auto", "mitsuba", "embree"], default=None, help="ray-casting backend")
+    p.add_argument("--backend", choices=["auto", "mitsuba", "embree"], default=None, help="ray-casting backend [default: the preset's, "
+                   "auto: mitsuba if it loads, else embree]")
     p.add_argument("--checkpoint", default=None, help="model checkpoint for the nbp policies "
                    "(default: the shipped one)")
     p.add_argument("--policy-option", action="append", default=[], metavar="KEY=VALUE",
@@ -197,6 +198,20 @@ def _write_ply(path: Path, points) -> None:
     atomic_write_bytes(path, header + pts.astype("<f4").tobytes())
 
 
+def _finished_policies(out: Path) -> set[str]:
+    """Names of the policies with a finished episode in results folder ``out``
+    (``episodes/<scene>/<policy>__<k>.json``)."""
+    return {f.stem.rsplit("__", 1)[0] for f in (out / "episodes").glob("*/*.json")} if (out / "episodes").is_dir() else set()
+
+
+def _changes(key: str, old, new) -> list[str]:
+    """``"key: old -> new"`` for each leaf setting that differs (nested dictionaries by dotted keys)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [c for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)
+                for c in _changes(f"{key}.{k}", old.get(k), new.get(k))]
+    return [f"{key}: {json.dumps(old)} -> {json.dumps(new)}"]
+
+
 def _same_setting(key: str, old, new) -> bool:
     if key == "scenes" and isinstance(old, str):  # the same folder written another way
         return Path(old).resolve() == Path(new).resolve()
@@ -250,8 +265,9 @@ def cmd_evaluate(args) -> int:
             differ = sorted(k for k in set(old) | set(run_config)
                             if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
             if differ:
-                raise NbpError(f"{out} holds results of a different configuration ({', '.join(differ)} differ); "
-                               "choose another --out")
+                changes = [c for k in differ for c in _changes(k, old.get(k), run_config.get(k))]
+                shown = "; ".join(changes[:4]) + ("; ..." if len(changes) > 4 else "")
+                raise NbpError(f"{out} holds results of a different configuration ({shown}); choose another --out")
             # A learned policy's checkpoint is checked by content (policies.json); a folder written
             # before that file existed has only the checkpoint's path to go by.
             learned = [p for p in policies if p.startswith("nbp")]
@@ -259,11 +275,19 @@ def cmd_evaluate(args) -> int:
                     and any(p in old.get("policies", []) for p in learned)):
                 raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint {old['checkpoint']}; "
                                "choose another --out")
-            # The tables cover every policy of the folder: the earlier ones are evaluated again (their
-            # finished episodes are kept), with the folder's checkpoint unless another is given.
-            old_policies = [p for p in old.get("policies", []) if isinstance(p, str)]
+            # The tables cover every policy of the folder with finished episodes (one whose first run was
+            # stopped before any finished is forgotten): the earlier ones are evaluated again (their
+            # finished episodes are kept), with the folder's checkpoint unless another is given, and
+            # from as many start poses as the folder holds, so that no table loses episodes.
+            finished = _finished_policies(out)
+            old_policies = [p for p in old.get("policies", []) if isinstance(p, str) and p in finished]
             run_config["policies"] = list(dict.fromkeys(old_policies + policies))
             run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
+            old_trajectories = old.get("trajectories")
+            if isinstance(old_trajectories, int) and old_trajectories > args.trajectories:
+                run_config["trajectories"] = old_trajectories
+                print(f"{out} holds {old_trajectories} start poses a scene: every policy runs from all of them "
+                      f"(not {args.trajectories})")
         policies = run_config["policies"]
         if _user_policy_sources(policies):
             run_config["policy_modules"] = _user_policy_sources(policies)
@@ -273,18 +297,26 @@ def cmd_evaluate(args) -> int:
                                                    checkpoint=run_config["checkpoint"]), policies)
         check_fingerprints(out, policies, kwargs)  # before config.json is touched
         write_json(previous, run_config)
-        print(f"{len(scenes)} scene(s) x {args.trajectories} start pose(s) x {len(policies)} polic(ies), "
-              f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
-        results = evaluate(scenes, root, policies, args.trajectories, args.seed, out, sim, workers=args.workers,
+        trajectories = run_config["trajectories"]
+        kept = sum(1 for _ in (out / "episodes").rglob("*.json")) if (out / "episodes").is_dir() else 0
+        print(f"{len(scenes)} scene(s) x {trajectories} start pose(s) x {len(policies)} polic(ies), "
+              f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m"
+              + (f"; {kept} finished episode(s) kept" if kept else ""))
+        recorded = min(len(read_meta(find_mesh(p)).get("start_poses") or []) for p in scenes)
+        if args.seed != 0 and recorded >= trajectories:
+            print(f"note: every scene records at least {recorded} start poses, so all {trajectories} are recorded "
+                  f"ones: --seed {args.seed} does not change them (it draws only starts beyond them)")
+        results = evaluate(scenes, root, policies, trajectories, args.seed, out, sim, workers=args.workers,
                            policy_kwargs=kwargs, progress=not args.no_progress, up=args.up, scale=args.scale)
         table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference,
                               oracles=[p for p in policies if is_oracle(p)])
         curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
                   for p in policies}
         coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png",
-                      title=f"{len(scenes)} scene(s), epsilon {sim.coverage.epsilon:g} m")
+                      title=f"{root.name}{f' ({args.split})' if args.split else ''}: {len(scenes)} scene(s) x "
+                      f"{trajectories} start(s), {sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
         print(table)
-        print(f"results in {out}/ (summary.md/csv/json, episodes.csv/json, coverage.png)")
+        print(f"results in {out}/ (summary.md/csv/json, episodes.csv/json, coverage.png/pdf)")
     return 0
 
 
@@ -309,7 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", required=True, help="mesh file (OBJ/PLY/GLB/STL/OFF) or scene folder")
     p.add_argument("--policy", default="fbe", help=f"{', '.join(policy_names())}, or one of --policy-module "
                    "[default: fbe]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the start pose and the policy [default: 0]; "
+    p.add_argument("--seed", type=int, default=0, help="seed of the policy and of start poses drawn beyond the "
+                   "scene's recorded ones (a generated map records 5, the same for every seed) [default: 0]; "
                    "--seed S --start-index K replays episode K of `nbp evaluate --seed S` on the scene")
     p.add_argument("--start-index", type=int, default=0, help="which of the seed's start poses [default: 0]")
     p.add_argument("--out", required=True, help="output folder")
@@ -324,12 +357,16 @@ def build_parser() -> argparse.ArgumentParser:
                        "rows, a summary table (mean ± std) and the differences to a reference policy paired "
                        "by scene and start pose. Resumable: finished episodes are kept.")
     p.add_argument("--scenes", required=True, help="a scene, or a folder of scenes / a generated dataset")
-    p.add_argument("--split", default=None, help="only scenes of this split (train/test) of a dataset")
+    p.add_argument("--split", default=None,
+                   help="only scenes of this split (train/test) of a dataset [default: every scene]")
     p.add_argument("--policies", default="random,fbe",
                    help=f"comma-separated names of {', '.join(policy_names())}, and of the policies of "
                    "--policy-module [default: random,fbe]")
-    p.add_argument("--trajectories", type=int, default=5, help="start poses per scene [default: 5]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the start poses [default: 0]")
+    p.add_argument("--trajectories", type=int, default=5,
+                   help="start poses per scene [default: 5]; a results folder holding more keeps its number")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the episodes and of the start poses drawn beyond a scene's recorded ones: a "
+                   "generated map records 5 (the benchmark's fixed starts, the same for every seed) [default: 0]")
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--reference", default=None,
                    help="policy the others are paired against [default: fbe if evaluated, else the first]")

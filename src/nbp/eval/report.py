@@ -17,7 +17,8 @@ ROW_FIELDS = ["scene", "policy", "trajectory_index", "seed", "epsilon", "steps",
 
 
 def summarize(results: list[dict], policies: list[str], oracles=()) -> list[dict]:
-    """One row per policy (in the given order): episode count, mean and std of the metrics;
+    """One row per policy (in the given order): episode count, mean and sample standard deviation
+    (``ddof=1``; ``None`` for a single episode) of the metrics;
     ``oracle`` says whether the policy is among ``oracles`` (given the scene's ground truth)."""
     rows = []
     for pol in policies:
@@ -29,7 +30,7 @@ def summarize(results: list[dict], policies: list[str], oracles=()) -> list[dict
             vals = np.array([r[key] for r in rs if r.get(key) is not None], dtype=np.float64)
             vals = vals[np.isfinite(vals)]
             row[f"{key}_mean"] = float(vals.mean()) if len(vals) else None
-            row[f"{key}_std"] = float(vals.std()) if len(vals) else None
+            row[f"{key}_std"] = float(vals.std(ddof=1)) if len(vals) > 1 else None  # sample std; none of one
         row["oracle"] = pol in oracles
         counters = sorted({k for r in rs for k in (r.get("policy_stats") or {})})
         if counters:  # the policy's own per-episode counters (e.g. NBP's decisions), as means
@@ -50,7 +51,7 @@ def default_reference(policies: list[str]) -> str | None:
 def paired_differences(results: list[dict], policies: list[str], reference: str, oracles=()) -> list[dict]:
     """One row per policy other than ``reference``: over the (scene, start pose) pairs both ran, the mean
     difference ``policy - reference`` of final coverage and AUC with its standard error (sample std /
-    sqrt(pairs); 0 for one pair), the episodes where the policy's final coverage is higher / lower, and
+    sqrt(pairs); ``None`` for one pair), the episodes where the policy's final coverage is higher / lower, and
     the scenes where its mean over the scene's starts is higher; ``oracle`` as in :func:`summarize`."""
     def by_pair(pol):
         return {(r["scene"], r["trajectory_index"]): r for r in results if r["policy"] == pol}
@@ -69,7 +70,7 @@ def paired_differences(results: list[dict], policies: list[str], reference: str,
                  for key in ("final_coverage", "auc")}
         for key, d in diffs.items():
             row[f"{key}_diff_mean"] = float(d.mean())
-            row[f"{key}_diff_se"] = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
+            row[f"{key}_diff_se"] = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None
         d = diffs["final_coverage"]
         row["episodes_higher"], row["episodes_lower"] = int((d > 0).sum()), int((d < 0).sum())
         per_scene: dict[str, list[float]] = {}
@@ -91,9 +92,13 @@ def paired_markdown(paired: list[dict]) -> str:
              "|---|---|---|---|---|---|"]
     for r in paired:
         lines.append(f"| {_label(r)} | {r['pairs']} | {r['final_coverage_diff_mean']:+.3f} "
-                     f"({r['final_coverage_diff_se']:.3f}) | {r['auc_diff_mean']:+.3f} ({r['auc_diff_se']:.3f}) | "
+                     f"({_se(r['final_coverage_diff_se'])}) | {r['auc_diff_mean']:+.3f} ({_se(r['auc_diff_se'])}) | "
                      f"{r['episodes_higher']} / {r['episodes_lower']} | {r['scenes_higher']} of {r['scenes']} |")
     return "\n".join(lines) + "\n"
+
+
+def _se(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
 
 
 def _label(row: dict) -> str:
@@ -112,17 +117,27 @@ def markdown_table(summary: list[dict], epsilon: float, budget: int, title: str 
         m, s = row.get(f"{key}_mean"), row.get(f"{key}_std")
         if m is None:
             return "-"
+        if s is None:  # one episode: no spread to give
+            return f"{m * scale:.{digits}f}"
         return f"{m * scale:.{digits}f} ± {s * scale:.{digits}f}"
 
+    completeness = any(r.get("comp_ratio_mean") is not None for r in summary)
     lines = []
     if title:
         lines += [f"### {title}", ""]
-    lines += [f"Coverage threshold epsilon = {epsilon:g} m; step budget {budget}; Comp. = share of ground-truth "
-              "points within 5 cm / mean distance to the reconstruction.", ""]
-    lines += ["| Policy | Episodes | Final Cov. | AUC | Comp. (%) | Comp. (cm) |", "|---|---|---|---|---|---|"]
+    heading = f"Coverage threshold epsilon = {epsilon:g} m; step budget {budget}; mean ± sample std over episodes"
+    if completeness:
+        heading += "; Comp. = share of ground-truth points within 5 cm / mean distance to the reconstruction"
+    lines += [heading + ".", ""]
+    if completeness:
+        lines += ["| Policy | Episodes | Final Cov. | AUC | Comp. (%) | Comp. (cm) |", "|---|---|---|---|---|---|"]
+    else:
+        lines += ["| Policy | Episodes | Final Cov. | AUC |", "|---|---|---|---|"]
     for r in summary:
-        lines.append(f"| {_label(r)} | {r['episodes']} | {pm(r, 'final_coverage')} | {pm(r, 'auc')} | "
-                     f"{pm(r, 'comp_ratio', 100, 2)} | {pm(r, 'comp_distance_m', 100, 2)} |")
+        row = f"| {_label(r)} | {r['episodes']} | {pm(r, 'final_coverage')} | {pm(r, 'auc')} |"
+        if completeness:
+            row += f" {pm(r, 'comp_ratio', 100, 2)} | {pm(r, 'comp_distance_m', 100, 2)} |"
+        lines.append(row)
     return "\n".join(lines) + _oracle_note(summary)
 
 

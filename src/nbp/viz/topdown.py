@@ -11,25 +11,46 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 
-def _floor_plan(ax, scene) -> None:
+#: Floor-plan colours (RGB in [0, 1]) and what they mean, shared by every top-down picture.
+FLOOR_COLOURS = (((0.85, 0.90, 0.97), "reachable floor"), ((0.93, 0.93, 0.93), "free, not reachable"),
+                 ((0.25, 0.25, 0.25), "obstacle at body height"))
+
+#: Resolution of the PNG pictures; coverage plots are also written as PDF (vector) for papers.
+DPI = 150
+
+
+def _floor_plan(ax, scene) -> list:
+    """Draw the scene's free-space grid; return legend handles for its colours."""
+    from matplotlib.patches import Patch
+
     free = scene.free
     img = np.full(free.reachable.shape + (3,), 1.0)
-    img[free.geometry_free & ~free.reachable] = (0.93, 0.93, 0.93)
-    img[free.reachable] = (0.85, 0.90, 0.97)
-    img[free.obstacles] = (0.25, 0.25, 0.25)
+    (reach, _), (unreached, _), (obstacle, _) = FLOOR_COLOURS
+    img[free.geometry_free & ~free.reachable] = unreached
+    img[free.reachable] = reach
+    img[free.obstacles] = obstacle
     ax.imshow(img, origin="upper", extent=(*free.frame.extent()[:2], free.frame.extent()[3], free.frame.extent()[2]),
               interpolation="nearest")
+    return [Patch(facecolor=c, edgecolor="0.6", label=label) for c, label in FLOOR_COLOURS]
+
+
+def legend_below(ax, handles: list, ncol: int = 3) -> None:
+    """A legend under the axes, where it hides nothing of the map."""
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=ncol, fontsize=8,
+              frameon=False)
 
 
 def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: str | Path, title: str = "",
                     n_headings: int = 8, max_points: int = 60000) -> None:
-    """Floor plan, trajectory coloured by time, and the ground-truth surface near the agent's
-    height as covered (green) / missed (red). ``trajectory``: ``[[x, z, heading], ...]``;
+    """Floor plan, trajectory coloured by move, and the ground-truth surface near the agent's
+    height (from 1.2 m below to 0.6 m above the camera: the walls it sees; the floor and ceiling
+    would hide them) as covered (green) / missed (red). ``trajectory``: ``[[x, z, heading], ...]``;
     ``covered``: ``(N,)`` bool over ``scene.gt_points``."""
-    fig, ax = plt.subplots(figsize=(8, 8 * scene.free.reachable.shape[0] / max(scene.free.reachable.shape[1], 1) + 0.8))
-    _floor_plan(ax, scene)
+    fig, ax = plt.subplots(figsize=(8, 8 * scene.free.reachable.shape[0] / max(scene.free.reachable.shape[1], 1) + 1.2))
+    handles = _floor_plan(ax, scene)
     if covered is not None:
         pts = scene.gt_points
         y = scene.camera_y
@@ -37,53 +58,60 @@ def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: s
         idx = np.flatnonzero(band)
         if len(idx) > max_points:
             idx = np.random.default_rng(0).choice(idx, max_points, replace=False)
-        for mask, color, label in ((~covered[idx], "#d62728", "missed"), (covered[idx], "#2ca02c", "covered")):
+        for mask, color in ((~covered[idx], "#d62728"), (covered[idx], "#2ca02c")):
             sel = idx[mask]
-            ax.scatter(pts[sel, 0], pts[sel, 2], s=0.3, c=color, linewidths=0, label=label, rasterized=True)
+            ax.scatter(pts[sel, 0], pts[sel, 2], s=0.3, c=color, linewidths=0, rasterized=True)
+        handles += [Line2D([], [], marker="o", ls="", color=c, label=lab) for c, lab in
+                    (("#2ca02c", "surface covered"), ("#d62728", "surface missed"))]
     traj = np.asarray(trajectory, dtype=np.float64)
     if len(traj) > 1:
         segs = np.stack([traj[:-1, :2], traj[1:, :2]], axis=1)
         lc = LineCollection(segs, cmap="plasma", linewidths=2.0)
-        lc.set_array(np.arange(len(segs)))
+        lc.set_array(np.arange(1, len(segs) + 1))  # segment k is move k
         ax.add_collection(lc)
-        fig.colorbar(lc, ax=ax, fraction=0.035, label="step")
+        fig.colorbar(lc, ax=ax, fraction=0.035, label="move")
     if len(traj):
         ax.plot(traj[0, 0], traj[0, 1], "o", color="navy", ms=8)
         yaw = 2 * np.pi * traj[:, 2] / n_headings
         # angles="xy": the arrows follow the data axes, whose z runs downwards ("uv" would draw +z upwards)
         ax.quiver(traj[:, 0], traj[:, 1], np.cos(yaw), np.sin(yaw), angles="xy", color="k", scale=40, width=0.002,
                   alpha=0.6)
+        handles += [Line2D([], [], marker="o", ls="", color="navy", label="start"),
+                    Line2D([], [], marker=r"$\rightarrow$", ls="", color="k", ms=10, label="heading")]
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.set_aspect("equal")
     ax.set_title(title)
-    handles = [Line2D([], [], marker="o", ls="", color=c, label=lab) for c, lab in
-               (("#2ca02c", "covered"), ("#d62728", "missed"), ("navy", "start"))]
-    ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.8)
-    fig.tight_layout()
+    legend_below(ax, handles)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
     plt.close(fig)
 
 
 def coverage_plot(curves: dict[str, list[np.ndarray]], path: str | Path, title: str = "") -> None:
-    """Mean coverage over steps with a +-1 std band, one curve per policy."""
+    """Mean coverage over steps, one curve per policy, with a band of +-1 sample standard deviation
+    over its episodes (none for a single episode). Written to ``path`` (PNG) and beside it as PDF."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name, cs in curves.items():
         arr = np.asarray(cs, dtype=np.float64)
         if arr.ndim == 1:
             arr = arr[None]
-        m, s = arr.mean(axis=0), arr.std(axis=0)
+        m = arr.mean(axis=0)
         t = np.arange(arr.shape[1])
-        ax.plot(t, m, label=f"{name} (n={arr.shape[0]})")
-        ax.fill_between(t, m - s, m + s, alpha=0.2)
+        (line,) = ax.plot(t, m, label=f"{name} (n={arr.shape[0]})")
+        if arr.shape[0] > 1:
+            s = arr.std(axis=0, ddof=1)
+            ax.fill_between(t, m - s, m + s, alpha=0.2, color=line.get_color(), linewidth=0)
     ax.set_xlabel("step")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("surface coverage")
     ax.set_ylim(0, 1)
+    ax.set_xlim(0, max((len(np.atleast_2d(c)[0]) for c in curves.values()), default=1) - 1)
     ax.grid(alpha=0.3)
-    ax.legend()
-    ax.set_title(title)
+    ax.legend(title="mean ± 1 std over episodes", fontsize=8, title_fontsize=8)
+    ax.set_title(title, fontsize=10)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=DPI)
+    fig.savefig(Path(path).with_suffix(".pdf"))
     plt.close(fig)

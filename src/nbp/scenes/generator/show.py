@@ -74,7 +74,7 @@ def show_map(path: str | Path, out: str | Path, dpi: int = 120) -> Path:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.invert_yaxis()  # Z downwards, as in every top-down picture (docs/conventions.md)
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=3, fontsize=7, frameon=False)  # off the map
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
