@@ -210,7 +210,10 @@ def test_evaluate_reads_z_up_meshes_in_centimetres(tmp_path):
     out = tmp_path / "res"
     base = ["evaluate", "--scenes", str(folder), "--policies", "fbe", "--trajectories", "1", "--workers", "1",
             "--no-progress", "--out", str(out)] + TINY
-    assert main(base) == 2  # read as Y-up metres it is no scene
+    from nbp.errors import NbpWarning
+
+    with pytest.warns(NbpWarning, match="a Z-up mesh read as Y up"):
+        assert main(base) == 2  # read as Y-up metres it is no scene
     assert main(base + ["--up", "z", "--scale", "0.01"]) == 0
     assert json.loads((out / "config.json").read_text())["up"] == "z"
 
@@ -339,3 +342,26 @@ def test_evaluate_says_when_the_seed_cannot_change_the_starts(small_scene_dir, t
     assert "--seed 3 does not change them" in capsys.readouterr().out
     assert main(base + ["--trajectories", "3", "--seed", "3", "--out", str(tmp_path / "b")]) == 0
     assert "does not change" not in capsys.readouterr().out  # the third start is drawn with the seed
+
+
+def test_episodes_record_their_code_and_a_mixed_folder_is_warned_about(small_scene_dir, tmp_path):
+    from nbp.errors import NbpWarning
+    from nbp.provenance import source_sha256, source_tag
+
+    out = tmp_path / "res"
+    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "2",
+            "--workers", "1", "--no-progress", "--out", str(out)] + TINY
+    assert main(args) == 0
+    assert json.loads((out / "config.json").read_text())["nbp"]["source_sha256"] == source_sha256()
+    files = sorted((out / "episodes").rglob("*.json"))
+    assert [json.loads(f.read_text())["nbp_source"] for f in files] == [source_tag()] * 2
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NbpWarning)
+        assert main(args) == 0  # the same code: nothing to say
+    older = json.loads(files[0].read_text())
+    older["nbp_source"] = "0123456789abcdef"  # as if made before a `git pull`
+    files[0].write_text(json.dumps(older))
+    with pytest.warns(NbpWarning, match="1 of the 2 episodes were made by another version"):
+        assert main(args) == 0

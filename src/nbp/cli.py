@@ -222,6 +222,7 @@ def cmd_evaluate(args) -> int:
     from nbp.eval.benchmark import check_fingerprints, check_run, discover_scenes, evaluate
     from nbp.eval.report import write_reports
     from nbp.io import folder_lock, output_folder, read_json_object, write_json
+    from nbp.provenance import code_record
     from nbp.eval.metrics import padded_curve
     from nbp.scenes.scene import find_mesh, read_meta
     from nbp.viz.topdown import coverage_plot
@@ -255,13 +256,14 @@ def cmd_evaluate(args) -> int:
                       "trajectories": args.trajectories, "seed": args.seed, "checkpoint": args.checkpoint,
                       "policy_options": sorted(args.policy_option)}
         run_config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
+        run_config["nbp"] = code_record()  # of this run; each episode file records its own
         previous = out / "config.json"
         # A folder whose runs all failed before finishing an episode holds nothing to protect.
         if previous.exists() and any((out / "episodes").rglob("*.json")):
             # Adding policies or start poses to a results folder is fine (start k and its episode seed do not
             # depend on how many are asked for); changing anything that shapes the episodes is not.
             old = read_json_object(previous, "choose another --out")
-            volatile = ("policies", "checkpoint", "trajectories", "policy_modules")
+            volatile = ("policies", "checkpoint", "trajectories", "policy_modules", "nbp")
             differ = sorted(k for k in set(old) | set(run_config)
                             if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
             if differ:

@@ -15,20 +15,19 @@ class NbpWarning(UserWarning):
 
 
 def show_warnings_as_lines() -> None:
-    """Print :class:`NbpWarning` as ``warning: <message>`` on stderr (no file and line of the
-    code that warned); other warnings as Python prints them."""
-    import sys
+    """Format :class:`NbpWarning` as ``warning: <message>`` (no file and line of the code that
+    warned) wherever Python prints warnings; other warnings as Python formats them. Only the
+    formatting changes, so ``warnings.catch_warnings(record=True)`` still records them."""
     import warnings
 
-    default = warnings.showwarning
-
-    def show(message, category, filename, lineno, file=None, line=None):
-        if issubclass(category, NbpWarning):
-            print(f"warning: {message}", file=file or sys.stderr)
-        else:
-            default(message, category, filename, lineno, file, line)
-
-    if getattr(warnings.showwarning, "_nbp", False):
+    default = warnings.formatwarning
+    if getattr(default, "_nbp", False):
         return
-    show._nbp = True
-    warnings.showwarning = show
+
+    def formatted(message, category, filename, lineno, line=None):
+        if issubclass(category, NbpWarning):
+            return f"warning: {message}\n"
+        return default(message, category, filename, lineno, line)
+
+    formatted._nbp = True
+    warnings.formatwarning = formatted

@@ -2,17 +2,20 @@
 
 Layout of a results folder::
 
-    config.json              the resolved simulator config and the command's arguments
-    episodes/<scene>/<policy>__<k>.json   one finished episode (EpisodeResult), written atomically
+    config.json              the resolved simulator config, the command's arguments, the nbp version
+                             and source fingerprint of the last run (nbp.provenance)
+    episodes/<scene>/<policy>__<k>.json   one finished episode (EpisodeResult, with ``nbp_source``: the
+                             source fingerprint of the code that ran it), written atomically
     episodes.csv / episodes.json          every finished episode, one row each
     summary.md / summary.csv / summary.json   mean +- std per policy (and per scene in the JSON)
-    coverage.png             mean coverage over steps per policy
+    coverage.png / .pdf      mean coverage over steps per policy
     policies.json            what made each policy's episodes: its options and the SHA-256 of its
                              checkpoint file
 
 A killed run started again with the same arguments keeps the finished episodes and runs the rest.
 Episodes of a policy whose options or checkpoint *content* changed since are not reused: an error
-(``on_change="error"``) or they are redone (``on_change="redo"``, the demo).
+(``on_change="error"``) or they are redone (``on_change="redo"``, the demo). Episodes made by
+other nbp source code are kept, with a warning that says how many.
 """
 
 from __future__ import annotations
@@ -21,14 +24,16 @@ import functools
 import hashlib
 import json
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
 from nbp.config import SimConfig
-from nbp.errors import NbpError
+from nbp.errors import NbpError, NbpWarning
 from nbp.io import atomic_write_text
+from nbp.provenance import source_tag
 from nbp.scenes.scene import find_mesh
 
 
@@ -132,6 +137,7 @@ def run_task(task: Task, out: str) -> dict:
                          trajectory_index=task.trajectory_index)
     result.scene = task.scene_name
     d = result.to_dict()
+    d["nbp_source"] = source_tag()  # which code made it (a mixed folder is noticed on resume)
     atomic_write_text(episode_file(Path(out), task), json.dumps(d))
     return d
 
@@ -325,4 +331,10 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
     bar.close()
     if errors:
         raise NbpError(f"{len(errors)} episode(s) failed; first: {errors[0]}")
+    other = sum(r.get("nbp_source") != source_tag() for r in results)
+    if other:
+        warnings.warn(f"{out}: {other} of the {len(results)} episodes were made by another version of nbp's source "
+                      f"code than this one ({source_tag()}; see nbp_source in their files, none in files older than "
+                      "the record) and are mixed with its own in the tables; a new --out runs all with this code",
+                      NbpWarning, stacklevel=2)
     return results
