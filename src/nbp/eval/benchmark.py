@@ -15,7 +15,7 @@ Layout of a results folder::
 A killed run started again with the same arguments keeps the finished episodes and runs the rest.
 Episodes of a policy whose options or checkpoint *content* changed since are not reused: an error
 (``on_change="error"``) or they are redone (``on_change="redo"``, the demo). Episodes made by
-other nbp source code are kept, with a warning that says how many.
+other nbp source code are kept with a warning that says how many, or redone (``"redo"``).
 """
 
 from __future__ import annotations
@@ -281,7 +281,8 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
              scale: float | None = None) -> list[dict]:
     """Run every (scene, start pose, policy) episode not already in ``out``; return all results.
     ``on_change``: what to do with a policy's episodes when its options or checkpoint changed
-    (``"error"`` or ``"redo"``). ``up`` / ``scale``: of every mesh, over those of its meta.json
+    (``"error"`` or ``"redo"``; ``"redo"`` also runs again the episodes made by other nbp source
+    code, which ``"error"`` keeps with a warning). ``up`` / ``scale``: of every mesh, over those of its meta.json
     (:func:`nbp.scenes.scene.load_scene`). Policies of the user's files
     (:func:`nbp.policies.registry.load_policy_module`, loaded before) run too: the workers load
     the same files."""
@@ -297,6 +298,8 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
     results, todo = [], []
     for t in tasks:
         done = _finished(episode_file(out, t), t)
+        if done is not None and on_change == "redo" and done.get("nbp_source") != source_tag():
+            done = None  # made by other code: run again
         if done is None:
             todo.append(t)
         else:
