@@ -902,5 +902,9 @@ def completeness(gt_points: np.ndarray, recon_points: np.ndarray, threshold: flo
         raise NbpError("completeness: no ground-truth points")
     if len(rc) == 0:
         return 0.0, float("inf")
-    d, _ = cKDTree(rc.astype(np.float64)).query(gt.astype(np.float64), k=1, workers=-1)
+    # The sliding-midpoint tree (not balanced, not compacted) answers the many queries far from the
+    # reconstruction ~10x faster than the default median-split tree, with the same exact distances
+    # (1.25 M ground-truth points after a 10-step episode: 27 s -> 3 s).
+    tree = cKDTree(rc.astype(np.float64), balanced_tree=False, compact_nodes=False)
+    d, _ = tree.query(gt.astype(np.float64), k=1, workers=-1)
     return float(np.mean(d <= threshold)), float(np.mean(d))
