@@ -148,6 +148,7 @@ def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, t
     (["--steps", "0"], "--steps must be positive"),
     (["--preset", "huge"], "unknown simulator preset"),
     (["--set", "camera.nope=3"], "unknown setting"),
+    (["--set", "max_step=3"], "did you mean max_steps?"),
     (["--seed", "-1"], "--seed must be non-negative"),
     (["--start-index", "-1"], "--start-index must be >= 0"),
     (["--set", "camera.width=64.5"], "camera.width must be an integer"),
@@ -165,6 +166,7 @@ def test_explore_bad_input_is_one_line(small_scene_dir, tmp_path, capsys, extra,
     assert main(args + extra) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
+    assert not (tmp_path / "x").exists()  # nothing written: no empty --out left behind
 
 
 def test_evaluate_checks_its_arguments_before_writing_anything(small_scene_dir, tmp_path, capsys):

@@ -439,17 +439,26 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
+    from nbp.io import remove_empty_created
+
     try:
         return int(args.handler(args) or 0)
     except NbpError as exc:
+        remove_empty_created()
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a disk or permission problem met during the work: one line, not a traceback
+        remove_empty_created()
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
+        remove_empty_created()
         print(f"interrupted: {getattr(args, 'on_interrupt', 'stopped')}", file=sys.stderr)
         return 143 if isinstance(exc, _Terminated) else 130  # 128 + the signal, as a shell reports it
+    finally:
+        from nbp.io import CREATED_FOLDERS
+
+        CREATED_FOLDERS.clear()  # the next command in this process (tests) starts afresh
 
 
 if __name__ == "__main__":

@@ -184,10 +184,10 @@ def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
         target = d
         for p in parts[:-1]:
             if not isinstance(target.get(p), dict):
-                raise NbpError(f"unknown setting {key!r}")
+                raise NbpError(_unknown_setting(key, d))
             target = target[p]
-        if parts[-1] not in target:
-            raise NbpError(f"unknown setting {key!r}")
+        if parts[-1] not in target or isinstance(target[parts[-1]], dict):
+            raise NbpError(_unknown_setting(key, d))
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
@@ -199,6 +199,18 @@ def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
         return SimConfig.from_dict(d)
     except TypeError as exc:
         raise NbpError(f"bad override: {exc}") from None
+
+
+def _unknown_setting(key: str, d: dict) -> str:
+    """The error for a setting not in the config ``d``: the nearest names, or all of them."""
+    import difflib
+
+    names = [f"{k}.{sub}" if isinstance(v, dict) else k for k, v in d.items()
+             for sub in (v if isinstance(v, dict) else [None])]
+    close = difflib.get_close_matches(key.strip(), names, n=3, cutoff=0.6)
+    if close:
+        return f"unknown setting {key!r} (did you mean {', '.join(close)}?)"
+    return f"unknown setting {key!r} (settings: {', '.join(names)})"
 
 
 def typed_field(cls, name: str, value, key: str):

@@ -21,13 +21,30 @@ def output_folder(path: str | Path) -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise NbpError(f"cannot write into {path}: it is a file, not a folder")
+    new = [p for p in (path, *path.parents) if not p.exists()]
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise NbpError(f"cannot create folder {path}: {exc.strerror or exc}") from None
+    CREATED_FOLDERS.extend(new)  # deepest first
     if not os.access(path, os.W_OK | os.X_OK):
         raise NbpError(f"cannot write into folder {path}: permission denied")
     return path
+
+
+#: Folders :func:`output_folder` created in this process, deepest first (see :func:`remove_empty_created`).
+CREATED_FOLDERS: list[Path] = []
+
+
+def remove_empty_created() -> None:
+    """Remove the folders this process created that are still empty: a command that failed before
+    writing anything leaves no empty ``--out`` behind."""
+    for folder in list(CREATED_FOLDERS):
+        try:
+            folder.rmdir()  # only an empty folder
+        except OSError:
+            pass
+    CREATED_FOLDERS.clear()
 
 
 def output_file(path: str | Path) -> Path:
