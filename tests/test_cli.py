@@ -367,3 +367,33 @@ def test_episodes_record_their_code_and_a_mixed_folder_is_warned_about(small_sce
     files[0].write_text(json.dumps(older))
     with pytest.warns(NbpWarning, match="1 of the 2 episodes were made by another version"):
         assert main(args) == 0
+
+
+def test_compare_pairs_the_policies_of_several_folders(small_scene_dir, tmp_path, capsys):
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--trajectories", "2", "--workers", "1",
+            "--no-progress"] + TINY
+    assert main(base + ["--policies", "random,fbe", "--out", str(tmp_path / "a")]) == 0
+    assert main(base + ["--policies", "fbe", "--out", str(tmp_path / "b")]) == 0
+    capsys.readouterr()
+    out = tmp_path / "both"
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert [p["policy"] for p in summary["policies"]] == ["random", "fbe@a", "fbe@b"]
+    paired = {p["policy"]: p for p in summary["paired"]}  # against the first, random: fbe is in both folders
+    assert paired["fbe@a"]["pairs"] == 2
+    assert paired["fbe@a"]["final_coverage_diff_mean"] == paired["fbe@b"]["final_coverage_diff_mean"]
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "c"),
+                 "--reference", "fbe@b"]) == 0
+    assert "Paired against fbe@b" in (tmp_path / "c" / "summary.md").read_text()
+    again = {p["policy"]: p for p in json.loads((tmp_path / "c" / "summary.json").read_text())["paired"]}
+    assert again["fbe@a"]["final_coverage_diff_mean"] == 0.0  # FBE is deterministic: the same episodes
+    # what does not compare is refused in one line
+    assert main(base + ["--policies", "fbe", "--steps", "5", "--out", str(tmp_path / "short")]) == 0
+    assert main(base + ["--policies", "fbe", "--seed", "4", "--out", str(tmp_path / "seed4")]) == 0
+    capsys.readouterr()
+    for other, message in (("short", "sim.max_steps: 6 -> 5"), ("seed4", "another --seed")):
+        assert main(["compare", str(tmp_path / "a"), str(tmp_path / other), "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "\n" not in err.strip()
+    assert main(["compare", str(tmp_path / "a"), "--out", str(tmp_path / "x")]) == 2
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "a")]) == 2

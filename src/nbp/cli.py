@@ -204,14 +204,6 @@ def _finished_policies(out: Path) -> set[str]:
     return {f.stem.rsplit("__", 1)[0] for f in (out / "episodes").glob("*/*.json")} if (out / "episodes").is_dir() else set()
 
 
-def _changes(key: str, old, new) -> list[str]:
-    """``"key: old -> new"`` for each leaf setting that differs (nested dictionaries by dotted keys)."""
-    if isinstance(old, dict) and isinstance(new, dict):
-        return [c for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)
-                for c in _changes(f"{key}.{k}", old.get(k), new.get(k))]
-    return [f"{key}: {json.dumps(old)} -> {json.dumps(new)}"]
-
-
 def _same_setting(key: str, old, new) -> bool:
     if key == "scenes" and isinstance(old, str):  # the same folder written another way
         return Path(old).resolve() == Path(new).resolve()
@@ -221,7 +213,7 @@ def _same_setting(key: str, old, new) -> bool:
 def cmd_evaluate(args) -> int:
     from nbp.eval.benchmark import check_fingerprints, check_run, discover_scenes, evaluate
     from nbp.eval.report import write_reports
-    from nbp.io import folder_lock, output_folder, read_json_object, write_json
+    from nbp.io import folder_lock, output_folder, read_json_object, setting_changes, write_json
     from nbp.provenance import code_record
     from nbp.eval.metrics import padded_curve
     from nbp.scenes.scene import find_mesh, read_meta
@@ -267,7 +259,7 @@ def cmd_evaluate(args) -> int:
             differ = sorted(k for k in set(old) | set(run_config)
                             if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
             if differ:
-                changes = [c for k in differ for c in _changes(k, old.get(k), run_config.get(k))]
+                changes = [c for k in differ for c in setting_changes(k, old.get(k), run_config.get(k))]
                 shown = "; ".join(changes[:4]) + ("; ..." if len(changes) > 4 else "")
                 raise NbpError(f"{out} holds results of a different configuration ({shown}); choose another --out")
             # A learned policy's checkpoint is checked by content (policies.json); a folder written
@@ -320,6 +312,40 @@ def cmd_evaluate(args) -> int:
         print(table)
         print(f"results in {out}/ (summary.md/csv/json, episodes.csv/json, coverage.png/pdf)")
     return 0
+
+
+def cmd_compare(args) -> int:
+    from nbp.eval.compare import merge_folders
+    from nbp.eval.metrics import padded_curve
+    from nbp.eval.report import write_reports
+    from nbp.io import output_folder, write_json
+    from nbp.viz.topdown import coverage_plot
+
+    if any(Path(f).resolve() == Path(args.out).resolve() for f in args.folders):
+        raise NbpError("--out must be a new folder, not one of the results folders compared")
+    results, policies, sim = merge_folders(args.folders)
+    if args.reference is not None and args.reference not in policies:
+        raise NbpError(f"--reference {args.reference} is not one of the policies ({', '.join(policies)})")
+    out = output_folder(args.out)
+    epsilon, budget = sim["coverage"]["epsilon"], sim["max_steps"]
+    table = write_reports(out, results, policies, epsilon, budget, reference=args.reference,
+                          oracles=[p for p in policies if _is_oracle_label(p)])
+    curves = {p: [padded_curve(r["coverage_curve"], budget) for r in results if r["policy"] == p] for p in policies}
+    coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png",
+                  title=f"{len({r['scene'] for r in results})} scene(s), {budget} steps, epsilon {epsilon:g} m")
+    write_json(out / "config.json", {"compared": [str(Path(f).resolve()) for f in args.folders],
+                                     "policies": policies, "sim": sim})
+    print(table)
+    print(f"results in {out}/ (summary.md/csv/json, paired.csv, episodes.csv/json, coverage.png/pdf)")
+    return 0
+
+
+def _is_oracle_label(label: str) -> bool:
+    """Whether the policy of a merged table's ``name@folder`` label is an oracle (unknown: not)."""
+    try:
+        return is_oracle(label.split("@")[0])
+    except NbpError:
+        return False
 
 
 def cmd_demo(args) -> int:
@@ -379,6 +405,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim_options(p)
     p.set_defaults(handler=cmd_evaluate, on_interrupt="finished episodes are kept; run the same command again "
                    "to resume")
+
+    p = sub.add_parser("compare", help="tables over several results folders, paired on the same starts",
+                       description="Put the episodes of results folders of `nbp evaluate` side by side (e.g. two "
+                       "checkpoints, or two option values, each evaluated into its own --out) and write the "
+                       "tables of one folder: summary.md/csv/json, paired.csv, episodes.csv/json, coverage.png/pdf. "
+                       "A policy found in several folders is named NAME@FOLDER. The folders must share the "
+                       "simulator settings and start poses (same --seed); scenes are matched by name.")
+    p.add_argument("folders", nargs="+", metavar="RESULTS", help="results folders of nbp evaluate (two or more)")
+    p.add_argument("--out", required=True, help="folder for the merged tables")
+    p.add_argument("--reference", default=None, help="policy (as named in the tables) the others are paired "
+                   "against [default: fbe if it is in exactly one folder, else the first]")
+    p.set_defaults(handler=cmd_compare, on_interrupt="nothing was written")
 
     p = sub.add_parser("dataset", help="generate, import, inspect scene datasets")
     dsub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")

@@ -114,3 +114,12 @@ def folder_lock(folder: str | Path, what: str):
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def setting_changes(key: str, old, new) -> list[str]:
+    """``"key: old -> new"`` for each leaf setting that differs between two configs (nested
+    dictionaries by dotted keys), to name them in an error."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [c for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)
+                for c in setting_changes(f"{key}.{k}", old.get(k), new.get(k))]
+    return [f"{key}: {json.dumps(old)} -> {json.dumps(new)}"]

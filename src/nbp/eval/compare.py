@@ -1,0 +1,90 @@
+"""Tables over several results folders: policies of different runs paired on the same starts.
+
+One results folder refuses a changed checkpoint or option (its tables would mix runs), so two
+checkpoints, two option values or two versions of a policy are evaluated into two folders;
+:func:`merge_folders` puts their episodes side by side, checked to be comparable (the same
+simulator settings, the same start pose for every episode they pair), and ``nbp compare`` writes
+the usual tables (:func:`nbp.eval.report.write_reports`) for them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from nbp.errors import NbpError
+from nbp.io import read_json_object, setting_changes
+
+
+def _episodes(folder: Path) -> list[dict]:
+    rows = []
+    for f in sorted((folder / "episodes").glob("*/*.json")):
+        try:
+            d = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue  # a damaged file is no finished episode (evaluate redoes it)
+        if isinstance(d, dict) and all(k in d for k in ("scene", "policy", "trajectory_index", "final_coverage",
+                                                       "auc", "coverage_curve")):
+            rows.append(d)
+    return rows
+
+
+def _labels(folders: list[Path], policies: list[list[str]]) -> list[dict[str, str]]:
+    """Per folder, policy -> its name in the merged tables: the name itself when only one folder
+    has it, else ``name@folder`` (the folder's name, or its position when two have the same name)."""
+    count: dict[str, int] = {}
+    for names in policies:
+        for n in set(names):
+            count[n] = count.get(n, 0) + 1
+    tags = [f.resolve().name for f in folders]
+    if len(set(tags)) < len(tags):
+        tags = [f"{t}{i + 1}" for i, t in enumerate(tags)]
+    return [{n: (n if count[n] == 1 else f"{n}@{tag}") for n in names} for names, tag in zip(policies, tags)]
+
+
+def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dict]:
+    """The finished episodes of ``folders`` (results folders of ``nbp evaluate``) with their
+    policies renamed by :func:`_labels`; returns ``(results, policy labels in order, sim settings)``.
+
+    ``NbpError`` when they cannot be compared: other simulator settings (named), or an episode of
+    one folder starting elsewhere than the episode of the same scene and start index of another
+    (another ``--seed``). Scenes are matched by their name in the folders (their path below
+    ``--scenes``), or, when no name is shared, by the scene's own folder name."""
+    folders = [Path(f) for f in folders]
+    if len(folders) < 2:
+        raise NbpError("compare needs two results folders or more")
+    configs = [read_json_object(f / "config.json", "is it a results folder of nbp evaluate?") for f in folders]
+    sims = [c.get("sim") for c in configs]
+    for f, c, sim in zip(folders[1:], configs[1:], sims[1:]):
+        if sim != sims[0]:
+            changes = "; ".join(setting_changes("sim", sims[0], sim)[:4])
+            raise NbpError(f"{f} ran other simulator settings than {folders[0]} ({changes}): its episodes do not "
+                           "compare")
+    episodes = [_episodes(f) for f in folders]
+    for f, rows in zip(folders, episodes):
+        if not rows:
+            raise NbpError(f"{f} holds no finished episode")
+    keys = [{r["scene"] for r in rows} for rows in episodes]
+    if not set.intersection(*keys):  # other --scenes roots: match by the scene's own folder name
+        for rows in episodes:
+            for r in rows:
+                r["scene"] = r["scene"].split("__")[-1]
+    policies = []  # per folder, in the order of its own tables
+    for c, rows in zip(configs, episodes):
+        present = list(dict.fromkeys(r["policy"] for r in rows))
+        listed = [p for p in c.get("policies") or [] if p in present]
+        policies.append(list(dict.fromkeys(listed + present)))
+    labels = _labels(folders, policies)
+    starts: dict[tuple, tuple] = {}
+    merged = []
+    for f, rows, names in zip(folders, episodes, labels):
+        for r in rows:
+            key = (r["scene"], r["trajectory_index"])
+            start = tuple((r.get("start") or {}).get(k) for k in ("x", "z", "heading"))
+            first = starts.setdefault(key, (start, f))
+            if first[0] != start:
+                raise NbpError(f"{r['scene']} start {r['trajectory_index']} begins at {first[0]} in {first[1]} and at "
+                               f"{start} in {f} (another --seed?): their episodes do not pair")
+            merged.append({**r, "policy": names[r["policy"]]})
+    order = [names[p] for names, ps in zip(labels, policies) for p in ps]
+    return merged, order, sims[0]
