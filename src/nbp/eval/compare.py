@@ -10,9 +10,10 @@ the usual tables (:func:`nbp.eval.report.write_reports`) for them.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
-from nbp.errors import NbpError
+from nbp.errors import NbpError, NbpWarning
 from nbp.io import read_json_object, setting_changes
 
 
@@ -87,4 +88,9 @@ def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dic
                                f"{start} in {f} (another --seed?): their episodes do not pair")
             merged.append({**r, "policy": names[r["policy"]]})
     order = [names[p] for names, ps in zip(labels, policies) for p in ps]
+    versions = {r.get("nbp_source") for r in merged}
+    if len(versions) > 1:
+        warnings.warn(f"the episodes compared were made by {len(versions)} versions of nbp's source code "
+                      f"({', '.join(sorted(str(v) for v in versions))}; none: older than the record): a difference may "
+                      "come from the code as well as from the policies", NbpWarning, stacklevel=2)
     return merged, order, sims[0]
