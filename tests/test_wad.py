@@ -155,6 +155,8 @@ def test_tiny_mid_texture_only_on_blocking_lines(tmp_path, blocking):
         tri0 = base.vertices[base.faces]
         area0 = 0.5 * np.linalg.norm(np.cross(tri0[:, 1] - tri0[:, 0], tri0[:, 2] - tri0[:, 0]), axis=1).sum()
         assert math.isclose(area - area0, 128 * 124 / 32 ** 2)
+    unknown = [w for w in im.meta["warnings"] if "no known height" in w]
+    assert len(unknown) == (1 if blocking else 0) and all("MIDBARS3" in w and "--textures-from" in w for w in unknown)
 
 
 def test_tiny_units_per_metre(tiny_wad):

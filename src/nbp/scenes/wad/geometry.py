@@ -126,10 +126,12 @@ def sector_at(shapes: dict[int, SectorShape], x: float, y: float) -> int | None:
 @dataclass
 class MapMesh:
     """Triangles in Doom units: ``tri (F, 3, 3)`` float64 Doom (x, y, z); ``kind (F,)`` uint8
-    (0 floor, 1 ceiling, 2 wall, 3 mid texture)."""
+    (0 floor, 1 ceiling, 2 wall, 3 mid texture); ``unknown_mid_textures``: names of the mid
+    textures drawn without a known height (over the whole opening)."""
 
     tri: np.ndarray
     kind: np.ndarray
+    unknown_mid_textures: tuple[str, ...] = ()
 
 
 def _quads(p: np.ndarray, q: np.ndarray, z0: np.ndarray, z1: np.ndarray) -> np.ndarray:
@@ -198,7 +200,7 @@ def build_mesh(md: MapData, shapes: dict[int, SectorShape], tex_heights: dict[st
             w = _quads(pb[hi], pa[hi], np.minimum(c1, c2)[hi], np.maximum(c1, c2)[hi])
             parts.append(w)
             kinds.append(np.full(len(w), 2, np.uint8))
-    mids = _mid_textures(md, fs, bs, a, b, ok, tex_heights)
+    mids, unknown = _mid_textures(md, fs, bs, a, b, ok, tex_heights)
     if mids is not None:
         parts.append(mids)
         kinds.append(np.full(len(mids), 3, np.uint8))
@@ -208,7 +210,7 @@ def build_mesh(md: MapData, shapes: dict[int, SectorShape], tex_heights: dict[st
     kind = np.concatenate(kinds)
     area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     keep = area > 0
-    return MapMesh(tri=tri[keep], kind=kind[keep])
+    return MapMesh(tri=tri[keep], kind=kind[keep], unknown_mid_textures=tuple(sorted(unknown)))
 
 
 def _mid_textures(md, fs, bs, a, b, ok, tex_heights):
@@ -216,6 +218,7 @@ def _mid_textures(md, fs, bs, a, b, ok, tex_heights):
     # On passable lines it is decoration the player walks through (waterfalls, vines).
     two = np.flatnonzero(ok & (md.back >= 0) & (fs != bs) & md.blocking)
     p, q, z0, z1 = [], [], [], []
+    unknown: set[str] = set()
     for i in two:
         for side in (md.front[i], md.back[i]):
             tex = md.tex_mid[side]
@@ -229,6 +232,7 @@ def _mid_textures(md, fs, bs, a, b, ok, tex_heights):
             off = md.side_offset_y[side]
             if h is None:
                 bot, top = lo, hi
+                unknown.add(tex)
             elif md.lower_unpegged[i]:
                 bot = lo + off
                 top = bot + h
@@ -243,8 +247,8 @@ def _mid_textures(md, fs, bs, a, b, ok, tex_heights):
                 z1.append(top)
             break  # one quad per line even when both sides set a mid texture
     if not p:
-        return None
-    return _quads(np.array(p), np.array(q), np.array(z0), np.array(z1))
+        return None, unknown
+    return _quads(np.array(p), np.array(q), np.array(z0), np.array(z1)), unknown
 
 
 def to_world(points: np.ndarray, units_per_metre: float) -> np.ndarray:

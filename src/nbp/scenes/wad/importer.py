@@ -76,6 +76,11 @@ def convert_map(wad: WadFile, entry: MapEntry, units_per_metre: float = DEFAULT_
     if candidates[0][3] != PLAYER1_START:
         warnings.append(f"no player-1 start: the {_start_name(candidates[0][3])} is used")
     mm = build_mesh(md, shapes, tex_heights or {}, sky_caps=sky_caps)
+    if mm.unknown_mid_textures:
+        names = ", ".join(mm.unknown_mid_textures[:5]) + (", ..." if len(mm.unknown_mid_textures) > 5 else "")
+        warnings.append(f"{len(mm.unknown_mid_textures)} mid texture(s) of blocking lines have no known height "
+                        f"({names}: no TEXTURE1/2 lump read defines them; a PWAD's IWAD goes in --textures-from): "
+                        "drawn over the whole opening")
     verts, faces = indexed(to_world(mm.tri, units_per_metre))
     if len(faces) == 0:
         raise NbpError("the map has no geometry")
