@@ -116,6 +116,13 @@ def test_a_policy_whose_first_run_finished_nothing_is_forgotten(small_scene_dir,
     assert main(base + ["--policies", "random"]) == 0
     assert json.loads((out / "config.json").read_text())["policies"] == ["random"]
     assert {r["policy"] for r in json.loads((out / "episodes.json").read_text())} == {"random"}
+    # nor does its --trajectories stay: the folder's start poses are those of its finished episodes
+    monkeypatch.setattr(benchmark, "evaluate", interrupted)
+    more = [a if a != "1" else "3" for a in base]
+    assert main(more + ["--policies", "fbe"]) == 130
+    monkeypatch.setattr(benchmark, "evaluate", real)
+    assert main(base + ["--policies", "random"]) == 0
+    assert json.loads((out / "config.json").read_text())["trajectories"] == 1
 
 
 def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, tmp_path, capsys):
@@ -397,3 +404,17 @@ def test_compare_pairs_the_policies_of_several_folders(small_scene_dir, tmp_path
         assert message in err and "\n" not in err.strip()
     assert main(["compare", str(tmp_path / "a"), "--out", str(tmp_path / "x")]) == 2
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "a")]) == 2
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "a") + "/", "--out", str(tmp_path / "x")]) == 2
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "short")]) == 2
+    assert "is a results folder of nbp evaluate" in capsys.readouterr().err  # its tables are not replaced
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0  # a compare's: fine
+    from nbp.errors import NbpWarning
+
+    damaged = sorted((tmp_path / "b" / "episodes").rglob("*.json"))[0]
+    record = json.loads(damaged.read_text())
+    damaged.write_text(json.dumps({**record, "final_coverage": None}))
+    with pytest.warns(NbpWarning, match="1 damaged episode file"):
+        assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    assert main(base + ["--policies", "fbe", "--out", str(tmp_path / "b")]) == 0  # evaluate redoes it
+    assert json.loads(damaged.read_text())["final_coverage"] == record["final_coverage"]

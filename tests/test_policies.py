@@ -151,3 +151,20 @@ def test_prefer_new_points_is_an_option_of_fbe_and_nbp():
     assert make_policy("nbp-rate", prefer_new_points="true").prefer_new_points
     with pytest.raises(NbpError):
         make_policy("nbp", prefer_new_points="maybe")
+
+
+@pytest.mark.parametrize("use", [True, False])
+def test_fbe_does_not_plan_a_move_the_bump_sensor_refuses(small_scene, tiny_sim, use):
+    env = ExplorationEnv(small_scene, tiny_sim.replace(max_steps=60))
+    policy = FrontierPolicy(use_allowed_moves=use)
+    obs, info = env.reset(start=small_scene.start_poses(2, seed=0)[1])  # a start where FBE bumps without it
+    policy.reset(__import__("nbp.policies.base", fromlist=["EpisodeContext"]).EpisodeContext(
+        config=env.config, start=env.pose, seed=0, reconstruction=env.reconstruction))
+    refused = blocked = 0
+    for _ in range(59):
+        move, heading = policy.act(obs, info)
+        refused += int(not info["allowed_moves"][move])
+        obs, _, _, _, info = env.step((move, heading))
+        blocked += int(info["blocked"])
+    assert refused == blocked  # the bump sensor and the simulator agree
+    assert (refused == 0) if use else (refused > 0)

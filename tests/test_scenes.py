@@ -45,10 +45,13 @@ def test_a_z_up_mesh_read_y_up_is_warned_about(tmp_path):
     z_up.export(tmp_path / "z_up.ply")
     with pytest.warns(NbpWarning, match="Z-up mesh read as Y up"):
         load_scene(tmp_path / "z_up.ply", use_cache=False)
+    corridor = box_room(20.0, 2.0, 3.0)  # the right way up, but its long walls face +-Z 1.5 times its floor
+    corridor.export(tmp_path / "corridor.ply")
     with warnings.catch_warnings():
         warnings.simplefilter("error", NbpWarning)
         load_scene(tmp_path / "z_up.ply", up="z", use_cache=False)
         load_scene(tmp_path / "y_up.ply", use_cache=False)
+        load_scene(tmp_path / "corridor.ply", use_cache=False)
 
 
 @pytest.mark.parametrize("content, message", [

@@ -231,8 +231,8 @@ def test_gymnasium_make_as_the_readme_does_it(small_scene_dir):
     with pytest.raises(NbpError, match="scene must be a path"):
         gym.make(gym_env.ENV_ID, scene=None)
     plain = gym_env.make_env(str(small_scene_dir), preset="tiny", max_steps=2)
-    with pytest.raises(NbpError, match="render_mode"):
-        plain.render()
+    plain.reset(seed=0)
+    assert plain.render() is None  # no render mode, no picture (Gymnasium's convention)
 
 
 def test_an_env_mid_episode_pickles_and_the_copy_goes_on_the_same(small_scene, tiny_sim):

@@ -142,6 +142,7 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
 
 # -- commands --------------------------------------------------------------------------------
 def cmd_explore(args) -> int:
+    from nbp.provenance import code_record
     from nbp.eval.benchmark import episode_seed
     from nbp.eval.episode import run_episode
     from nbp.io import atomic_write_text, output_folder, write_json
@@ -166,7 +167,7 @@ def cmd_explore(args) -> int:
                          progress=not args.no_progress)
     config = {"sim": sim.to_dict(), "scene": str(args.scene), "policy": args.policy, "seed": args.seed,
               "start_index": args.start_index, "checkpoint": args.checkpoint,
-              "policy_options": sorted(args.policy_option)}
+              "policy_options": sorted(args.policy_option), "nbp": code_record()}
     config.update({k: v for k, v in (("up", args.up), ("scale", args.scale)) if v is not None})
     if _user_policy_sources([args.policy]):
         config["policy_modules"] = _user_policy_sources([args.policy])
@@ -198,10 +199,17 @@ def _write_ply(path: Path, points) -> None:
     atomic_write_bytes(path, header + pts.astype("<f4").tobytes())
 
 
-def _finished_policies(out: Path) -> set[str]:
-    """Names of the policies with a finished episode in results folder ``out``
+def _finished(out: Path) -> tuple[set[str], int]:
+    """The policies with a finished episode in results folder ``out``, and the number of start
+    poses those episodes use (highest start index + 1), from the names of its episode files
     (``episodes/<scene>/<policy>__<k>.json``)."""
-    return {f.stem.rsplit("__", 1)[0] for f in (out / "episodes").glob("*/*.json")} if (out / "episodes").is_dir() else set()
+    policies, trajectories = set(), 0
+    for f in (out / "episodes").glob("*/*.json"):
+        name, _, index = f.stem.rpartition("__")
+        if name and index.isdigit():
+            policies.add(name)
+            trajectories = max(trajectories, int(index) + 1)
+    return policies, trajectories
 
 
 def _same_setting(key: str, old, new) -> bool:
@@ -238,9 +246,9 @@ def cmd_evaluate(args) -> int:
             stored, old_policies = old.get("policy_modules"), list(old.get("policies") or [])
         except (OSError, ValueError, AttributeError, TypeError):
             stored, old_policies = None, []  # a damaged config.json is reported below, inside the lock
-        if not any((Path(args.out) / "episodes").rglob("*.json")):
-            old_policies = []  # nothing finished: the folder's earlier policies are not run again
-        _load_folder_policies(Path(args.out), stored, policies + [p for p in old_policies if isinstance(p, str)])
+        finished = _finished(Path(args.out))[0]  # a policy without a finished episode is not run again
+        _load_folder_policies(Path(args.out), stored,
+                              policies + [p for p in old_policies if isinstance(p, str) and p in finished])
     check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies), sim)
     out = output_folder(args.out)
     with folder_lock(out, "nbp evaluate"):  # a second evaluate on the folder would interleave its writes
@@ -273,12 +281,11 @@ def cmd_evaluate(args) -> int:
             # stopped before any finished is forgotten): the earlier ones are evaluated again (their
             # finished episodes are kept), with the folder's checkpoint unless another is given, and
             # from as many start poses as the folder holds, so that no table loses episodes.
-            finished = _finished_policies(out)
+            finished, old_trajectories = _finished(out)
             old_policies = [p for p in old.get("policies", []) if isinstance(p, str) and p in finished]
             run_config["policies"] = list(dict.fromkeys(old_policies + policies))
             run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
-            old_trajectories = old.get("trajectories")
-            if isinstance(old_trajectories, int) and old_trajectories > args.trajectories:
+            if old_trajectories > args.trajectories:
                 run_config["trajectories"] = old_trajectories
                 print(f"{out} holds {old_trajectories} start poses a scene: every policy runs from all of them "
                       f"(not {args.trajectories})")
@@ -316,36 +323,32 @@ def cmd_evaluate(args) -> int:
 
 def cmd_compare(args) -> int:
     from nbp.eval.compare import merge_folders
+    from nbp.provenance import code_record
     from nbp.eval.metrics import padded_curve
     from nbp.eval.report import write_reports
-    from nbp.io import output_folder, write_json
+    from nbp.io import output_folder, read_json_object, write_json
     from nbp.viz.topdown import coverage_plot
 
-    if any(Path(f).resolve() == Path(args.out).resolve() for f in args.folders):
+    out = Path(args.out)
+    if any(Path(f).resolve() == out.resolve() for f in args.folders):
         raise NbpError("--out must be a new folder, not one of the results folders compared")
-    results, policies, sim = merge_folders(args.folders)
+    if (out / "episodes").exists() or ((out / "config.json").is_file()
+                                       and "compared" not in read_json_object(out / "config.json", "choose another --out")):
+        raise NbpError(f"{out} is a results folder of nbp evaluate: its tables would be replaced; choose another --out")
+    results, policies, sim, oracles = merge_folders(args.folders)
     if args.reference is not None and args.reference not in policies:
         raise NbpError(f"--reference {args.reference} is not one of the policies ({', '.join(policies)})")
     out = output_folder(args.out)
     epsilon, budget = sim["coverage"]["epsilon"], sim["max_steps"]
-    table = write_reports(out, results, policies, epsilon, budget, reference=args.reference,
-                          oracles=[p for p in policies if _is_oracle_label(p)])
+    table = write_reports(out, results, policies, epsilon, budget, reference=args.reference, oracles=oracles)
     curves = {p: [padded_curve(r["coverage_curve"], budget) for r in results if r["policy"] == p] for p in policies}
     coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png",
                   title=f"{len({r['scene'] for r in results})} scene(s), {budget} steps, epsilon {epsilon:g} m")
     write_json(out / "config.json", {"compared": [str(Path(f).resolve()) for f in args.folders],
-                                     "policies": policies, "sim": sim})
+                                     "policies": policies, "sim": sim, "nbp": code_record()})
     print(table)
     print(f"results in {out}/ (summary.md/csv/json, paired.csv, episodes.csv/json, coverage.png/pdf)")
     return 0
-
-
-def _is_oracle_label(label: str) -> bool:
-    """Whether the policy of a merged table's ``name@folder`` label is an oracle (unknown: not)."""
-    try:
-        return is_oracle(label.split("@")[0])
-    except NbpError:
-        return False
 
 
 def cmd_demo(args) -> int:
@@ -476,10 +479,25 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+def _import_trimesh_uninterrupted() -> None:
+    """Import trimesh with Ctrl-C and SIGTERM held back until it is done: its optional imports
+    catch ``BaseException``, so a signal arriving during them (the first second of a command)
+    would be swallowed and the command would run to its end. Held, it is delivered after."""
+    if "trimesh" in sys.modules or threading.current_thread() is not threading.main_thread():
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        import trimesh  # noqa: F401
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
+
+
 def _run(args) -> int:
     from nbp.io import remove_empty_created
 
     try:
+        _import_trimesh_uninterrupted()
         return int(args.handler(args) or 0)
     except NbpError as exc:
         remove_empty_created()

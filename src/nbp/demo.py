@@ -32,6 +32,7 @@ def run_demo(out: Path, workers: int | None = None) -> int:
     from nbp.eval.episode import run_episode
     from nbp.eval.metrics import padded_curve
     from nbp.eval.report import write_reports
+    from nbp.provenance import code_record
     from nbp.io import write_json
     from nbp.policies.registry import make_policy
     from nbp.scenes.generator.dataset import generate_dataset, plan_dataset
@@ -57,7 +58,7 @@ def run_demo(out: Path, workers: int | None = None) -> int:
     scenes = discover_scenes(scenes_root, "test")
     write_json(out / "config.json", {"sim": sim.to_dict(), "policies": policies, "maps": [j.folder for j in jobs],
                                      "trajectories": DEMO_TRAJECTORIES, "seed": 0,
-                                     "checkpoint": None if ckpt is None else str(ckpt)})
+                                     "checkpoint": None if ckpt is None else str(ckpt), "nbp": code_record()})
     print(f"demo: {len(scenes)} maps x {DEMO_TRAJECTORIES} start poses x {len(policies)} policies, 100 steps")
     results = evaluate(scenes, scenes_root, policies, DEMO_TRAJECTORIES, 0, out, sim, workers=workers,
                        policy_kwargs=policy_kwargs, on_change="redo")  # a new checkpoint: rerun its episodes

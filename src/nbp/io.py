@@ -122,4 +122,8 @@ def setting_changes(key: str, old, new) -> list[str]:
     if isinstance(old, dict) and isinstance(new, dict):
         return [c for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)
                 for c in setting_changes(f"{key}.{k}", old.get(k), new.get(k))]
-    return [f"{key}: {json.dumps(old)} -> {json.dumps(new)}"]
+    def short(value) -> str:
+        text = json.dumps(value)
+        return text if len(text) <= 60 else text[:57] + "..."
+
+    return [f"{key}: {short(old)} -> {short(new)}"]

@@ -92,6 +92,7 @@ _worker_state: dict = {}
 def _init_worker(sim_dict: dict, policy_kwargs: dict, mesh_options: dict | None = None,
                  policy_modules: tuple[str, ...] = ()) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    source_tag()  # fingerprint the source as this worker starts importing it, not at its first episode
     from nbp.policies.registry import USER_POLICIES, load_policy_module
 
     for spec in policy_modules:  # a spawned worker starts without the parent's loaded modules
@@ -247,12 +248,31 @@ def _finished(path: Path, task: Task) -> dict | None:
         d = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
         return None
-    if not isinstance(d, dict) or not all(k in d for k in ("final_coverage", "auc", "coverage_curve")):
+    if not valid_episode(d):
         return None
     if (d.get("scene"), d.get("policy"), d.get("trajectory_index")) != (task.scene_name, task.policy,
                                                                          task.trajectory_index):
         return None
     return d
+
+
+def valid_episode(d) -> bool:
+    """Whether ``d`` (a parsed episode file) has what the tables read, of the right types: a file
+    edited by hand or written by something else is no finished episode (it is redone)."""
+    import math
+
+    def number(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    if not isinstance(d, dict):
+        return False
+    start = d.get("start")
+    curve = d.get("coverage_curve")
+    return (isinstance(d.get("scene"), str) and isinstance(d.get("policy"), str)
+            and isinstance(d.get("trajectory_index"), int) and not isinstance(d.get("trajectory_index"), bool)
+            and number(d.get("final_coverage")) and number(d.get("auc"))
+            and isinstance(curve, list) and len(curve) > 0 and all(number(c) for c in curve)
+            and isinstance(start, dict) and all(number(start.get(k)) for k in ("x", "z", "heading")))
 
 
 def check_run(policies: list[str], trajectories: int, workers: int | None = None,
@@ -286,6 +306,7 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
     (:func:`nbp.scenes.scene.load_scene`). Policies of the user's files
     (:func:`nbp.policies.registry.load_policy_module`, loaded before) run too: the workers load
     the same files."""
+    source_tag()  # the code this run starts with (cached: the warning below compares to it)
     check_run(policies, trajectories, workers, policy_kwargs, sim)
     out.mkdir(parents=True, exist_ok=True)
     policy_kwargs = policy_kwargs or {}

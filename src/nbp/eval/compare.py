@@ -14,19 +14,26 @@ import warnings
 from pathlib import Path
 
 from nbp.errors import NbpError, NbpWarning
+from nbp.eval.benchmark import valid_episode
 from nbp.io import read_json_object, setting_changes
 
 
 def _episodes(folder: Path) -> list[dict]:
-    rows = []
+    """The finished episodes of a results folder; a damaged file is left out, with a warning (a
+    later ``nbp evaluate`` on the folder runs it again)."""
+    rows, damaged = [], 0
     for f in sorted((folder / "episodes").glob("*/*.json")):
         try:
             d = json.loads(f.read_text())
         except (OSError, ValueError):
-            continue  # a damaged file is no finished episode (evaluate redoes it)
-        if isinstance(d, dict) and all(k in d for k in ("scene", "policy", "trajectory_index", "final_coverage",
-                                                       "auc", "coverage_curve")):
+            d = None
+        if valid_episode(d):
             rows.append(d)
+        else:
+            damaged += 1
+    if damaged:
+        warnings.warn(f"{folder}: {damaged} damaged episode file(s) left out (nbp evaluate on the folder runs them "
+                      "again)", NbpWarning, stacklevel=2)
     return rows
 
 
@@ -43,9 +50,10 @@ def _labels(folders: list[Path], policies: list[list[str]]) -> list[dict[str, st
     return [{n: (n if count[n] == 1 else f"{n}@{tag}") for n in names} for names, tag in zip(policies, tags)]
 
 
-def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dict]:
+def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dict, list[str]]:
     """The finished episodes of ``folders`` (results folders of ``nbp evaluate``) with their
-    policies renamed by :func:`_labels`; returns ``(results, policy labels in order, sim settings)``.
+    policies renamed by :func:`_labels`; returns ``(results, policy labels in order, sim settings,
+    the labels of oracle policies)``.
 
     ``NbpError`` when they cannot be compared: other simulator settings (named), or an episode of
     one folder starting elsewhere than the episode of the same scene and start index of another
@@ -54,12 +62,20 @@ def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dic
     folders = [Path(f) for f in folders]
     if len(folders) < 2:
         raise NbpError("compare needs two results folders or more")
+    resolved = [f.resolve() for f in folders]
+    if len(set(resolved)) < len(resolved):
+        raise NbpError("a results folder is given twice")
     configs = [read_json_object(f / "config.json", "is it a results folder of nbp evaluate?") for f in folders]
-    sims = [c.get("sim") for c in configs]
+    for f, c in zip(folders, configs):
+        if not isinstance(c.get("sim"), dict):
+            raise NbpError(f"{f / 'config.json'} holds no simulator settings: is it a results folder of nbp evaluate?")
+    sims = [c["sim"] for c in configs]
     for f, c, sim in zip(folders[1:], configs[1:], sims[1:]):
-        if sim != sims[0]:
-            changes = "; ".join(setting_changes("sim", sims[0], sim)[:4])
-            raise NbpError(f"{f} ran other simulator settings than {folders[0]} ({changes}): its episodes do not "
+        changes = setting_changes("sim", sims[0], sim) if sim != sims[0] else []
+        changes += [change for key in ("up", "scale") if c.get(key) != configs[0].get(key)
+                    for change in setting_changes(key, configs[0].get(key), c.get(key))]
+        if changes:
+            raise NbpError(f"{f} ran other settings than {folders[0]} ({'; '.join(changes[:4])}): its episodes do not "
                            "compare")
     episodes = [_episodes(f) for f in folders]
     for f, rows in zip(folders, episodes):
@@ -67,6 +83,13 @@ def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dic
             raise NbpError(f"{f} holds no finished episode")
     keys = [{r["scene"] for r in rows} for rows in episodes]
     if not set.intersection(*keys):  # other --scenes roots: match by the scene's own folder name
+        for f, scenes in zip(folders, keys):
+            names: dict[str, str] = {}
+            for key in sorted(scenes):
+                other = names.setdefault(key.split("__")[-1], key)
+                if other != key:
+                    raise NbpError(f"the folders share no scene key, and {f} holds two scenes named "
+                                   f"{key.split('__')[-1]} ({other}, {key}): they cannot be matched by name")
         for rows in episodes:
             for r in rows:
                 r["scene"] = r["scene"].split("__")[-1]
@@ -88,9 +111,24 @@ def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dic
                                f"{start} in {f} (another --seed?): their episodes do not pair")
             merged.append({**r, "policy": names[r["policy"]]})
     order = [names[p] for names, ps in zip(labels, policies) for p in ps]
-    versions = {r.get("nbp_source") for r in merged}
+    oracles = [names[p] for f, names, ps in zip(folders, labels, policies) for p in ps if _oracle(f, p)]
+    versions = {r.get("nbp_source") or "unrecorded" for r in merged}
     if len(versions) > 1:
         warnings.warn(f"the episodes compared were made by {len(versions)} versions of nbp's source code "
-                      f"({', '.join(sorted(str(v) for v in versions))}; none: older than the record): a difference may "
+                      f"({', '.join(sorted(versions))}; unrecorded: files older than the record): a difference may "
                       "come from the code as well as from the policies", NbpWarning, stacklevel=2)
-    return merged, order, sims[0]
+    return merged, order, sims[0], oracles
+
+
+def _oracle(folder: Path, policy: str) -> bool:
+    """Whether ``policy`` of ``folder`` was given the scene's ground truth: a built-in oracle, or
+    one the folder's own tables mark (a ``--policy-module`` class declaring ``oracle = True``)."""
+    from nbp.policies.registry import POLICIES, is_oracle
+
+    if policy in POLICIES:
+        return is_oracle(policy)
+    try:
+        rows = json.loads((folder / "summary.json").read_text()).get("policies") or []
+    except (OSError, ValueError, AttributeError):
+        return False
+    return any(isinstance(r, dict) and r.get("policy") == policy and r.get("oracle") is True for r in rows)

@@ -9,8 +9,8 @@ clear of observed obstacles; if no frontier is reachable that way, also through 
 if still none, with ``clearance_slack`` less clearance from the walls) that lies within
 ``goal_radius`` of a frontier cluster and was not visited before. Along the path, each pose faces
 the heading that sees most frontier cells. The goal is kept until reached, or until no frontier is
-left near it; a refused move removes that edge and replans. With no reachable frontier the agent
-turns in place once, then stays.
+left near it; a refused move, or one the bump sensor (``allowed_moves``) refuses before it is made,
+removes that edge and replans. With no reachable frontier the agent turns in place once, then stays.
 
 Why the last tier: wall hits are binned into cells, so a wall that the body clears by a few
 centimetres can look closer than ``body_radius`` on the grid. Next to a wall that is not aligned
@@ -33,7 +33,7 @@ from nbp.policies.base import EpisodeContext, Policy
 from nbp.policies.planning import Lattice, path_to, shortest_paths
 from nbp.scenes.freespace import GridFrame
 from nbp.sim.camera import pixel_rays
-from nbp.sim.motion import move_between
+from nbp.sim.motion import MOVES, move_between
 
 
 @dataclass
@@ -50,6 +50,9 @@ class FBEConfig:
     clear_no_return: bool = True
     # Of the equally short paths to the nearest frontier, one through lattice points not stood on yet.
     prefer_new_points: bool = False
+    # The moves the bump sensor (info["allowed_moves"]) refuses from a point are never planned; off,
+    # FBE learns of them only by bumping (a refused move costs a step), as before 2026-12-17.
+    use_allowed_moves: bool = True
 
 
 class FrontierPolicy(Policy):
@@ -110,6 +113,15 @@ class FrontierPolicy(Policy):
         if info.get("blocked") and self._last_target is not None:
             self.blocked_edges.add((min(here, self._last_target), max(here, self._last_target)))
             self.path = []
+        allowed = info.get("allowed_moves")
+        if self.cfg.use_allowed_moves and allowed is not None:
+            for m in np.flatnonzero(~np.asarray(allowed, dtype=bool)[1:]) + 1:
+                there = self.lattice.node_of(pose.xz + MOVES[m] * self.step)
+                edge = (min(here, there), max(here, there))
+                if edge not in self.blocked_edges:
+                    self.blocked_edges.add(edge)
+                    if len(self.path) > 1 and self.path[0] == here and self.path[1] == there:
+                        self.path = []  # the bump sensor already says no: plan again
 
     def moved_to(self, target_xz: np.ndarray | None) -> None:
         """Another policy sent the agent towards ``target_xz`` (world x, z; ``None``: stayed)."""

@@ -161,17 +161,21 @@ def _warn_if_z_up(mesh: trimesh.Trimesh, path: Path) -> None:
     """Warn when a mesh read Y up looks Z up: in a building, floors and ceilings (normals along the
     up axis) outweigh the walls facing any one horizontal direction, so far more surface facing
     +-Z than +-Y means Z is up. Generated and Doom levels have 0.5-0.9 times the area, a Z-up room
-    read Y up about 2."""
+    read Y up about 2. A long corridor or a room scanned without its ceiling can reach 1.5-1.9
+    the right way up: only a mesh more than ``Z_UP_MIN_HEIGHT`` tall along Y (a storey is less;
+    a building's plan read as its height is more) is warned about."""
     normals, areas = mesh.face_normals, mesh.area_faces
     facing_y = areas[np.abs(normals[:, 1]) > 0.9].sum()
     facing_z = areas[np.abs(normals[:, 2]) > 0.9].sum()
-    if facing_z > Z_UP_HINT * facing_y:
+    if facing_z > Z_UP_HINT * facing_y and mesh.extents[1] > Z_UP_MIN_HEIGHT:
         warnings.warn(f"{path}: {facing_z / max(facing_y, 1e-12):.1f} times more surface faces +-Z than +-Y: "
                       "a Z-up mesh read as Y up? (--up z, or \"up\": \"z\" in meta.json)", NbpWarning, stacklevel=3)
 
 
-#: :func:`_warn_if_z_up` warns above this ratio of +-Z-facing to +-Y-facing surface area.
+#: :func:`_warn_if_z_up` warns above this ratio of +-Z-facing to +-Y-facing surface area, for a
+#: mesh taller than ``Z_UP_MIN_HEIGHT`` metres along Y.
 Z_UP_HINT = 1.4
+Z_UP_MIN_HEIGHT = 4.0
 
 
 def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageConfig, meta: dict | None = None,

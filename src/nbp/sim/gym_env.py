@@ -111,11 +111,9 @@ class GymExplorationEnv(gym.Env):
 
     def render(self):
         """The last depth image as ``(H, W, 3)`` uint8 (``render_mode="rgb_array"``), or ``None``
-        before the first reset."""
-        if self.render_mode != "rgb_array":
-            raise NbpError("render() needs render_mode='rgb_array' (the depth image); this env was made without")
-        if self._last_depth is None:
-            return None
+        before the first reset or without a render mode."""
+        if self.render_mode != "rgb_array" or self._last_depth is None:
+            return None  # Gymnasium's convention without a render mode
         d = self._last_depth
         grey = np.where(d > 0, 255.0 * (1.0 - np.clip(d / self.inner.config.camera.max_range, 0.0, 1.0)) ** 0.5, 0.0)
         return np.repeat(grey.astype(np.uint8)[:, :, None], 3, axis=2)
@@ -141,6 +139,8 @@ def make_env(scene: str | os.PathLike, preset: str = "aimdoom", max_steps: int |
         raise NbpError(f"scale must be a number, got {scale!r}")
     scene = Path(scene)
     sim = parse_overrides(sim_preset(preset), list(overrides))
+    if max_steps is None and any(o.split("=", 1)[0].strip() == "max_steps" for o in overrides):
+        max_steps = sim.max_steps  # set by the overrides, as `--set max_steps=N` is over a level's budget
     if max_steps is None:
         max_steps = STEP_BUDGETS.get(read_meta(find_mesh(scene)).get("level"), sim.max_steps)
     if max_steps < 1:
