@@ -199,7 +199,7 @@ def _write_ply(path: Path, points) -> None:
     atomic_write_bytes(path, header + pts.astype("<f4").tobytes())
 
 
-def _finished(out: Path) -> tuple[set[str], int]:
+def _finished_in_folder(out: Path) -> tuple[set[str], int]:
     """The policies with a finished episode in results folder ``out``, and the number of start
     poses those episodes use (highest start index + 1), from the names of its episode files
     (``episodes/<scene>/<policy>__<k>.json``)."""
@@ -246,7 +246,7 @@ def cmd_evaluate(args) -> int:
             stored, old_policies = old.get("policy_modules"), list(old.get("policies") or [])
         except (OSError, ValueError, AttributeError, TypeError):
             stored, old_policies = None, []  # a damaged config.json is reported below, inside the lock
-        finished = _finished(Path(args.out))[0]  # a policy without a finished episode is not run again
+        finished = _finished_in_folder(Path(args.out))[0]  # a policy without a finished episode is not run again
         _load_folder_policies(Path(args.out), stored,
                               policies + [p for p in old_policies if isinstance(p, str) and p in finished])
     check_run(policies, args.trajectories, args.workers, _policy_kwargs(args, policies), sim)
@@ -281,7 +281,7 @@ def cmd_evaluate(args) -> int:
             # stopped before any finished is forgotten): the earlier ones are evaluated again (their
             # finished episodes are kept), with the folder's checkpoint unless another is given, and
             # from as many start poses as the folder holds, so that no table loses episodes.
-            finished, old_trajectories = _finished(out)
+            finished, old_trajectories = _finished_in_folder(out)
             old_policies = [p for p in old.get("policies", []) if isinstance(p, str) and p in finished]
             run_config["policies"] = list(dict.fromkeys(old_policies + policies))
             run_config["checkpoint"] = args.checkpoint or old.get("checkpoint")
