@@ -237,7 +237,8 @@ def cmd_evaluate(args) -> int:
     root = Path(args.scenes)
     scenes = discover_scenes(root, args.split)
     sim = _sim_config(args)
-    sim = _level_budget(sim, args, {read_meta(find_mesh(p)).get("level") for p in scenes})
+    metas = [read_meta(find_mesh(p)) for p in scenes]
+    sim = _level_budget(sim, args, {m.get("level") for m in metas})
     _load_policy_modules(args.policy_module)
     previous = Path(args.out) / "config.json"
     if previous.is_file():  # the folder's policies of the user's files: named or not, the tables cover them
@@ -303,7 +304,7 @@ def cmd_evaluate(args) -> int:
         print(f"{len(scenes)} scene(s) x {trajectories} start pose(s) x {len(policies)} polic(ies), "
               f"{sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m"
               + (f"; {kept} finished episode(s) kept" if kept else ""))
-        recorded = min(len(read_meta(find_mesh(p)).get("start_poses") or []) for p in scenes)
+        recorded = min(len(m.get("start_poses") or []) for m in metas)
         if args.seed != 0 and recorded >= trajectories:
             print(f"note: every scene records at least {recorded} start poses, so all {trajectories} are recorded "
                   f"ones: --seed {args.seed} does not change them (it draws only starts beyond them)")

@@ -111,7 +111,7 @@ def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dic
                                f"{start} in {f} (another --seed?): their episodes do not pair")
             merged.append({**r, "policy": names[r["policy"]]})
     order = [names[p] for names, ps in zip(labels, policies) for p in ps]
-    oracles = [names[p] for f, names, ps in zip(folders, labels, policies) for p in ps if _oracle(f, p)]
+    oracles = [names[p] for f, names, ps in zip(folders, labels, policies) for p in _oracles(f, ps)]
     versions = {r.get("nbp_source") or "unrecorded" for r in merged}
     if len(versions) > 1:
         warnings.warn(f"the episodes compared were made by {len(versions)} versions of nbp's source code "
@@ -120,15 +120,15 @@ def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dic
     return merged, order, sims[0], oracles
 
 
-def _oracle(folder: Path, policy: str) -> bool:
-    """Whether ``policy`` of ``folder`` was given the scene's ground truth: a built-in oracle, or
-    one the folder's own tables mark (a ``--policy-module`` class declaring ``oracle = True``)."""
+def _oracles(folder: Path, policies: list[str]) -> list[str]:
+    """Those of ``policies`` of ``folder`` that were given the scene's ground truth: built-in
+    oracles, and those the folder's own tables mark (``--policy-module`` classes declaring
+    ``oracle = True``, which compare does not load)."""
     from nbp.policies.registry import POLICIES, is_oracle
 
-    if policy in POLICIES:
-        return is_oracle(policy)
     try:
         rows = json.loads((folder / "summary.json").read_text()).get("policies") or []
     except (OSError, ValueError, AttributeError):
-        return False
-    return any(isinstance(r, dict) and r.get("policy") == policy and r.get("oracle") is True for r in rows)
+        rows = []
+    marked = {r.get("policy") for r in rows if isinstance(r, dict) and r.get("oracle") is True}
+    return [p for p in policies if (is_oracle(p) if p in POLICIES else p in marked)]
