@@ -45,13 +45,10 @@ def _sim_config(args):
 def _level_budget(sim, args, levels: set):
     """With no step budget given (--steps, --level, --set max_steps), scenes that all share one level
     get that level's budget."""
-    from nbp.config import STEP_BUDGETS
+    from nbp.config import level_budget, sets_key
 
-    explicit = args.steps is not None or args.level is not None or any(
-        item.split("=", 1)[0].strip() == "max_steps" for item in getattr(args, "set", None) or [])
-    if not explicit and len(levels) == 1 and next(iter(levels)) in STEP_BUDGETS:
-        return sim.replace(max_steps=STEP_BUDGETS[next(iter(levels))])
-    return sim
+    explicit = args.steps is not None or args.level is not None or sets_key(getattr(args, "set", None), "max_steps")
+    return level_budget(sim, levels, explicit)
 
 
 def _policy_kwargs(args, policies: list[str]) -> dict:

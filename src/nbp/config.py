@@ -134,6 +134,19 @@ class SimConfig:
 STEP_BUDGETS = {"simple": 100, "normal": 200, "hard": 400, "insane": 500}
 
 
+def sets_key(items: list[str], key: str) -> bool:
+    """Whether the ``key=value`` override strings ``items`` (:func:`parse_overrides`) set ``key``."""
+    return any(item.split("=", 1)[0].strip() == key for item in items or [])
+
+
+def level_budget(sim: "SimConfig", levels: set, explicit: bool = False) -> "SimConfig":
+    """``sim`` with the step budget of the scenes' level when they all share one of
+    :data:`STEP_BUDGETS` and no budget was given ``explicit``-ly (a budget setting wins)."""
+    if not explicit and len(levels) == 1 and next(iter(levels)) in STEP_BUDGETS:
+        return sim.replace(max_steps=STEP_BUDGETS[next(iter(levels))])
+    return sim
+
+
 def _aimdoom() -> SimConfig:
     return SimConfig(name="aimdoom")
 

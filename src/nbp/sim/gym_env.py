@@ -126,7 +126,7 @@ def make_env(scene: str | os.PathLike, preset: str = "aimdoom", max_steps: int |
     simulator preset ``preset`` (``aimdoom``, ``mp3d``, ``tiny``), its settings changed by
     ``overrides`` (``nbp explore --set`` strings: ``["camera.width=128", "camera.height=72"]``) and
     a step budget (default: the scene's level's, else the preset's)."""
-    from nbp.config import STEP_BUDGETS, parse_overrides, sim_preset
+    from nbp.config import level_budget, parse_overrides, sets_key, sim_preset
     from nbp.scenes.scene import find_mesh, load_scene, read_meta
 
     if not isinstance(scene, (str, os.PathLike)):
@@ -139,13 +139,12 @@ def make_env(scene: str | os.PathLike, preset: str = "aimdoom", max_steps: int |
         raise NbpError(f"scale must be a number, got {scale!r}")
     scene = Path(scene)
     sim = parse_overrides(sim_preset(preset), list(overrides))
-    if max_steps is None and any(o.split("=", 1)[0].strip() == "max_steps" for o in overrides):
-        max_steps = sim.max_steps  # set by the overrides, as `--set max_steps=N` is over a level's budget
-    if max_steps is None:
-        max_steps = STEP_BUDGETS.get(read_meta(find_mesh(scene)).get("level"), sim.max_steps)
-    if max_steps < 1:
-        raise NbpError(f"max_steps must be >= 1, got {max_steps}")
-    sim = sim.replace(max_steps=int(max_steps))
+    if max_steps is not None:
+        if max_steps < 1:
+            raise NbpError(f"max_steps must be >= 1, got {max_steps}")
+        sim = sim.replace(max_steps=int(max_steps))
+    else:  # the scene's level's budget, unless the overrides set one (as `--set max_steps=N` does)
+        sim = level_budget(sim, {read_meta(find_mesh(scene)).get("level")}, sets_key(list(overrides), "max_steps"))
     return GymExplorationEnv(load_scene(scene, sim.agent, sim.coverage, up=up, scale=scale), sim,
                              render_mode=render_mode)
 
