@@ -446,3 +446,51 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
     shutil.copytree(tiny_scenes[0], test_only / "a")
     assert main(base[:-1] + [str(tmp_path / "other"), "--scenes", str(tmp_path / "ds")]) == 2
     assert "has no train split" in capsys.readouterr().err
+
+
+def test_greedy_collection_decides_as_inference_does(monkeypatch):
+    """``collect_greedy``: that share of the trajectories takes the inference rule's goals (the
+    observed penalty, per-move ranking, never a point already stood on) on the true free space."""
+    import nbp.train.collect as collect
+    from nbp.model import NbpNet
+    from nbp.scenes.scene import build_scene
+    from nbp.sim.env import ExplorationEnv
+
+    sim = sim_preset("tiny")
+    mesh, meta = rooms_mesh("small")
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta)
+    mcfg, tcfg = preset("tiny")
+    torch.manual_seed(0)
+    model = NbpNet(mcfg).eval()
+    start = scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
+    calls = []
+    plan_greedy = collect.plan_greedy
+
+    def recording(lat, graph, value, extent, heading, penalty, exclude, rate_offset):
+        plan = plan_greedy(lat, graph, value, extent, heading, penalty, exclude=exclude, rate_offset=rate_offset)
+        calls.append((lat.xz[exclude], penalty, rate_offset, plan.positions[-1]))
+        return plan
+
+    monkeypatch.setattr(collect, "plan_greedy", recording)
+
+    def run(share, seed=0, steps=10):
+        t = replace(tcfg, collect_greedy=share, episode_steps=steps)
+        env = ExplorationEnv(scene, sim.replace(max_steps=t.episode_steps))
+        return collect.collect_trajectory(env, model, mcfg, t, start, np.random.default_rng(seed))
+
+    samples, stats = run(1.0)
+    assert stats["greedy"] and len(calls) == stats["decisions"] and stats["steps"] == 10
+    assert len(samples["labels"]) == 11 and sum(len(f) for f, _ in samples["labels"]) > 0
+    for stood_on, penalty, rate_offset, goal in calls:
+        assert rate_offset == tcfg.collect_rate_offset == 3.0
+        assert penalty is not None and penalty.max() == mcfg.observed_penalty  # points were observed
+        assert len(stood_on) >= 1 and np.linalg.norm(stood_on - goal, axis=1).min() > 0.5  # a new point
+    calls.clear()
+    _, stats = run(0.0)  # the paper's collection: Boltzmann goals only
+    assert not stats["greedy"] and not calls
+    kinds = [run(0.5, seed, steps=1)[1]["greedy"] for seed in range(8)]
+    assert 0 < sum(kinds) < 8 and kinds == [run(0.5, seed, steps=1)[1]["greedy"] for seed in range(8)]
+    with pytest.raises(NbpError, match="collect_greedy"):
+        replace(tcfg, collect_greedy=1.5)
+    with pytest.raises(NbpError, match="collect_rate_offset"):
+        replace(tcfg, collect_rate_offset=0.0)

@@ -155,6 +155,14 @@ class TrainConfig:
     max_train_samples: int | None = None  # cap on new samples per iteration (None = all)
     beta: float = 0.5  # Boltzmann temperature over the value map (label units)
     heading_random: float = 0.6  # share of path headings drawn uniformly instead of from the value map
+    # Share of the collection trajectories that decide as the inference policy does instead of by
+    # Boltzmann exploration (0 = the paper): the goal of highest score (predicted gain minus the
+    # observed penalty), ranked per move with collect_rate_offset (None = by score alone, the
+    # paper's inference rule), never a point already stood on, every path point's best heading;
+    # still on the ground-truth free space. Their states are like the ones the policy meets at test
+    # time (more of the scene covered late in the episode than Boltzmann trajectories reach).
+    collect_greedy: float = 0.0
+    collect_rate_offset: float | None = 3.0
     workers: int = 2  # collection processes (0 = in the main process)
     # Simulator settings for collection only ("section.key=value", see nbp.config.parse_overrides).
     sim_overrides: tuple[str, ...] = ()
@@ -192,6 +200,10 @@ class TrainConfig:
             raise NbpError("train: heading_random must be in [0, 1]")
         if self.beta <= 0:
             raise NbpError("train: beta must be positive")
+        if not 0 <= self.collect_greedy <= 1:
+            raise NbpError(f"train: collect_greedy must be in [0, 1], got {self.collect_greedy}")
+        if self.collect_rate_offset is not None and not self.collect_rate_offset > 0:
+            raise NbpError(f"train: collect_rate_offset must be positive or None, got {self.collect_rate_offset}")
         if self.obstacle_focus <= 0 or self.obstacle_focus_radius < 0:
             raise NbpError("train: obstacle_focus must be positive and obstacle_focus_radius >= 0")
         if self.autocast not in ("auto", "bf16", "off"):

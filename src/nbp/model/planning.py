@@ -96,6 +96,21 @@ def node_values(lat: Lattice, value: np.ndarray, extent: float) -> np.ndarray:
     return value[:, idx[:, 0], idx[:, 1]].T
 
 
+def observed_penalty_map(points: np.ndarray, center_xz: np.ndarray, extent: float, size: int,
+                         penalty: float) -> np.ndarray | None:
+    """``(size, size)`` float32 value-map penalty: ``penalty`` (label units) on every cell of the
+    window centred on ``center_xz`` that holds one of the observed ``points`` ``(n, 3)`` world
+    metres, 0 elsewhere; ``None`` when ``penalty`` <= 0. The published code's rule: a goal where
+    points were already observed is worth less."""
+    if penalty <= 0:
+        return None
+    idx = window_index(np.asarray(points)[:, [0, 2]], center_xz, extent, size)
+    idx = idx[(idx >= 0).all(axis=1) & (idx < size).all(axis=1)]
+    pen = np.zeros((size, size), dtype=np.float32)
+    pen[idx[:, 0], idx[:, 1]] = penalty
+    return pen
+
+
 @dataclass
 class Plan:
     """A path on the lattice: ``positions`` ``(m + 1, 2)`` world (x, z) from the agent (index 0)

@@ -37,7 +37,7 @@ from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_index
 from nbp.model.checkpoint import load_checkpoint
 from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, node_values,
-                                path_is_clear, plan_approach, plan_greedy, window_frame, window_lattice)
+                                observed_penalty_map, path_is_clear, plan_approach, plan_greedy, window_frame, window_lattice)
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.sim.motion import MOVES, move_between
 from nbp.train.augment import N_TRANSFORMS, heading_permutation, transform_points, undo_map, value_gather
@@ -418,13 +418,7 @@ class NBPPolicy(Policy):
     def _penalty(self, here: np.ndarray) -> np.ndarray | None:
         if self.penalty <= 0:
             return None
-        pts = self._observed_points()
-        size = self.cfg.value_size
-        idx = window_index(pts[:, [0, 2]], here, self.cfg.extent, size)
-        idx = idx[(idx >= 0).all(axis=1) & (idx < size).all(axis=1)]
-        pen = np.zeros((size, size), dtype=np.float32)
-        pen[idx[:, 0], idx[:, 1]] = self.penalty
-        return pen
+        return observed_penalty_map(self._observed_points(), here, self.cfg.extent, self.cfg.value_size, self.penalty)
 
     def _decide(self, pose, allowed: np.ndarray):
         here = np.array([pose.x, pose.z])

@@ -366,7 +366,8 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                     t = result["task"]
                     memory.commit(result["name"], result["arrays"], n, t["scene"], t["trajectory"], min_step,
                                   extra={"final_coverage": result["stats"]["final_coverage"],
-                                         "seconds": round(result["stats"]["seconds"], 2)})
+                                         "seconds": round(result["stats"]["seconds"], 2),
+                                         "greedy": result["stats"]["greedy"]})
                     bar.update(1)
                     bar.set_postfix(coverage=f"{result['stats']['final_coverage']:.3f}")
             bar.close()
