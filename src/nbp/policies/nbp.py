@@ -98,6 +98,9 @@ class NBPPolicy(Policy):
     value and obstacle maps mapped back: 8 forward passes a decision. ``prefer_new_points`` (off by
     default): of the equally short paths to the goal, take one through points not stood on yet
     (:func:`nbp.policies.planning.shortest_paths` with ``avoid``); the goal rule is unchanged.
+    ``random_headings`` (share in [0, 1], 0 by default, 1 in ``nbp-rate-random-headings``): each heading along a plan's path, not the
+    goal's, is drawn uniformly with this probability (seeded by the episode's seed), as the training
+    collection draws them (``TrainConfig.heading_random``).
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
@@ -107,6 +110,7 @@ class NBPPolicy(Policy):
     oracle = False
     default_fallback_gain: float | None = None  # default frontier_fallback, as a coverage gain (fraction)
     default_rate_offset: float | None = None  # default rate_offset (moves)
+    default_random_headings: float = 0.0  # default random_headings (share of the path's headings)
 
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None,
                  redecide_every_step: bool = False, observed_penalty: float | None = None,
@@ -116,7 +120,8 @@ class NBPPolicy(Policy):
                  risk_threshold: float = 0.9, replan_on_sight: bool = False, approach_unreachable: bool = False,
                  approach_max_obstacle: float = 0.9, approach_max_gap: float = 3.0,
                  frontier_fallback: float | None = None, remember_allowed: bool = True,
-                 rate_offset: float | None = None, tta: bool = False, prefer_new_points: bool = False):
+                 rate_offset: float | None = None, tta: bool = False, prefer_new_points: bool = False,
+                 random_headings: float | None = None):
         meta: dict = {}
         model_given = model is not None
         if model is None:
@@ -148,6 +153,9 @@ class NBPPolicy(Policy):
         self.rate_offset = None if rate_offset is None else float(rate_offset)
         self.tta = _flag("tta", tta)
         self.prefer_new_points = _flag("prefer_new_points", prefer_new_points)
+        self.random_headings = float(self.default_random_headings if random_headings is None else random_headings)
+        if not 0.0 <= self.random_headings <= 1.0:
+            raise NbpError(f"random_headings is a share in [0, 1], got {random_headings}")
         for name, value in (("obstacle_threshold", obstacle_threshold), ("risk_threshold", self.risk_threshold),
                             ("approach_max_obstacle", self.approach_max_obstacle)):
             if value is not None and not 0.0 <= float(value) <= 1.0:
@@ -205,6 +213,7 @@ class NBPPolicy(Policy):
         self.frontier = None
         self._tta_reads = None  # per transform: (heading permutation, value rows, value cols)
         self.leg_goal: int | None = None  # the frontier goal (FBE lattice node) being walked to
+        self.rng = np.random.default_rng(context.seed)  # random_headings only
         if self.frontier_fallback is not None:
             from nbp.policies.fbe import FrontierPolicy
 
@@ -450,6 +459,10 @@ class NBPPolicy(Policy):
             plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, penalty, exclude,
                                reach_weighted=self.reach_weighting and not self.oracle, rate_offset=self.rate_offset,
                                avoid=avoid)
+        if self.random_headings > 0:  # the path's headings, not the goal's
+            for i in range(1, len(plan.headings) - 1):
+                if self.rng.random() < self.random_headings:
+                    plan.headings[i] = self.rng.integers(self.cfg.n_headings)
         st = self.stats
         st["decisions"] += 1
         st["no_path"] += int(plan.reachable == 0)
@@ -478,6 +491,17 @@ class NBPRatePolicy(NBPPolicy):
 
     name = "nbp-rate"
     default_rate_offset = 3.0
+
+
+class NBPRateRandomHeadingsPolicy(NBPRatePolicy):
+    """``nbp-rate`` whose headings along a path are drawn uniformly (``random_headings`` = 1 unless
+    given; the goal's heading stays the model's): the model's goals, the camera looks round on
+    the way. Our addition: on validation maps the value map's best heading at each point of the
+    path explored worse than uniform headings, which the paper's training collection draws 60 % of
+    the time (docs/nbp.md, "Headings along the path"; the share was chosen on validation maps)."""
+
+    name = "nbp-rate-random-headings"
+    default_random_headings = 1.0
 
 
 class NBPOracleObstaclesPolicy(NBPPolicy):

@@ -18,6 +18,7 @@ POLICIES = {
     "nbp": "nbp.policies.nbp:NBPPolicy",
     "nbp-frontier": "nbp.policies.nbp:NBPFrontierPolicy",
     "nbp-rate": "nbp.policies.nbp:NBPRatePolicy",
+    "nbp-rate-random-headings": "nbp.policies.nbp:NBPRateRandomHeadingsPolicy",
     "nbp-oracle-obstacles": "nbp.policies.nbp:NBPOracleObstaclesPolicy",
     "nbp-oracle-no-false-free": "nbp.policies.nbp:NBPOracleNoFalseFreePolicy",
     "nbp-oracle-no-missed-free": "nbp.policies.nbp:NBPOracleNoMissedFreePolicy",
