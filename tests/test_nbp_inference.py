@@ -329,6 +329,10 @@ def test_nbp_frontier_is_nbp_with_the_fallback_on():
     assert make_policy("nbp", device="cpu").rate_offset is None
     assert make_policy("nbp-rate", device="cpu").rate_offset == 3.0
     assert make_policy("nbp-rate", device="cpu", rate_offset=1).rate_offset == 1.0
+    assert make_policy("nbp-rate", device="cpu").random_headings == 0.0
+    rh = make_policy("nbp-rate-random-headings", device="cpu")
+    assert rh.random_headings == 1.0 and rh.rate_offset == 3.0
+    assert make_policy("nbp-rate-random-headings", device="cpu", random_headings="0.5").random_headings == 0.5
 
 
 class _WallsEverywhere(_NearFirst):

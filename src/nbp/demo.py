@@ -3,8 +3,9 @@
 It generates the first two maps of the Simple *test* split of the standard dataset
 (``nbp dataset generate --level simple --count 100 --seed 0``: maps ``simple_000070`` and
 ``simple_000071``, which the shipped model never trained on), then benchmarks ``random``, ``fbe``
-and, when the shipped checkpoint is present, ``nbp``, ``nbp-rate`` (goals ranked by gain per move)
-and ``nbp-frontier`` (NBP with the frontier fallback) on them from the same start poses (100 steps,
+and, when the shipped checkpoint is present, ``nbp``, ``nbp-rate`` (goals ranked by gain per move),
+``nbp-rate-random-headings`` (the same with uniform headings along its paths) and ``nbp-frontier``
+(NBP with the frontier fallback) on them from the same start poses (100 steps,
 the paper's Simple budget), and writes the table, the coverage curves and one top-down picture per
 policy.
 """
@@ -50,7 +51,7 @@ def run_demo(out: Path, workers: int | None = None) -> int:
     policy_kwargs = {}
     ckpt = shipped_checkpoint()
     if ckpt is not None:
-        for name in ("nbp", "nbp-rate", "nbp-frontier"):
+        for name in ("nbp", "nbp-rate", "nbp-rate-random-headings", "nbp-frontier"):
             policies.append(name)
             policy_kwargs[name] = {"checkpoint": str(ckpt)}
     else:
