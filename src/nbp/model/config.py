@@ -159,8 +159,8 @@ class TrainConfig:
     # Boltzmann exploration (0 = the paper): the goal of highest score (predicted gain minus the
     # observed penalty), ranked per move with collect_rate_offset (None = by score alone, the
     # paper's inference rule), never a point already stood on, every path point's best heading;
-    # still on the ground-truth free space. Their states are like the ones the policy meets at test
-    # time (more of the scene covered late in the episode than Boltzmann trajectories reach).
+    # still on the ground-truth free space: states like the ones the policy meets. Measured, not kept:
+    # fine-tuning the shipped model with 0.5 explored worse (docs/nbp.md).
     collect_greedy: float = 0.0
     collect_rate_offset: float | None = 3.0
     workers: int = 2  # collection processes (0 = in the main process)

@@ -37,7 +37,8 @@ from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_index
 from nbp.model.checkpoint import load_checkpoint
 from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, node_values,
-                                observed_penalty_map, path_is_clear, plan_approach, plan_greedy, window_frame, window_lattice)
+                                observed_penalty_map, path_is_clear, plan_approach, plan_greedy, window_frame,
+                                window_lattice)
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.sim.motion import MOVES, move_between
 from nbp.train.augment import N_TRANSFORMS, heading_permutation, transform_points, undo_map, value_gather
@@ -98,9 +99,9 @@ class NBPPolicy(Policy):
     value and obstacle maps mapped back: 8 forward passes a decision. ``prefer_new_points`` (off by
     default): of the equally short paths to the goal, take one through points not stood on yet
     (:func:`nbp.policies.planning.shortest_paths` with ``avoid``); the goal rule is unchanged.
-    ``random_headings`` (share in [0, 1], 0 by default, 1 in ``nbp-rate-random-headings``): each heading along a plan's path, not the
-    goal's, is drawn uniformly with this probability (seeded by the episode's seed), as the training
-    collection draws them (``TrainConfig.heading_random``).
+    ``random_headings`` (share in [0, 1], 0 by default, 1 in ``nbp-rate-random-headings``): each
+    heading along a plan's path, not the goal's, is drawn uniformly with this probability (seeded by
+    the episode's seed), as the training collection draws them (``TrainConfig.heading_random``).
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
@@ -425,7 +426,7 @@ class NBPPolicy(Policy):
         return map_graph(lat, clear, self.cfg.extent, blocked, risk=np.where(known, 0.0, prob))
 
     def _penalty(self, here: np.ndarray) -> np.ndarray | None:
-        if self.penalty <= 0:
+        if self.penalty <= 0:  # before gathering the observed points, which costs
             return None
         return observed_penalty_map(self._observed_points(), here, self.cfg.extent, self.cfg.value_size, self.penalty)
 
