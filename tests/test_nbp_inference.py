@@ -396,7 +396,7 @@ def test_test_time_augmentation_runs_eight_passes_a_decision(small_scene, tiny_s
         NBPPolicy(model=model, tta="maybe")
 
 
-def test_random_headings_change_the_headings_not_the_path(small_scene, tiny_sim):
+def test_random_headings_draw_the_path_headings_seeded(small_scene, tiny_sim):
     """``random_headings``: the path's headings drawn uniformly (seeded by the episode); the goals'
     headings stay the model's. (What the camera sees changes the planning map, so the paths may
     differ too.)"""
@@ -406,13 +406,13 @@ def test_random_headings_change_the_headings_not_the_path(small_scene, tiny_sim)
     def poses(share, seed=0):
         policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), random_headings=share)
         traj = np.array(run_episode(env, policy, start, seed=seed).trajectory)  # (n, 3) x, z, heading
-        return traj[:, :2], traj[:, 2].astype(int), policy
+        return traj[:, 2].astype(int), policy
 
-    xz, head, plain = poses(0.0)
+    head, _ = poses(0.0)
     assert (head[1:] == 0).all()  # _NearFirst's values are the same for every heading: the first wins
-    xz1, head1, policy = poses(1.0)
+    head1, policy = poses(1.0)
     assert policy.stats["decisions"] > 0 and policy.stats["path_moves"] > policy.stats["decisions"]
     assert len(set(head1[1:].tolist())) >= 4  # one-move plans keep the goal heading, 0
-    assert np.array_equal(head1, poses(1.0)[1]) and not np.array_equal(head1, poses(1.0, seed=1)[1])
+    assert np.array_equal(head1, poses(1.0)[0]) and not np.array_equal(head1, poses(1.0, seed=1)[0])
     with pytest.raises(NbpError, match="random_headings"):
         NBPPolicy(model=_NearFirst(preset("tiny")[0]), random_headings=1.5)
