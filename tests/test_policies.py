@@ -5,7 +5,7 @@ from nbp.eval.episode import run_episode
 from nbp.eval.metrics import coverage_auc, final_coverage, padded_curve
 from nbp.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from nbp.policies.fbe import FrontierPolicy
-from nbp.policies.planning import Lattice, path_to, shortest_paths
+from nbp.lattice import Lattice, path_to, shortest_paths
 from nbp.policies.random_walk import RandomPolicy
 from nbp.policies.registry import make_policy
 from nbp.errors import NbpError

@@ -162,6 +162,13 @@ class TrainConfig:
     # still on the ground-truth free space: states like the ones the policy meets. Measured, not kept:
     # fine-tuning the shipped model with 0.5 explored worse (docs/nbp.md).
     collect_greedy: float = 0.0
+    # Value labels: "paths" (the paper's: along each executed path, every sub-path's coverage gain at
+    # its end point and heading) or "oracle" (every reachable lattice point of the window and every
+    # heading labelled with the true gain of walking there, nbp.oracle.value, from view sets rendered on
+    # the true mesh at every oracle_stride-th pixel). With "oracle" the collection starts on the
+    # lattice through the scene's first start, so that one scene's trajectories share its view sets.
+    value_labels: str = "paths"
+    oracle_stride: int = 4
     collect_rate_offset: float | None = 3.0
     workers: int = 2  # collection processes (0 = in the main process)
     # Simulator settings for collection only ("section.key=value", see nbp.config.parse_overrides).
@@ -210,11 +217,13 @@ class TrainConfig:
             raise NbpError(f"train: autocast must be 'auto', 'bf16' or 'off', got {self.autocast!r}")
         if self.select_trajectories < 1 or self.select_seed < 0:
             raise NbpError("train: select_trajectories must be >= 1 and select_seed >= 0")
+        if self.value_labels not in ("paths", "oracle"):
+            raise NbpError(f"train: value_labels must be 'paths' or 'oracle', got {self.value_labels!r}")
         if self.augment not in ("none", "dihedral"):
             raise NbpError(f"train: augment must be 'none' or 'dihedral', got {self.augment!r}")
         at_least = {"iterations": 1, "epochs": 1, "trajectories_first": 1, "trajectories": 1, "episode_steps": 1, "val_samples": 1,
                     "save_every": 1, "early_stop_patience": 1, "seed": 0, "easy_iterations": 0,
-                    "easy_skip_steps": 0, "lr_patience": 0, "workers": 0, "threads": 0}
+                    "easy_skip_steps": 0, "lr_patience": 0, "workers": 0, "threads": 0, "oracle_stride": 1}
         for name, low in at_least.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:

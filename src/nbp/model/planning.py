@@ -1,5 +1,5 @@
 """Decision making of section 4.3 on the agent's pose lattice, built on
-:mod:`nbp.policies.planning` (its ``Lattice``, graph of allowed moves and scipy Dijkstra).
+:mod:`nbp.lattice` (its ``Lattice``, graph of allowed moves and scipy Dijkstra).
 
 The lattice around the agent covers the model's window: ``(2L + 1)^2`` points ``step`` apart
 with ``L * step < extent / 2``. Maps of the window (obstacle map ``(O, O)``, value map
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nbp.mapping.projection import window_index
-from nbp.policies.planning import Lattice, path_to, shortest_paths
+from nbp.lattice import Lattice, path_to, shortest_paths
 from nbp.scenes.freespace import GridFrame
 
 
@@ -156,7 +156,7 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
     ``score / (moves to the goal + rate_offset)``; goals of score <= 0 only when no other is left.
 
     ``avoid``: ``(n_nodes,)`` bool, points the path goes round where an equally short path exists
-    (:func:`nbp.policies.planning.shortest_paths`)."""
+    (:func:`nbp.lattice.shortest_paths`)."""
     ok, pred, source, dist = _reachable(lat, graph, avoid)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)

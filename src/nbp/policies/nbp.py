@@ -98,7 +98,7 @@ class NBPPolicy(Policy):
     mirrors of the scene about the agent (:mod:`nbp.train.augment`) and plan on the means of the
     value and obstacle maps mapped back: 8 forward passes a decision. ``prefer_new_points`` (off by
     default): of the equally short paths to the goal, take one through points not stood on yet
-    (:func:`nbp.policies.planning.shortest_paths` with ``avoid``); the goal rule is unchanged.
+    (:func:`nbp.lattice.shortest_paths` with ``avoid``); the goal rule is unchanged.
     ``random_headings`` (share in [0, 1], 0 by default, 1 in ``nbp-rate-random-headings``): each
     heading along a plan's path, not the goal's, is drawn uniformly with this probability (seeded by
     the episode's seed), as the training collection draws them (``TrainConfig.heading_random``).

@@ -19,6 +19,7 @@ POLICIES = {
     "nbp-frontier": "nbp.policies.nbp:NBPFrontierPolicy",
     "nbp-rate": "nbp.policies.nbp:NBPRatePolicy",
     "nbp-rate-random-headings": "nbp.policies.nbp:NBPRateRandomHeadingsPolicy",
+    "oracle": "nbp.policies.oracle:OraclePolicy",
     "nbp-oracle-obstacles": "nbp.policies.nbp:NBPOracleObstaclesPolicy",
     "nbp-oracle-no-false-free": "nbp.policies.nbp:NBPOracleNoFalseFreePolicy",
     "nbp-oracle-no-missed-free": "nbp.policies.nbp:NBPOracleNoMissedFreePolicy",

@@ -43,16 +43,21 @@ def _encoder(env, mcfg, voxels):
 
 
 def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, rng: np.random.Generator,
-                       device="cpu") -> tuple[dict, dict]:
+                       device="cpu", views=None) -> tuple[dict, dict]:
     """Run one explore-mode trajectory from ``start``; returns ``(samples, stats)`` where
     ``samples`` has ``inputs`` (n, K+1, S, S) float32, ``obstacles`` (n, O, O) bool, ``labels``
-    (per-sample sparse value labels), ``steps`` (n,), and ``stats`` the coverage curve etc."""
+    (per-sample sparse value labels), ``steps`` (n,), and ``stats`` the coverage curve etc.
+    ``views`` (:class:`nbp.oracle.views.LatticeViews` of the lattice through ``start``): label every
+    sample with the true value map (``TrainConfig.value_labels`` = ``"oracle"``) instead of the
+    executed sub-paths' gains."""
     scene, step = env.scene, env.config.agent.move_step
     t0 = time.perf_counter()
     obs, info = env.reset(start=start)
     voxels = SubVoxels(mcfg) if mcfg.density_sub > 0 else None
     encode = _encoder(env, mcfg, voxels)
     news = [info["newly_covered"]]
+    oracle = _OracleLabels(views, env, mcfg) if views is not None else None
+    true_labels = [oracle.label(info["newly_covered"])] if oracle else None
     inputs = [encode(obs)]
     obstacles = [obstacle_label(scene.free, env.pose.xz, mcfg.extent, mcfg.obstacle_size)]
     pos, head = [env.pose.xz], [env.pose.heading]
@@ -78,6 +83,8 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
             obs, _, _, truncated, info = env.step((move, int(plan.headings[k])))
             t += 1
             news.append(info["newly_covered"])
+            if oracle:
+                true_labels.append(oracle.label(info["newly_covered"]))
             inputs.append(encode(obs))
             obstacles.append(obstacle_label(scene.free, env.pose.xz, mcfg.extent, mcfg.obstacle_size))
             pos.append(env.pose.xz)
@@ -90,22 +97,68 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
             if done:
                 break
         paths.append(path)
+    if oracle:
+        labels = true_labels
+    else:
+        labels = path_labels(news, paths, np.array(pos), np.array(head), len(scene.gt_points), mcfg)
+    stats = {"coverage": [float(c) for c in env.coverage_curve], "final_coverage": float(env.coverage.fraction),
+             "steps": t, "decisions": decisions, "blocked": blocked, "seconds": time.perf_counter() - t0,
+             "model_seconds": t_model, "greedy": greedy, "label_seconds": oracle.seconds if oracle else 0.0}
+    samples = {"inputs": np.stack(inputs), "obstacles": np.stack(obstacles), "labels": labels,
+               "steps": np.arange(len(pos))}
+    return samples, stats
+
+
+def path_labels(news: list[np.ndarray], paths: list[list[int]], pos: np.ndarray, head: np.ndarray, n_gt: int,
+                mcfg: ModelConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The paper's value labels of a trajectory (:mod:`nbp.train.labels`): per step, the gains of
+    the sub-paths of its executed path that start there. ``news``: per-step newly covered ids;
+    ``paths``: the steps of each executed path; ``pos`` ``(T + 1, 2)``, ``head`` ``(T + 1,)``."""
     counts = first_cover_counts(news)
-    pos_a, head_a = np.array(pos), np.array(head)
     empty = (np.zeros(0, np.int32), np.zeros(0, np.float32))
     labels = [empty] * len(pos)
     for path in paths:  # a path's last pose is the next path's first: the later assignment wins
         p = np.array(path)
-        lab = value_labels(pos_a[p], head_a[p], pair_gains(counts, p, len(scene.gt_points)), mcfg.extent,
-                           mcfg.value_size, mcfg.value_scale)
+        lab = value_labels(pos[p], head[p], pair_gains(counts, p, n_gt), mcfg.extent, mcfg.value_size,
+                           mcfg.value_scale)
         for i, tt in enumerate(path):
             labels[tt] = lab[i]
-    stats = {"coverage": [float(c) for c in env.coverage_curve], "final_coverage": float(env.coverage.fraction),
-             "steps": t, "decisions": decisions, "blocked": blocked, "seconds": time.perf_counter() - t0,
-             "model_seconds": t_model, "greedy": greedy}
-    samples = {"inputs": np.stack(inputs), "obstacles": np.stack(obstacles), "labels": labels,
-               "steps": np.arange(len(pos))}
-    return samples, stats
+    return labels
+
+
+class _OracleLabels:
+    """The true value map of each step of a trajectory (:func:`nbp.oracle.value.value_window`),
+    from the coverage so far and the scene's view sets."""
+
+    def __init__(self, views, env, mcfg: ModelConfig):
+        self.views, self.env, self.mcfg = views, env, mcfg
+        self.covered = np.zeros(views.n_words, dtype=np.uint64)
+        self.seconds = 0.0
+
+    def label(self, newly_covered: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from nbp.oracle.value import path_gains, value_window
+
+        t0 = time.perf_counter()
+        env, mcfg = self.env, self.mcfg
+        self.covered |= self.views.ids_bits(newly_covered)
+        lat = window_lattice(env.pose.xz, env.config.agent.move_step, mcfg.extent)
+        gains = path_gains(self.views, lat, freespace_graph(lat, env.scene.free), self.covered)
+        out = value_window(gains, mcfg.extent, mcfg.value_size, mcfg.value_scale)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+
+def lattice_start(scene, rng: np.random.Generator, n_headings: int, step: float):
+    """A start pose on the lattice through the scene's first start (recorded, else sampled with
+    seed 0), drawn with ``rng`` among the lattice points reachable from it with room to move."""
+    from nbp.pose import Pose
+    from nbp.scenes.navigation import lattice_reachable
+
+    first = scene.start_poses(1, 0, n_headings, step)[0]
+    nodes, reached = lattice_reachable(scene.free, (first.x, first.z), step)
+    nodes = [p for p in nodes[reached] if scene.has_room(p, step)] or [first.xz]
+    x, z = nodes[int(rng.integers(len(nodes)))]
+    return Pose(float(x), scene.camera_y, float(z), int(rng.integers(n_headings)), n_headings)
 
 
 def _plan_as_inference(env, lat, graph, value: np.ndarray, mcfg: ModelConfig, tcfg: TrainConfig, voxels,
@@ -148,15 +201,27 @@ def run_task(task: dict) -> dict:
         _state["ckpt_path"] = task["checkpoint"]
     if _state.get("scene_path") != task["scene"]:
         _state.pop("env", None)  # one scene at a time keeps a worker's memory flat
+        _state.pop("views", None)
         scene = load_scene(task["scene"], sim.agent, sim.coverage)
         _state["env"] = ExplorationEnv(scene, sim)
         _state["scene_path"] = task["scene"]
     env, model = _state["env"], _state["model"]
     rng = np.random.default_rng(task["seed"])
     agent = sim.agent
-    start = env.scene.start_poses(len(env.scene.recorded_starts) + 1, int(rng.integers(2**31)),
-                                  agent.n_headings, agent.move_step)[-1]
-    samples, stats = collect_trajectory(env, model, model.cfg, tcfg, start, rng, "cpu")
+    views = None
+    if tcfg.value_labels == "oracle":
+        start = lattice_start(env.scene, rng, agent.n_headings, agent.move_step)
+        views = _state.get("views")
+        if views is None:  # every start of one scene lies on one lattice: its view sets are kept
+            from nbp.oracle.views import LatticeViews
+
+            views = LatticeViews(env.scene, sim, start.xz, stride=tcfg.oracle_stride,
+                                 max_points=max(len(env.scene.gt_points), 1), raycaster=env.raycaster)
+            _state["views"] = views
+    else:
+        start = env.scene.start_poses(len(env.scene.recorded_starts) + 1, int(rng.integers(2**31)),
+                                      agent.n_headings, agent.move_step)[-1]
+    samples, stats = collect_trajectory(env, model, model.cfg, tcfg, start, rng, "cpu", views)
     meta = {"scene": task["scene"], "iteration": task["iteration"], "trajectory": task["trajectory"],
             "seed": task["seed"], "start": start.to_dict(), "final_coverage": stats["final_coverage"]}
     arrays = pack_samples(samples["inputs"], samples["obstacles"], samples["labels"], samples["steps"], meta)

@@ -1,4 +1,5 @@
-"""Shortest paths on the agent's pose lattice over a 2D traversability grid (scipy's Dijkstra)."""
+"""The agent's pose lattice and shortest paths on it over a 2D traversability grid (scipy's Dijkstra),
+used by every planner: FBE, NBP, the oracle."""
 
 from __future__ import annotations
 
