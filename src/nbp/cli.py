@@ -419,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "against [default: fbe if it is in exactly one folder, else the first]")
     p.set_defaults(handler=cmd_compare, on_interrupt="nothing was written")
 
+    from nbp.viz.html_report import register as register_report  # nbp report: the HTML page of results folders
+    register_report(sub)
+
     p = sub.add_parser("dataset", help="generate, import, inspect scene datasets")
     dsub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")
     for module in ("nbp.scenes.generator.cli", "nbp.scenes.wad.cli"):
