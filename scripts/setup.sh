@@ -2,6 +2,8 @@
 # One-time set-up on a fresh clone (run by `make demo` / `make test`; safe to run again):
 #   1. Debian packages: a system libLLVM for Mitsuba's LLVM back-end (optional: without it the
 #      Embree back-end is used), when running as root with apt-get available;
+#      and Debian's chromium for the test that opens `nbp report`'s HTML page in a headless browser
+#      (optional: without it that test is skipped);
 #   2. a virtual environment in .venv with nbp, its pinned dependencies and the test tools;
 #   3. the Freedoom WADs for the WAD-import tests (scripts/fetch_freedoom.sh).
 set -euo pipefail
@@ -21,6 +23,14 @@ if ! have_llvm; then
     fi
     have_llvm || echo "setup: no libLLVM found; ray casting falls back to Embree (slower)" >&2
 fi
+
+have_chromium() { command -v chromium >/dev/null || command -v chromium-browser >/dev/null; }
+if ! have_chromium && [[ $(id -u) -eq 0 ]] && command -v apt-get >/dev/null; then
+    echo "setup: installing chromium for the HTML report's browser test (apt-get)"
+    apt-get update -qq || true
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null 2>&1 || true
+fi
+have_chromium || echo "setup: no chromium found; the HTML report's browser test will be skipped" >&2
 
 if [[ ! -x .venv/bin/python ]]; then
     echo "setup: creating .venv"

@@ -178,6 +178,11 @@ def _e(text) -> str:
     return html.escape(str(text), quote=True)
 
 
+def _note(text: str) -> str:
+    """``text`` escaped for HTML, with the spans between backticks set as ``<code>``."""
+    return re.sub(r"`([^`]+)`", r"<code>\1</code>", _e(text))
+
+
 def _url(relative: Path | str) -> str:
     """A relative path as an ``src`` / ``href`` (each part percent-encoded: scene names may hold
     characters a URL reserves)."""
@@ -452,7 +457,7 @@ def _section(index: int, folder: _Folder, out: Path, picture_scenes: int, bar) -
                      "the surface near the camera's height covered (green) or missed (red). No reconstruction "
                      "viewer: `nbp explore --scene SCENE --policy POLICY --seed SEED --start-index K` with the "
                      "folder's simulator settings replays an episode and writes its reconstruction.ply.")
-    parts += [f'<p class="note">{_e(n)}</p>' for n in notes]
+    parts += [f'<p class="note">{_note(n)}</p>' for n in notes]
     for scene in scenes:
         parts += [f"<h4>{_e(scene)}</h4>", _scene_table(folder, scene)]
         figures = []
