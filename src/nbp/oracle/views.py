@@ -7,7 +7,9 @@ about a millisecond:
 
 - the camera is the agent's, sampled at every ``stride``-th pixel in both directions (a subset of
   the full image's rays, so a view's set is a subset of what the full frame covers: at stride 4 on
-  Simple maps about 0.9 of it, at stride 1 all of it);
+  Simple maps about 0.9 of it; ``coverage.pixel_stride`` is not applied); the hits are thinned to
+  one per ``coverage.recon_voxel`` voxel, the first, as the simulator's reconstruction keeps them,
+  so that at stride 1 (and pixel stride 1) a view's set is what the simulator's frame covers;
 - the ground truth is a fixed random subsample of at most ``max_points`` points (all of them when
   there are fewer), so a set's share of the subsample estimates its share of the whole.
 
@@ -22,6 +24,7 @@ import numpy as np
 
 from nbp.config import SimConfig
 from nbp.mapping.coverage import CoverageTracker
+from nbp.mapping.reconstruction import VoxelReconstruction
 from nbp.pose import camera_to_world
 from nbp.sim.camera import pixel_rays
 from nbp.sim.raycast import RayCaster
@@ -76,6 +79,7 @@ class LatticeViews:
         self._sub_of[self.gt_ids] = np.arange(self.n_points)
         self.n_words = (self.n_points + 63) // 64
         self._tracker = CoverageTracker(gt[self.gt_ids], config.coverage.epsilon, parallel=False)
+        self._voxels = VoxelReconstruction(config.coverage.recon_voxel)
         cam = config.camera
         grid = pixel_rays(cam).reshape(cam.height, cam.width, 3)
         s = self.stride
@@ -135,10 +139,12 @@ class LatticeViews:
         ok = np.isfinite(t) & (t * self._zfac[None, :] <= self.config.camera.max_range)
         hits = (o + d * np.where(np.isfinite(t), t, 0.0).reshape(-1)[:, None]).reshape(len(keys) * h, n_rays, 3)
         new = np.zeros((len(keys), h, self.n_words), dtype=np.uint64)
-        tracker = self._tracker
+        tracker, voxels = self._tracker, self._voxels
         for v in range(len(keys) * h):
             tracker.reset()
-            ids = tracker.update(hits[v][ok[v]].astype(np.float32))
+            voxels.reset()
+            voxels.add(hits[v][ok[v]].astype(np.float32))
+            ids = tracker.update(voxels.points)
             new[v // h, v % h] = pack_ids(ids, self.n_points)
         base = len(self._row)
         if base + len(keys) > len(self._bits):  # grow by doubling: a map's worth of rows is copied a few times
