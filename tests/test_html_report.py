@@ -127,7 +127,12 @@ def test_report_of_a_folder_tells_its_configuration_and_bounds_the_pictures(resu
     assert "tiny" in text and "random, fbe" in text and "source" in text  # preset, policies, code version
     page = _parse(text)
     assert len(page.images) == 1 and len(page.tables) == 4  # the coverage curve only
-    assert "Top-down pictures of the first 0 of the 1 scenes" in text
+    assert "No top-down pictures (nbp report --picture-scenes 0)" in text
+
+    # a summary.json edited by hand or cut short: the tables are computed from the episode files
+    (res / "summary.json").write_text(json.dumps({"policies": [{"policy": "fbe"}]}))
+    page = _parse(write_report([res], tmp_path / "report2", picture_scenes=0, progress=False).read_text())
+    assert len(page.tables) == 4 and page.tables[1] == 3  # the summary: a header, random and fbe
 
 
 def _config(folder: Path) -> None:

@@ -147,30 +147,50 @@ def _episodes(path: Path) -> tuple[list[dict], int]:
 
 
 def _summary(path: Path, config: dict, episodes: list[dict]) -> dict:
-    """The folder's summary.json when it is readable and whole; else the same tables computed from
-    its episode files (a run stopped before it wrote them, a damaged file)."""
+    """The folder's summary.json when it is readable and whole (it holds the run's choice of
+    reference and its oracle marks); else the same tables computed from its episode files (a run
+    stopped before it wrote them, a damaged file)."""
     from nbp.eval.report import default_reference, paired_differences, summarize
+    from nbp.policies.registry import is_oracle
 
+    epsilon = (config["sim"].get("coverage") or {}).get("epsilon")
     try:
         summary = json.loads((path / "summary.json").read_text())
-        if (isinstance(summary, dict) and isinstance(summary.get("policies"), list) and summary["policies"]
-                and all(isinstance(r, dict) and isinstance(r.get("policy"), str) for r in summary["policies"])):
-            summary.setdefault("epsilon", config["sim"].get("coverage", {}).get("epsilon"))
-            summary.setdefault("step_budget", config["sim"]["max_steps"])
-            summary["paired"] = [r for r in summary.get("paired") or [] if isinstance(r, dict)]
-            if not isinstance(summary.get("per_scene"), dict):
-                summary["per_scene"] = {}
-            return summary
     except (OSError, ValueError):
-        pass
+        summary = None
+    if isinstance(summary, dict):
+        summary.setdefault("epsilon", epsilon)
+        summary.setdefault("step_budget", config["sim"]["max_steps"])
+        summary.setdefault("paired", [])
+        summary.setdefault("per_scene", {})
+        if _renders(summary):
+            return summary
     listed = [p for p in config.get("policies") or [] if isinstance(p, str)]
     policies = list(dict.fromkeys(listed + [r["policy"] for r in episodes]))
+    oracles = [p for p in policies if is_oracle(p)]
     reference = default_reference(policies)
-    return {"epsilon": config["sim"].get("coverage", {}).get("epsilon"), "step_budget": config["sim"]["max_steps"],
-            "policies": summarize(episodes, policies),
-            "paired": paired_differences(episodes, policies, reference) if reference else [],
-            "per_scene": {s: summarize([r for r in episodes if r["scene"] == s], policies)
+    return {"epsilon": epsilon, "step_budget": config["sim"]["max_steps"],
+            "policies": summarize(episodes, policies, oracles),
+            "paired": paired_differences(episodes, policies, reference, oracles) if reference else [],
+            "per_scene": {s: summarize([r for r in episodes if r["scene"] == s], policies, oracles)
                           for s in sorted({r["scene"] for r in episodes})}}
+
+
+def _renders(summary: dict) -> bool:
+    """Whether the tables of ``summary`` (as summary.json) can be written: a file edited by hand or
+    cut short is no summary (the tables are computed from the episodes instead)."""
+    from nbp.eval.report import markdown_table, paired_markdown
+
+    try:
+        if not summary["policies"] or not all(isinstance(r["policy"], str) for r in summary["policies"]):
+            return False
+        markdown_table(summary["policies"], float(summary["epsilon"]), int(summary["step_budget"]))
+        paired_markdown(summary["paired"])
+        for rows in summary["per_scene"].values():
+            markdown_table(rows, float(summary["epsilon"]), int(summary["step_budget"]))
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError):
+        return False
+    return True
 
 
 # -- HTML pieces ---------------------------------------------------------------------------------
@@ -259,6 +279,11 @@ def _config_table(folder: _Folder) -> str:
         rows.append(("code (episodes)", ", ".join(f"{k}: {n}" for k, n in sorted(sources.items()))))
     if folder.damaged:
         rows.append(("left out", f"{folder.damaged} damaged episode file(s)"))
+    counted = sum(r["episodes"] for r in folder.summary["policies"] if isinstance(r.get("episodes"), int))
+    if folder.episodes and counted != len(folder.episodes):  # e.g. a resumed run stopped before its tables
+        rows.append(("note", f"the tables (summary.json) count {counted} episodes, the folder holds "
+                             f"{len(folder.episodes)} finished episode files: nbp evaluate on the folder again "
+                             "updates its tables"))
     return ('<table class="config">\n' + "\n".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in rows)
             + "\n</table>")
 
@@ -392,7 +417,7 @@ def _draw_pictures(folder: _Folder, section: Path, out: Path, picture_scenes: in
             continue
         for ep in episodes:
             k, policy = ep["trajectory_index"], ep["policy"]
-            rel = section.relative_to(out) / "topdown" / f"{_safe_name(scene_name)}__{_safe_name(policy)}__{k}.png"
+            rel = section.relative_to(out) / picture_name(scene_name, policy, k)
             caption = (f"{policy}, start {k}: final coverage {ep['final_coverage']:.3f}, AUC {ep['auc']:.3f}, "
                        f"{len(ep['trajectory']) - 1} steps, {ep.get('blocked_moves', 0)} refused")
             try:
@@ -428,9 +453,20 @@ def _coverage_picture(folder: _Folder, section: Path, out: Path) -> Path | None:
     return target.relative_to(out)
 
 
+def section_name(index: int, results_dir: str | Path) -> str:
+    """The anchor of the ``index``-th (from 0) results folder's section, and the name of the folder
+    of its files beside index.html."""
+    return f"r{index + 1}-{_safe_name(Path(results_dir).resolve().name)}"
+
+
+def picture_name(scene: str, policy: str, trajectory_index: int) -> str:
+    """Where an episode's top-down picture lies in its section's folder."""
+    return f"topdown/{_safe_name(scene)}__{_safe_name(policy)}__{trajectory_index}.png"
+
+
 def _section(index: int, folder: _Folder, out: Path, picture_scenes: int, bar) -> tuple[str, str]:
     """The HTML of one results folder's section and its anchor id; its files go to ``out/<id>/``."""
-    anchor = f"r{index + 1}-{_safe_name(folder.path.resolve().name)}"
+    anchor = section_name(index, folder.path)
     section = out / anchor
     section.mkdir(parents=True, exist_ok=True)
     parts = [f'<section id="{_e(anchor)}">', f"<h2>{index + 1}. {_e(folder.path.resolve().name)}</h2>",
@@ -446,6 +482,8 @@ def _section(index: int, folder: _Folder, out: Path, picture_scenes: int, bar) -
     if not folder.episodes:
         notes.insert(0, "No top-down pictures: the folder holds no episode files (a folder of nbp compare: they are "
                         "in the folders it compared).")
+    elif picture_scenes == 0:
+        notes.insert(0, "No top-down pictures (nbp report --picture-scenes 0).")
     elif len(scenes) > picture_scenes:
         notes.insert(0, f"Top-down pictures of the first {min(picture_scenes, len(scenes))} of the {len(scenes)} "
                         "scenes (by name), from the first start pose of each (nbp report --picture-scenes sets how "
