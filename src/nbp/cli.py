@@ -62,15 +62,47 @@ def _policy_kwargs(args, policies: list[str]) -> dict:
             options[key.strip()] = json.loads(raw)
         except json.JSONDecodeError:
             options[key.strip()] = raw
-    if (options or getattr(args, "checkpoint", None)) and not any(p.startswith("nbp") for p in policies):
-        raise NbpError("--checkpoint and --policy-option set the nbp policies, and none is run")
+    learned = _learned(policies)
+    if (options or getattr(args, "checkpoint", None)) and not learned:
+        raise NbpError("--checkpoint and --policy-option set the learned (nbp) policies, and none is run")
     kwargs = {}
     for name in policies:
-        if name.startswith("nbp"):
+        if name in learned:
             kwargs[name] = dict(options)
             if getattr(args, "checkpoint", None):
                 kwargs[name]["checkpoint"] = args.checkpoint
     return kwargs
+
+
+def _learned(policies: list[str]) -> list[str]:
+    """The policies among ``policies`` that run a learned model (they take --checkpoint); unknown
+    names are left to the policy registry to refuse."""
+    from nbp.policies.registry import policy_class
+
+    out = []
+    for name in policies:
+        try:
+            if getattr(policy_class(name), "needs_checkpoint", False):
+                out.append(name)
+        except NbpError:
+            pass
+    return out
+
+
+def _level_checkpoint(args, policies: list[str], levels: set) -> None:
+    """With no --checkpoint, learned policies on scenes of one level take that level's shipped
+    checkpoint (``nbp_cpu_<level>.pt``); the Simple one where the level has none (said in a line)."""
+    from nbp.model.checkpoint import shipped_checkpoint
+
+    if getattr(args, "checkpoint", None) or not _learned(policies):
+        return
+    level = next(iter(levels)) if len(levels) == 1 else None
+    path = shipped_checkpoint(level, fallback=False)
+    if path is not None:
+        args.checkpoint = str(path)
+    elif level is not None:
+        print(f"note: no checkpoint is shipped for level {level}: the learned policies use the Simple one "
+              f"({shipped_checkpoint(None).name}); --checkpoint chooses another")
 
 
 def _add_mesh_options(p: argparse.ArgumentParser) -> None:
@@ -150,13 +182,14 @@ def cmd_explore(args) -> int:
 
     sim = _sim_config(args)
     _load_policy_modules(args.policy_module)
-    policy = make_policy(args.policy, **_policy_kwargs(args, [args.policy]).get(args.policy, {}))
     if args.seed < 0:
         raise NbpError("--seed must be non-negative")
     if args.start_index < 0:
         raise NbpError(f"--start-index must be >= 0, got {args.start_index}")
-    out = output_folder(args.out)
     scene = load_scene(args.scene, sim.agent, sim.coverage, up=args.up, scale=args.scale)
+    _level_checkpoint(args, [args.policy], {scene.meta.get("level")})
+    policy = make_policy(args.policy, **_policy_kwargs(args, [args.policy]).get(args.policy, {}))
+    out = output_folder(args.out)
     sim = _level_budget(sim, args, {scene.meta.get("level")})
     env = ExplorationEnv(scene, sim)
     start = scene.start_poses(args.start_index + 1, args.seed, sim.agent.n_headings, sim.agent.move_step)[args.start_index]
@@ -237,6 +270,7 @@ def cmd_evaluate(args) -> int:
     metas = [read_meta(find_mesh(p)) for p in scenes]
     sim = _level_budget(sim, args, {m.get("level") for m in metas})
     _load_policy_modules(args.policy_module)
+    _level_checkpoint(args, policies, {m.get("level") for m in metas})
     previous = Path(args.out) / "config.json"
     if previous.is_file():  # the folder's policies of the user's files: named or not, the tables cover them
         try:
@@ -270,7 +304,7 @@ def cmd_evaluate(args) -> int:
                 raise NbpError(f"{out} holds results of a different configuration ({shown}); choose another --out")
             # A learned policy's checkpoint is checked by content (policies.json); a folder written
             # before that file existed has only the checkpoint's path to go by.
-            learned = [p for p in policies if p.startswith("nbp")]
+            learned = _learned(policies)
             if (not (out / "policies.json").exists() and learned and old.get("checkpoint") not in (None, args.checkpoint)
                     and any(p in old.get("policies", []) for p in learned)):
                 raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint {old['checkpoint']}; "
@@ -421,6 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from nbp.viz.html_report import register as register_report  # nbp report: the HTML page of results folders
     register_report(sub)
+    from nbp.eval.table2 import register as register_reproduce  # nbp reproduce table2
+    register_reproduce(sub)
 
     p = sub.add_parser("dataset", help="generate, import, inspect scene datasets")
     dsub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")

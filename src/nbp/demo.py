@@ -6,13 +6,14 @@ It generates the first two maps of the Simple *test* split of the standard datas
 and, when the shipped checkpoint is present, ``nbp``, ``nbp-rate`` (goals ranked by gain per move),
 ``nbp-rate-random-headings`` (the same with uniform headings along its paths) and ``nbp-frontier``
 (NBP with the frontier fallback) on them from the same start poses (100 steps,
-the paper's Simple budget), and writes the table, the coverage curves and one top-down picture per
-policy.
+the paper's Simple budget), and writes the table, the coverage curves, one top-down picture per
+policy and the HTML report of them all (``report/index.html``, :mod:`nbp.viz.html_report`).
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 from nbp.config import sim_preset
@@ -23,23 +24,21 @@ DEMO_TRAJECTORIES = 2
 
 
 def shipped_checkpoint() -> Path | None:
-    from nbp.policies.nbp import SHIPPED
+    from nbp.model import checkpoint
 
-    return SHIPPED if SHIPPED.exists() else None
+    path = checkpoint.shipped_checkpoint("simple")
+    return path if path.exists() else None
 
 
 def run_demo(out: Path, workers: int | None = None) -> int:
-    from nbp.eval.benchmark import discover_scenes, evaluate
-    from nbp.eval.episode import run_episode
+    from nbp.eval.benchmark import discover_scenes, evaluate, scene_key
     from nbp.eval.metrics import padded_curve
     from nbp.eval.report import write_reports
     from nbp.provenance import code_record
     from nbp.io import write_json
-    from nbp.policies.registry import make_policy
     from nbp.scenes.generator.dataset import generate_dataset, plan_dataset
-    from nbp.scenes.scene import load_scene
-    from nbp.sim.env import ExplorationEnv
-    from nbp.viz.topdown import coverage_plot, episode_picture
+    from nbp.viz.html_report import picture_name, section_name, write_report
+    from nbp.viz.topdown import coverage_plot
 
     out.mkdir(parents=True, exist_ok=True)
     scenes_root = out / "scenes"
@@ -57,7 +56,8 @@ def run_demo(out: Path, workers: int | None = None) -> int:
     else:
         print("demo: no shipped NBP checkpoint found; running the baselines only")
     scenes = discover_scenes(scenes_root, "test")
-    write_json(out / "config.json", {"sim": sim.to_dict(), "policies": policies, "maps": [j.folder for j in jobs],
+    write_json(out / "config.json", {"sim": sim.to_dict(), "scenes": str(scenes_root), "split": "test",
+                                     "policies": policies, "maps": [j.folder for j in jobs],
                                      "trajectories": DEMO_TRAJECTORIES, "seed": 0,
                                      "checkpoint": None if ckpt is None else str(ckpt), "nbp": code_record()})
     print(f"demo: {len(scenes)} maps x {DEMO_TRAJECTORIES} start poses x {len(policies)} policies, 100 steps")
@@ -66,18 +66,18 @@ def run_demo(out: Path, workers: int | None = None) -> int:
     table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps)
     coverage_plot({p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
                    for p in policies}, out / "coverage.png", title="Simple test maps (demo)")
-    # One picture per policy, on the first map and start pose (re-run: episodes are deterministic).
-    scene = load_scene(scenes[0], sim.agent, sim.coverage)
-    env = ExplorationEnv(scene, sim)
-    start = scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
+    # The HTML report draws each policy's episode from the first start pose of each map (replayed
+    # from its poses); those of the first map are also the folder's own pictures.
+    print("demo: writing the HTML report")
+    index = write_report([out], out / "report", picture_scenes=DEMO_MAPS)
+    first = scene_key(scenes[0], scenes_root)
     for name in policies:
-        r = run_episode(env, make_policy(name, **policy_kwargs.get(name, {})), start, seed=0)
-        episode_picture(scene, r.trajectory, env.coverage.covered.copy(), out / f"topdown_{name}.png",
-                        title=f"{name} on {scene.name}: final coverage {r.final_coverage:.3f}")
+        shutil.copyfile(index.parent / section_name(0, out) / picture_name(first, name, 0), out / f"topdown_{name}.png")
     print()
     print(table)
     by = {r["policy"]: r for r in json.loads((out / "summary.json").read_text())["policies"]}
     if by["fbe"]["final_coverage_mean"] <= by["random"]["final_coverage_mean"]:
         raise NbpError("demo: FBE did not beat random on the demo maps; something is wrong")
-    print(f"demo: results in {out}/ (summary.md, episodes.csv, coverage.png, topdown_*.png)")
+    print(f"demo: results in {out}/ (summary.md, episodes.csv, coverage.png, topdown_*.png); the HTML report: "
+          f"{index}")
     return 0

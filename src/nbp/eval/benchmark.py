@@ -170,7 +170,7 @@ def policy_fingerprint(name: str, kwargs: dict) -> dict:
     """What decides a policy's episodes besides the simulator: its options (the checkpoint by the
     SHA-256 of its content, so a file replaced in place is noticed and a moved one is not; a policy of
     :func:`nbp.policies.registry.load_policy_module` by its source file's)."""
-    from nbp.policies.registry import USER_POLICIES
+    from nbp.policies.registry import USER_POLICIES, policy_class
 
     fp = {k: str(v) for k, v in sorted(kwargs.items()) if k != "checkpoint"}
     if name in USER_POLICIES:  # a policy of the user's own file: an edit of that file is a new policy
@@ -179,10 +179,10 @@ def policy_fingerprint(name: str, kwargs: dict) -> dict:
             st = source.stat()
             fp["source_sha256"] = _file_sha256(str(source.resolve()), st.st_mtime_ns, st.st_size)
     ckpt = kwargs.get("checkpoint")
-    if ckpt is None and name.startswith("nbp"):
-        from nbp.policies.nbp import SHIPPED
+    if ckpt is None and getattr(policy_class(name), "needs_checkpoint", False):
+        from nbp.model.checkpoint import shipped_checkpoint
 
-        ckpt = SHIPPED
+        ckpt = shipped_checkpoint(None)
     if ckpt is not None and Path(ckpt).is_file():
         st = Path(ckpt).stat()
         fp["checkpoint_sha256"] = _file_sha256(str(Path(ckpt).resolve()), st.st_mtime_ns, st.st_size)

@@ -24,6 +24,19 @@ from nbp.model.network import NbpNet
 FORMAT = "nbp-checkpoint"
 VERSION = 1
 
+#: The checkpoints shipped with the package: ``nbp_cpu_<level>.pt``, each with its config and log beside it.
+CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
+
+
+def shipped_checkpoint(level: str | None, fallback: bool = True) -> Path | None:
+    """The shipped checkpoint trained on ``level``'s maps (``simple``, ``normal``, ``hard``, ``insane``);
+    for a level without one (or ``None``: scenes of no known level), the Simple one when ``fallback``,
+    else ``None``."""
+    path = CHECKPOINTS / f"nbp_cpu_{level}.pt"
+    if level and path.is_file():
+        return path
+    return CHECKPOINTS / "nbp_cpu_simple.pt" if fallback else None
+
 
 def default_device() -> torch.device:
     """CUDA when present, else CPU."""

@@ -33,6 +33,8 @@ class Policy:
 
     name = "base"
     oracle = False
+    #: Whether the policy runs a learned model, so that it takes a ``checkpoint`` (``--checkpoint``).
+    needs_checkpoint = False
 
     def check_config(self, config: SimConfig) -> None:
         """Raise ``NbpError`` when the policy cannot run with ``config`` (called before any episode

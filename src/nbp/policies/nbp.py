@@ -35,7 +35,7 @@ from scipy import ndimage
 from nbp.errors import NbpError
 from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_index
-from nbp.model.checkpoint import load_checkpoint
+from nbp.model.checkpoint import load_checkpoint, shipped_checkpoint
 from nbp.model.planning import (calibrate_threshold, clear_segments, freespace_graph, map_graph, node_values,
                                 observed_penalty_map, path_is_clear, plan_approach, plan_greedy, window_frame,
                                 window_lattice)
@@ -45,9 +45,6 @@ from nbp.train.augment import N_TRANSFORMS, heading_permutation, transform_point
 
 #: Thresholds already calibrated in this process: (memory, its index stamp, checkpoint) -> threshold.
 _CALIBRATED: dict = {}
-
-#: Where ``checkpoint=None`` looks: the checkpoint shipped with the package.
-SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "nbp_cpu_simple.pt"
 
 
 def _flag(name: str, value) -> bool:
@@ -109,6 +106,7 @@ class NBPPolicy(Policy):
 
     name = "nbp"
     oracle = False
+    needs_checkpoint = True
     default_fallback_gain: float | None = None  # default frontier_fallback, as a coverage gain (fraction)
     default_rate_offset: float | None = None  # default rate_offset (moves)
     default_random_headings: float = 0.0  # default random_headings (share of the path's headings)
@@ -126,7 +124,7 @@ class NBPPolicy(Policy):
         meta: dict = {}
         model_given = model is not None
         if model is None:
-            path = Path(checkpoint) if checkpoint else SHIPPED
+            path = Path(checkpoint) if checkpoint else shipped_checkpoint(None)  # the Simple one
             if checkpoint is None and not path.exists():
                 raise NbpError(f"no checkpoint given and no shipped checkpoint at {path}: pass --checkpoint")
             model, payload = load_checkpoint(path, preset=preset, device=device)

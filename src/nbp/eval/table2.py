@@ -1,0 +1,251 @@
+"""Table 2 of the paper (with the "seen" columns of its Tables 7-8) on our generated AiMDoom-style levels.
+
+:func:`reproduce` runs, for every level, ``nbp evaluate`` on the level's test split (and, with
+``seen``, its train split) into ``OUT/<level>-test`` / ``OUT/<level>-train`` with the level's
+shipped checkpoint, generating the level's 100 maps first when the dataset lacks them; every folder
+is resumable as ``nbp evaluate``'s are. :func:`write_table` then reads those folders'
+``summary.json`` and writes ``OUT/table2.md``, ``table2.csv`` and ``table2.json``: mean ± sample std
+of Final Cov. and AUC per policy and level, the paper's figures beside ours, the paired difference to
+FBE with its standard error, the ratio to FBE, and links to each level's coverage curves.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+from nbp.errors import NbpError
+from nbp.io import atomic_write_text, write_json
+
+LEVELS = ("simple", "normal", "hard", "insane")
+
+#: Final Cov. / AUC (mean, std) of the paper: Table 2 (unseen = the test split) and Tables 7-8 (seen =
+#: the training maps). policy -> level -> split -> (final mean, final std, auc mean, auc std).
+PAPER = {
+    "random": {"simple": {"test": (0.323, 0.156, 0.270, 0.135), "train": (0.362, 0.175, 0.306, 0.156)},
+               "normal": {"test": (0.190, 0.124, 0.152, 0.103), "train": (0.198, 0.125, 0.159, 0.104)},
+               "hard": {"test": (0.124, 0.082, 0.088, 0.060), "train": (0.121, 0.081, 0.086, 0.062)},
+               "insane": {"test": (0.074, 0.048, 0.050, 0.035), "train": (0.070, 0.049, 0.048, 0.038)}},
+    "fbe": {"simple": {"test": (0.760, 0.174, 0.605, 0.171), "train": (0.770, 0.163, 0.628, 0.147)},
+            "normal": {"test": (0.565, 0.139, 0.415, 0.109), "train": (0.564, 0.171, 0.423, 0.127)},
+            "hard": {"test": (0.425, 0.114, 0.311, 0.080), "train": (0.426, 0.119, 0.310, 0.091)},
+            "insane": {"test": (0.330, 0.097, 0.239, 0.079), "train": (0.313, 0.082, 0.226, 0.066)}},
+    "scone": {"simple": {"test": (0.577, 0.173, 0.483, 0.138), "train": (0.597, 0.177, 0.482, 0.158)},
+              "normal": {"test": (0.412, 0.114, 0.313, 0.087), "train": (0.421, 0.138, 0.315, 0.102)},
+              "hard": {"test": (0.290, 0.093, 0.210, 0.072), "train": (0.271, 0.100, 0.199, 0.172)},
+              "insane": {"test": (0.196, 0.079, 0.140, 0.060), "train": (0.204, 0.069, 0.146, 0.052)}},
+    "macarons": {"simple": {"test": (0.599, 0.200, 0.479, 0.172), "train": (0.600, 0.176, 0.483, 0.145)},
+                 "normal": {"test": (0.418, 0.120, 0.314, 0.088), "train": (0.442, 0.135, 0.332, 0.104)},
+                 "hard": {"test": (0.302, 0.097, 0.218, 0.070), "train": (0.316, 0.106, 0.202, 0.074)},
+                 "insane": {"test": (0.192, 0.078, 0.139, 0.058), "train": (0.201, 0.068, 0.143, 0.051)}},
+    "nbp": {"simple": {"test": (0.879, 0.142, 0.692, 0.156), "train": (0.870, 0.121, 0.697, 0.134)},
+            "normal": {"test": (0.734, 0.142, 0.526, 0.112), "train": (0.746, 0.152, 0.538, 0.142)},
+            "hard": {"test": (0.618, 0.153, 0.432, 0.115), "train": (0.627, None, 0.430, None)},
+            "insane": {"test": (0.472, 0.095, 0.312, 0.073), "train": (0.486, None, 0.315, None)}},
+}
+
+DEFAULT_POLICIES = ("random", "fbe", "nbp", "nbp-rate")
+
+
+def folder(out: Path, level: str, split: str) -> Path:
+    return Path(out) / f"{level}-{split}"
+
+
+def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT_POLICIES, trajectories: int = 5,
+              seen: bool = False, seen_trajectories: int = 1, workers: int | None = None, checkpoints: dict | None = None,
+              progress: bool = True, evaluate_args: list[str] | None = None) -> Path:
+    """Evaluate ``policies`` on every level's test split (and train split with ``seen``) of the dataset
+    ``data`` (``<data>/<level>/{train,test}``; a level without maps is generated: 100 maps from seed
+    0, 70 train and 30 test), then write the tables (:func:`write_table`). ``checkpoints``: level ->
+    checkpoint path of the learned policies (default: the level's shipped checkpoint; a level
+    without one is an error when a learned policy is asked for). ``evaluate_args``: more arguments
+    of ``nbp evaluate`` (e.g. ``["--preset", "tiny", "--steps", "5"]``). Returns ``out``."""
+    from nbp.cli import main as cli_main
+    from nbp.model.checkpoint import shipped_checkpoint
+    from nbp.policies.registry import policy_class
+
+    out, data = Path(out), Path(data)
+    unknown = sorted(set(levels) - set(LEVELS))
+    if unknown:
+        raise NbpError(f"unknown level(s) {', '.join(unknown)} (choose from {', '.join(LEVELS)})")
+    learned = [p for p in policies if getattr(policy_class(p), "needs_checkpoint", False)]
+    for level in levels:
+        ckpt = (checkpoints or {}).get(level) or (shipped_checkpoint(level, fallback=False) if learned else None)
+        if learned and ckpt is None:
+            raise NbpError(f"no checkpoint for level {level} (none is shipped): give one, or leave out "
+                           f"{', '.join(learned)}")
+        _ensure_level(data, level, workers, progress)
+        runs = [("test", trajectories)] + ([("train", seen_trajectories)] if seen else [])
+        for split, n in runs:
+            argv = ["evaluate", "--scenes", str(data / level), "--split", split, "--policies", ",".join(policies),
+                    "--trajectories", str(n), "--seed", "0", "--out", str(folder(out, level, split))]
+            argv += ["--checkpoint", str(ckpt)] if learned else []
+            argv += ["--workers", str(workers)] if workers is not None else []
+            argv += [] if progress else ["--no-progress"]
+            argv += list(evaluate_args or [])
+            print(f"== {level} {split}: {' '.join(argv)}")
+            status = cli_main(argv)
+            if status:
+                raise NbpError(f"nbp evaluate failed on {level} {split} (exit {status})")
+    write_table(out, [lv for lv in LEVELS if lv in levels])
+    return out
+
+
+def _ensure_level(data: Path, level: str, workers: int | None, progress: bool) -> None:
+    if (data / level / "test").is_dir() and any((data / level / "test").iterdir()):
+        return
+    from nbp.scenes.generator.dataset import generate_dataset, plan_dataset
+
+    print(f"generating the {level} maps into {data} (100 maps, seed 0)")
+    generate_dataset(plan_dataset(level, 100, 0, data, split=0.7), workers=workers, progress=progress)
+
+
+def _summary(path: Path) -> dict | None:
+    f = path / "summary.json"
+    if not f.is_file():
+        return None
+    try:
+        return json.loads(f.read_text())
+    except (OSError, ValueError) as exc:
+        raise NbpError(f"cannot read {f}: {exc}") from None
+
+
+def table_rows(out: Path, levels) -> list[dict]:
+    """One row per (policy, level, split) found in ``out``'s folders, with the paper's figures."""
+    rows = []
+    for level in levels:
+        for split in ("test", "train"):
+            summary = _summary(folder(out, level, split))
+            if summary is None:
+                continue
+            paired = {p["policy"]: p for p in summary.get("paired", []) if p.get("reference") == "fbe"}
+            fbe = next((p for p in summary["policies"] if p["policy"] == "fbe"), None)
+            for p in summary["policies"]:
+                paper = PAPER.get(p["policy"], {}).get(level, {}).get(split)
+                d = paired.get(p["policy"], {})
+                rows.append({
+                    "level": level, "split": split, "policy": p["policy"], "oracle": p.get("oracle", False),
+                    "episodes": p["episodes"], "scenes": p["scenes"], "steps": summary.get("step_budget"),
+                    "final_mean": p["final_coverage_mean"], "final_std": p["final_coverage_std"],
+                    "auc_mean": p["auc_mean"], "auc_std": p["auc_std"],
+                    "final_minus_fbe": d.get("final_coverage_diff_mean"), "final_minus_fbe_se": d.get("final_coverage_diff_se"),
+                    "auc_minus_fbe": d.get("auc_diff_mean"), "auc_minus_fbe_se": d.get("auc_diff_se"),
+                    "ratio_to_fbe": p["final_coverage_mean"] / fbe["final_coverage_mean"] if fbe else None,
+                    "paper_final": paper[0] if paper else None, "paper_auc": paper[2] if paper else None,
+                    "paper_ratio_to_fbe": (paper[0] / PAPER["fbe"][level][split][0]) if paper else None,
+                })
+    return rows
+
+
+def _ms(mean, std) -> str:
+    if mean is None:
+        return ""
+    return f"{mean:.3f}" + (f" ± {std:.3f}" if std is not None else "")
+
+
+def _diff(mean, se) -> str:
+    if mean is None:
+        return ""
+    return f"{mean:+.3f}" + (f" ({se:.3f})" if se is not None else "")
+
+
+def _num(x, fmt: str = ".2f") -> str:
+    return "" if x is None else format(x, fmt)
+
+
+def write_table(out: str | Path, levels=LEVELS) -> str:
+    """Write ``table2.md/csv/json`` in ``out`` from its level folders; returns the Markdown."""
+    out = Path(out)
+    rows = table_rows(out, levels)
+    if not rows:
+        raise NbpError(f"{out} holds no level results (<level>-test/summary.json): run nbp reproduce table2 first")
+    md = ["# Table 2 on generated AiMDoom-style levels",
+          "",
+          "Ours: mean ± sample std over the episodes (maps x starts); the paper's figures (Table 2 for test = unseen "
+          "maps, Tables 7-8 for train = seen maps) beside. Paired: our policy minus FBE on the same map and start, "
+          "mean (standard error). Ratio: our final coverage over our FBE's; the paper's ratio over its FBE.", ""]
+    for level in levels:
+        for split in ("test", "train"):
+            rs = [r for r in rows if r["level"] == level and r["split"] == split]
+            if not rs:
+                continue
+            md += [f"## {level}, {split} split ({rs[0]['scenes']} maps, {rs[0]['steps']} steps)", "",
+                   "| Policy | Episodes | Final Cov. | AUC | paper Final Cov. | paper AUC | Final - FBE (se) | "
+                   "AUC - FBE (se) | ratio to FBE | paper ratio |",
+                   "|---|---|---|---|---|---|---|---|---|---|"]
+            for r in rs:
+                name = r["policy"] + (" (oracle)" if r["oracle"] else "")
+                md.append(f"| {name} | {r['episodes']} | {_ms(r['final_mean'], r['final_std'])} | "
+                          f"{_ms(r['auc_mean'], r['auc_std'])} | {_ms(r['paper_final'], None)} | "
+                          f"{_ms(r['paper_auc'], None)} | {_diff(r['final_minus_fbe'], r['final_minus_fbe_se'])} | "
+                          f"{_diff(r['auc_minus_fbe'], r['auc_minus_fbe_se'])} | "
+                          f"{_num(r['ratio_to_fbe'])} | {_num(r['paper_ratio_to_fbe'])} |")
+            md += ["", f"Coverage curves: [{level}-{split}/coverage.png]({level}-{split}/coverage.png)", ""]
+    text = "\n".join(md) + "\n"
+    atomic_write_text(out / "table2.md", text)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(out / "table2.csv", buf.getvalue())
+    write_json(out / "table2.json", {"rows": rows})
+    return text
+
+
+def register(sub) -> None:
+    """Add ``nbp reproduce table2`` to the sub-command parsers ``sub`` of :func:`nbp.cli.build_parser`."""
+    p = sub.add_parser("reproduce", help="the paper's tables on generated data, one command each")
+    rsub = p.add_subparsers(dest="reproduce_command", metavar="TABLE")
+    t = rsub.add_parser("table2", help="Table 2 (and the seen columns of Tables 7-8) on the four levels",
+                        description="For every level: generate its 100 maps into --data if missing (seed 0, 70 "
+                        "train, 30 test), run nbp evaluate of --policies on the test split (and the train split "
+                        "with --seen) with the level's shipped checkpoint into OUT/<level>-test (-train), then "
+                        "write OUT/table2.md/csv/json with the paper's figures beside ours, the paired "
+                        "difference to FBE and the ratio to FBE. Parallel and resumable like nbp evaluate: run "
+                        "the same command again after a kill; --levels and --policies can grow it.")
+    t.add_argument("--out", required=True, help="results folder of the table")
+    t.add_argument("--data", default="data/aimdoom", help="dataset folder [default: data/aimdoom]")
+    t.add_argument("--levels", default=",".join(LEVELS), help=f"comma-separated levels [default: {','.join(LEVELS)}]")
+    t.add_argument("--policies", default=",".join(DEFAULT_POLICIES),
+                   help=f"comma-separated policies [default: {','.join(DEFAULT_POLICIES)}; add oracle for the ceiling]")
+    t.add_argument("--trajectories", type=int, default=5, help="start poses per test map [default: 5]")
+    t.add_argument("--seen", action="store_true", help="also the train split (the paper's seen columns)")
+    t.add_argument("--seen-trajectories", type=int, default=1, help="start poses per train map [default: 1]")
+    t.add_argument("--checkpoint", action="append", default=[], metavar="LEVEL=PATH",
+                   help="checkpoint of a level's learned policies [default: the level's shipped one]")
+    t.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
+    t.add_argument("--preset", default=None, help="simulator preset [default: aimdoom]")
+    t.add_argument("--steps", type=int, default=None, help="step budget [default: each level's, 100/200/400/500]")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a simulator setting for every evaluation, as in nbp evaluate")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
+    t.set_defaults(handler=_cmd_table2, on_interrupt="finished episodes are kept; run the same command again to "
+                   "resume")
+    p.set_defaults(handler=lambda a, parser=p: (parser.print_help(), 2)[1])
+
+
+def _cmd_table2(args) -> int:
+    levels = [lv.strip() for lv in args.levels.split(",") if lv.strip()]
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
+    if not levels or not policies:
+        raise NbpError("--levels and --policies must name at least one each")
+    if args.trajectories < 1 or args.seen_trajectories < 1:
+        raise NbpError("--trajectories and --seen-trajectories must be >= 1")
+    checkpoints = {}
+    for item in args.checkpoint:
+        level, sep, path = item.partition("=")
+        if not sep or level.strip() not in LEVELS:
+            raise NbpError(f"--checkpoint {item!r} is not LEVEL=PATH with LEVEL one of {', '.join(LEVELS)}")
+        if not Path(path).is_file():
+            raise NbpError(f"--checkpoint {item!r}: no such file")
+        checkpoints[level.strip()] = path
+    out = reproduce(args.out, args.data, levels, policies, args.trajectories, args.seen, args.seen_trajectories,
+                    args.workers, checkpoints, progress=not args.no_progress,
+                    evaluate_args=([] if args.steps is None else ["--steps", str(args.steps)])
+                    + ([] if args.preset is None else ["--preset", args.preset])
+                    + [a for item in args.set for a in ("--set", item)])
+    print((out / "table2.md").read_text())
+    print(f"tables in {out}/ (table2.md/csv/json; each level's folder has its own tables and coverage.png)")
+    return 0

@@ -1,0 +1,96 @@
+"""nbp reproduce table2 end to end on tiny scenes, and the per-level checkpoint lookup."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from nbp.cli import main
+from nbp.eval.table2 import PAPER, reproduce
+from nbp.model import checkpoint as ckpt_module
+from nbp.model.checkpoint import shipped_checkpoint
+from nbp.scenes.builtin import rooms_mesh
+
+
+def _dataset(root):
+    """Two levels of one tiny map each (the built-in small scene), in the layout of a generated dataset."""
+    mesh, meta = rooms_mesh("small")
+    for level in ("simple", "normal"):
+        d = root / level / "test" / f"{level}_000000"
+        d.mkdir(parents=True)
+        mesh.export(d / "mesh.obj")
+        (d / "meta.json").write_text(json.dumps({**meta, "level": level}))
+    return root
+
+
+@pytest.mark.slow
+def test_reproduce_two_levels_then_resume(tmp_path):
+    data, out = _dataset(tmp_path / "data"), tmp_path / "table"
+    args = dict(levels=("simple", "normal"), policies=("random", "fbe"), trajectories=1, workers=1, progress=False,
+                evaluate_args=["--preset", "tiny", "--steps", "4"])
+    reproduce(out, data, **args)
+    md = (out / "table2.md").read_text()
+    assert "## simple, test split" in md and "## normal, test split" in md
+    rows = json.loads((out / "table2.json").read_text())["rows"]
+    assert {(r["level"], r["policy"]) for r in rows} == {(lv, p) for lv in ("simple", "normal") for p in ("random", "fbe")}
+    fbe = next(r for r in rows if r["level"] == "normal" and r["policy"] == "fbe")
+    assert fbe["paper_final"] == PAPER["fbe"]["normal"]["test"][0] and fbe["ratio_to_fbe"] == pytest.approx(1.0)
+    assert all(0.0 <= r["final_mean"] <= 1.0 for r in rows)
+    # killed after part of the work: the finished episodes stay, only the missing one runs again
+    episodes = sorted((out / "normal-test" / "episodes").rglob("*.json"))
+    kept = {p: p.stat().st_mtime_ns for p in episodes[1:]}
+    episodes[0].unlink()
+    (out / "table2.md").unlink()
+    reproduce(out, data, **args)
+    assert episodes[0].exists() and all(p.stat().st_mtime_ns == t for p, t in kept.items())
+    assert (out / "table2.md").read_text() == md
+
+
+def test_reproduce_refuses_a_level_without_a_model(tmp_path, monkeypatch):
+    monkeypatch.setattr(ckpt_module, "CHECKPOINTS", tmp_path)
+    assert main(["reproduce", "table2", "--out", str(tmp_path / "o"), "--data", str(tmp_path / "d"),
+                 "--levels", "hard", "--policies", "nbp"]) == 2
+    assert main(["reproduce", "table2", "--out", str(tmp_path / "o"), "--levels", "nightmare"]) == 2
+
+
+def test_shipped_checkpoint_per_level(tmp_path, monkeypatch):
+    assert shipped_checkpoint("simple").is_file()
+    monkeypatch.setattr(ckpt_module, "CHECKPOINTS", tmp_path)
+    shutil.copy(ckpt_module.Path(__file__).parents[1] / "src/nbp/checkpoints/nbp_cpu_simple.pt",
+                tmp_path / "nbp_cpu_simple.pt")
+    assert shipped_checkpoint("hard", fallback=False) is None
+    assert shipped_checkpoint("hard") == tmp_path / "nbp_cpu_simple.pt"
+    (tmp_path / "nbp_cpu_hard.pt").write_bytes((tmp_path / "nbp_cpu_simple.pt").read_bytes())
+    assert shipped_checkpoint("hard") == tmp_path / "nbp_cpu_hard.pt"
+
+
+def test_evaluate_picks_the_scene_levels_checkpoint(tmp_path, monkeypatch):
+    data = _dataset(tmp_path / "data")
+    monkeypatch.setattr(ckpt_module, "CHECKPOINTS", tmp_path / "ck")
+    (tmp_path / "ck").mkdir()
+    shutil.copy(ckpt_module.Path(__file__).parents[1] / "src/nbp/checkpoints/nbp_cpu_simple.pt",
+                tmp_path / "ck" / "nbp_cpu_normal.pt")
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--scenes", str(data / "normal"), "--policies", "nbp", "--trajectories", "1",
+                 "--preset", "tiny", "--steps", "2", "--workers", "1", "--no-progress", "--out", str(out)]) == 0
+    assert json.loads((out / "config.json").read_text())["checkpoint"] == str(tmp_path / "ck" / "nbp_cpu_normal.pt")
+
+
+@pytest.mark.slow
+def test_shipped_simple_checkpoint_beats_random_on_a_fixed_scene():
+    from nbp.config import sim_preset
+    from nbp.eval.episode import run_episode
+    from nbp.policies.registry import make_policy
+    from nbp.scenes.scene import build_scene
+    from nbp.sim.env import ExplorationEnv
+
+    sim = sim_preset("aimdoom").replace(max_steps=30, camera=sim_preset("tiny").camera)
+    mesh, meta = rooms_mesh("demo")
+    scene = build_scene(mesh, sim.agent, sim.coverage, meta=meta, name="demo")
+    cov = {}
+    for name in ("random", "nbp"):
+        runs = [run_episode(ExplorationEnv(scene, sim), make_policy(name), start, seed=k).final_coverage
+                for k, start in enumerate(scene.start_poses(2, 0))]
+        cov[name] = float(np.mean(runs))
+    assert cov["nbp"] > cov["random"] + 0.05
