@@ -22,7 +22,7 @@ from common import add_scene_options, bench_mesh, check_scene_options  # noqa: E
 from nbp.config import CameraConfig  # noqa: E402
 from nbp.errors import NbpError  # noqa: E402
 from nbp.pose import camera_to_world  # noqa: E402
-from nbp.sim.raycast import RayCaster, available_backends  # noqa: E402
+from nbp.render.raycast import RayCaster, available_backends  # noqa: E402
 
 
 def main() -> None:

@@ -30,7 +30,7 @@ from nbp.eval.episode import run_episode  # noqa: E402
 from nbp.policies.fbe import FrontierPolicy  # noqa: E402
 from nbp.scenes.scene import build_scene  # noqa: E402
 from nbp.sim.env import ExplorationEnv  # noqa: E402
-from nbp.sim.raycast import RayCaster, available_backends  # noqa: E402
+from nbp.render.raycast import RayCaster, available_backends  # noqa: E402
 
 
 def main() -> None:

@@ -83,7 +83,7 @@ def test_heights_respect_the_agent_band(simple_map):
 
 
 def test_walls_are_closed(simple_map, simple_scene):
-    from nbp.sim.raycast import RayCaster
+    from nbp.render.raycast import RayCaster
 
     free = simple_scene.free
     rng = np.random.default_rng(0)

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from nbp.scenes.freespace import FreeSpace, GridFrame
+from nbp.grid import GridFrame
+from nbp.scenes.freespace import FreeSpace
 from nbp.scenes.navigation import floor_space, geodesic_grid, lattice_locations, navigation_complexity
 
 

@@ -9,7 +9,7 @@ from nbp.lattice import Lattice, path_to, shortest_paths
 from nbp.policies.random_walk import RandomPolicy
 from nbp.policies.registry import make_policy
 from nbp.errors import NbpError
-from nbp.scenes.freespace import GridFrame
+from nbp.grid import GridFrame
 from nbp.sim.env import ExplorationEnv
 
 

@@ -6,9 +6,9 @@ import pytest
 from nbp.config import CameraConfig, parse_overrides, sim_preset
 from nbp.errors import NbpError
 from nbp.pose import Pose, camera_to_world
-from nbp.sim.camera import backproject, backproject_fast, intrinsics, pixel_rays
+from nbp.render.camera import backproject, backproject_fast, intrinsics, pixel_rays
 from nbp.sim.env import ExplorationEnv
-from nbp.sim.raycast import RayCaster, available_backends
+from nbp.render.raycast import RayCaster, available_backends
 from tests.test_scenes import box_room
 
 

@@ -180,7 +180,7 @@ def test_tiny_udmf_matches_classic(tiny_wad, tmp_path):
 
 
 def test_tiny_free_space_doors_and_watertight(tiny_wad):
-    from nbp.sim.raycast import RayCaster
+    from nbp.render.raycast import RayCaster
 
     im = _convert(tiny_wad)
     out = analyse(im, grid_cell=0.1)
@@ -336,7 +336,7 @@ def test_freedoom_sector_areas_known():
 
 @need_fd2
 def test_freedoom_connectivity_and_watertight():
-    from nbp.sim.raycast import RayCaster
+    from nbp.render.raycast import RayCaster
 
     im = _convert(FD2, "MAP02")
     rc = RayCaster(im.vertices, im.faces)

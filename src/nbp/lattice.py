@@ -7,7 +7,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from nbp.scenes.freespace import GridFrame
+from nbp.grid import GridFrame
 
 
 class Lattice:

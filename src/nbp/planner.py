@@ -51,7 +51,7 @@ from nbp.errors import NbpError
 from nbp.mapping.reconstruction import VoxelReconstruction
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.pose import Pose
-from nbp.sim.camera import backproject_fast, pixel_rays
+from nbp.render.camera import backproject_fast, pixel_rays
 from nbp.sim.env import Frame
 from nbp.sim.motion import MOVES, moved
 

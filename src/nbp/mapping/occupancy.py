@@ -13,7 +13,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from nbp.scenes.freespace import GridFrame
+from nbp.grid import GridFrame
 
 UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 
@@ -96,7 +96,7 @@ class OccupancyGrid:
 def no_return_ends(depth: np.ndarray, rays: np.ndarray, cam_to_world: np.ndarray, max_range: float) -> np.ndarray:
     """``(K, 3)`` float32 world points at z-depth ``max_range`` along the rays whose ``depth`` is
     not finite: ``depth`` ``(N,)`` z-depths of some pixels, ``rays`` ``(N, 3)`` their directions
-    (z = 1, :func:`nbp.sim.camera.pixel_rays`), ``cam_to_world`` ``(4, 4)``."""
+    (z = 1, :func:`nbp.render.camera.pixel_rays`), ``cam_to_world`` ``(4, 4)``."""
     miss = ~np.isfinite(depth)
     ends = rays[miss] * max_range
     return (ends @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]).astype(np.float32)

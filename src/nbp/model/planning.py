@@ -23,7 +23,7 @@ import numpy as np
 
 from nbp.mapping.projection import window_index
 from nbp.lattice import Lattice, path_to, shortest_paths
-from nbp.scenes.freespace import GridFrame
+from nbp.grid import GridFrame
 
 
 def window_frame(center_xz: np.ndarray, extent: float, size: int) -> GridFrame:

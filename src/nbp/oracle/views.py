@@ -26,8 +26,8 @@ from nbp.config import SimConfig
 from nbp.mapping.coverage import CoverageTracker
 from nbp.mapping.reconstruction import VoxelReconstruction
 from nbp.pose import camera_to_world
-from nbp.sim.camera import pixel_rays
-from nbp.sim.raycast import RayCaster
+from nbp.render.camera import pixel_rays
+from nbp.render.raycast import RayCaster
 
 #: Lattice points rendered per ray-casting call (bounds the rays held at once).
 BATCH_POINTS = 24

@@ -31,8 +31,8 @@ from nbp.errors import NbpError
 from nbp.mapping.occupancy import FREE, OCCUPIED, OccupancyGrid, no_return_ends
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.lattice import Lattice, path_to, shortest_paths
-from nbp.scenes.freespace import GridFrame
-from nbp.sim.camera import pixel_rays
+from nbp.grid import GridFrame
+from nbp.render.camera import pixel_rays
 from nbp.sim.motion import MOVES, move_between
 
 

@@ -9,6 +9,7 @@ is ``camera_height`` above ``floor_y``), ``start_poses`` (a list of ``[x, z, hea
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -22,7 +23,8 @@ import trimesh
 from nbp.config import AgentConfig, CoverageConfig
 from nbp.errors import NbpError, NbpWarning
 from nbp.pose import Pose
-from nbp.scenes.freespace import FreeSpace, GridFrame, compute_free_space
+from nbp.grid import GridFrame
+from nbp.scenes.freespace import FreeSpace, compute_free_space
 from nbp.scenes.mesh import MESH_SUFFIXES, load_mesh, mesh_digest
 
 CACHE_VERSION = 1
@@ -265,6 +267,11 @@ def check_size(mesh: trimesh.Trimesh, coverage: CoverageConfig, name: str) -> No
 
     reach = float(np.abs(mesh.bounds).max())
     limit = coordinate_limit(coverage.recon_voxel)
+    across = float(np.ptp(mesh.bounds, axis=0).max())
+    if across / 2 > limit:  # even centred it would not fit: its size (or units) is the problem, not its place
+        raise NbpError(f"scene {name}: the mesh is {across:.3g} m across, more than the {2 * limit:.0f} m the "
+                       f"reconstruction indexes at coverage.recon_voxel = {coverage.recon_voxel} m: is it in "
+                       "millimetres or centimetres (--scale 0.001 or 0.01)? Otherwise raise coverage.recon_voxel")
     if reach > limit:
         raise NbpError(f"scene {name}: the mesh reaches {reach:.0f} m from the origin, beyond the +-{limit:.0f} m "
                        f"the reconstruction indexes at coverage.recon_voxel = {coverage.recon_voxel} m: move it "
@@ -288,36 +295,67 @@ def sample_surface_points(mesh: trimesh.Trimesh, spacing: float, max_points: int
     return np.ascontiguousarray(points, dtype=np.float32)
 
 
-def _cache_dir(mesh_path: Path) -> Path:
+def _user_cache_dir() -> Path:
+    """The cache folder of the user (``$NBP_CACHE``, else ``~/.cache/nbp``): for scenes whose own
+    folder cannot hold a cache. Entries are keyed by the mesh's content, so scenes share it safely."""
+    return Path(os.environ.get("NBP_CACHE", Path.home() / ".cache" / "nbp"))
+
+
+def _cache_dir(mesh_path: Path) -> Path | None:
+    """Where a scene's derived data is cached: ``.nbpcache`` beside the mesh, else the user's cache
+    folder, else nowhere (``None``: it is computed each time; the cache is only a saving)."""
     here = mesh_path.parent / ".nbpcache"
-    try:
-        here.mkdir(exist_ok=True)
-        if os.access(here, os.W_OK):
-            return here
-    except OSError:
-        pass
-    home = Path(os.environ.get("NBP_CACHE", Path.home() / ".cache" / "nbp"))
-    home.mkdir(parents=True, exist_ok=True)
-    return home
+    for folder in (here, _user_cache_dir()):
+        try:
+            folder.mkdir(parents=folder != here, exist_ok=True)
+            if os.access(folder, os.W_OK):
+                return folder
+        except OSError:
+            pass
+    return None
+
+
+def _cache_folders(cache_dir: Path) -> list[Path]:
+    """``cache_dir`` and the user's cache folder (where a write to ``cache_dir`` falls back to)."""
+    home = _user_cache_dir()
+    return [cache_dir] if Path(cache_dir) == home else [Path(cache_dir), home]
 
 
 def _read_cache(cache_dir: Path, key: str):
-    f = cache_dir / f"{key}.npz"
-    if not f.exists():
-        return None
-    try:
-        with np.load(f) as d:
-            frame = GridFrame(float(d["x0"]), float(d["z0"]), float(d["cell"]), tuple(int(s) for s in d["reachable"].shape))
-            free = FreeSpace(frame=frame, plane_y=float(d["plane_y"]), geometry_free=d["geometry_free"],
-                             reachable=d["reachable"], obstacles=d["obstacles"])
-            return d["gt_points"], free
-    except Exception:  # a damaged cache is simply rebuilt
-        return None
+    for folder in _cache_folders(cache_dir):
+        f = folder / f"{key}.npz"
+        if not f.exists():
+            continue
+        try:
+            with np.load(f) as d:
+                frame = GridFrame(float(d["x0"]), float(d["z0"]), float(d["cell"]),
+                                  tuple(int(s) for s in d["reachable"].shape))
+                free = FreeSpace(frame=frame, plane_y=float(d["plane_y"]), geometry_free=d["geometry_free"],
+                                 reachable=d["reachable"], obstacles=d["obstacles"])
+                return d["gt_points"], free
+        except Exception:  # a damaged cache is simply rebuilt
+            continue
+    return None
 
 
 def _write_cache(cache_dir: Path, key: str, gt_points: np.ndarray, free: FreeSpace) -> None:
-    tmp = cache_dir / f"{key}.{os.getpid()}.tmp.npz"
-    np.savez_compressed(tmp, gt_points=gt_points, x0=free.frame.x0, z0=free.frame.z0, cell=free.frame.cell,
-                        plane_y=free.plane_y, geometry_free=free.geometry_free, reachable=free.reachable,
-                        obstacles=free.obstacles)
-    os.replace(tmp, cache_dir / f"{key}.npz")
+    """Cache a scene's derived data in ``cache_dir``; where that fails (a full disk, a folder made
+    read-only), in the user's cache folder; where that fails too, nowhere, with a warning: a cache
+    that cannot be written never stops the work, and leaves no temporary file behind."""
+    failed = []
+    for folder in _cache_folders(cache_dir):
+        tmp = folder / f"{key}.{os.getpid()}.tmp.npz"
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(tmp, gt_points=gt_points, x0=free.frame.x0, z0=free.frame.z0, cell=free.frame.cell,
+                                plane_y=free.plane_y, geometry_free=free.geometry_free, reachable=free.reachable,
+                                obstacles=free.obstacles)
+            os.replace(tmp, folder / f"{key}.npz")
+            return
+        except OSError as exc:
+            failed.append(f"{folder}: {exc.strerror or exc}")
+        finally:  # also when interrupted: no half-written file is left
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+    warnings.warn(f"the scene cache could not be written ({'; '.join(failed)}): the scene's ground truth and free "
+                  "space are computed again each time it is loaded", NbpWarning, stacklevel=3)

@@ -22,9 +22,9 @@ from nbp.mapping.coverage import CoverageTracker
 from nbp.mapping.reconstruction import VoxelReconstruction
 from nbp.pose import Pose, camera_to_world, interpolate
 from nbp.scenes.scene import Scene
-from nbp.sim.camera import backproject_fast, pixel_rays
+from nbp.render.camera import backproject_fast, pixel_rays
 from nbp.sim.motion import MOVES, allowed_moves, moved
-from nbp.sim.raycast import RayCaster
+from nbp.render.raycast import RayCaster
 
 
 @dataclass

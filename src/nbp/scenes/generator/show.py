@@ -12,7 +12,7 @@ from nbp.errors import NbpError
 def floor_heights(scene) -> np.ndarray:
     """``(nz, nx)`` float32 height (metres) of the first surface below the moving plane at each
     free-space cell centre; NaN where there is none or the cell is inside geometry."""
-    from nbp.sim.raycast import RayCaster
+    from nbp.render.raycast import RayCaster
 
     f = scene.free.frame
     cells = np.argwhere(~scene.free.obstacles)

@@ -142,7 +142,7 @@ def compare_depth(iwad_path: str | Path, map_name: str, n_poses: int = 4, seed: 
 
     from nbp.config import CameraConfig
     from nbp.pose import camera_to_world
-    from nbp.sim.raycast import RayCaster
+    from nbp.render.raycast import RayCaster
 
     iwad_path = Path(iwad_path)
     wad = open_wad(iwad_path)

@@ -20,7 +20,7 @@ import numpy as np
 
 from nbp.config import CameraConfig
 from nbp.errors import NbpError
-from nbp.sim.camera import pixel_rays
+from nbp.render.camera import pixel_rays
 
 _LLVM_GLOBS = ("/usr/lib/x86_64-linux-gnu/libLLVM*.so*", "/usr/lib/aarch64-linux-gnu/libLLVM*.so*",
                "/usr/lib/llvm-*/lib/libLLVM*.so*", "/usr/lib64/libLLVM*.so*", "/usr/local/lib/libLLVM*.so*")
