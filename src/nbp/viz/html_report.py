@@ -274,7 +274,8 @@ def _config_table(folder: _Folder) -> str:
         rows.append(("checkpoint", c["checkpoint"]))
     if c.get("policy_options"):
         rows.append(("policy options", ", ".join(map(str, c["policy_options"]))))
-    rows.append(("code (last run)", f"nbp {code.get('version', '?')}, source {str(code.get('source_sha256', '?'))[:16]}"))
+    source = str(code.get("source_sha256", "?"))[:16]
+    rows.append(("code (last run)", f"nbp {code.get('version', '?')}, source {source}"))
     if sources:
         rows.append(("code (episodes)", ", ".join(f"{k}: {n}" for k, n in sorted(sources.items()))))
     if folder.damaged:
@@ -346,7 +347,8 @@ def _pictured(folder: _Folder, picture_scenes: int) -> dict[str, list[dict]]:
         picks = []
         for p in policies:
             mine = sorted((r for r in rows if r["policy"] == p), key=lambda r: r["trajectory_index"])
-            picks.append(next((r for r in mine if r["trajectory_index"] == min(common)), mine[0]) if common else mine[0])
+            first = min(common) if common else mine[0]["trajectory_index"]
+            picks.append(next(r for r in mine if r["trajectory_index"] == first))
         chosen[scene] = picks
     return chosen
 
@@ -399,7 +401,8 @@ def _draw_pictures(folder: _Folder, section: Path, out: Path, picture_scenes: in
     missing = [s for s in chosen if s not in paths]
     if missing:
         notes.append(f"no top-down pictures of {', '.join(missing)}: its scene files were not found below "
-                     f"{folder.config.get('scenes', '?')} (relative to the working directory) or {folder.path / 'scenes'}")
+                     f"{folder.config.get('scenes', '?')} (relative to the working directory) or "
+                     f"{folder.path / 'scenes'}")
     drawn: dict[str, list] = {}
     mesh = {k: folder.config[k] for k in ("up", "scale") if folder.config.get(k) is not None}
     for scene_name, episodes in chosen.items():
@@ -427,7 +430,7 @@ def _draw_pictures(folder: _Folder, section: Path, out: Path, picture_scenes: in
                 episode_picture(scene, ep["trajectory"], covered, out / rel, n_headings=sim.agent.n_headings,
                                 title=f"{policy} on {scene_name}, start {k}: coverage {ep['final_coverage']:.3f}")
                 drawn.setdefault(scene_name, []).append((ep, rel, caption))
-            except (NbpError, ValueError) as exc:  # poses that are no lattice path: an edited file
+            except (NbpError, ValueError, TypeError, IndexError) as exc:  # no lattice path: an edited file
                 drawn.setdefault(scene_name, []).append((ep, None, f"{caption}; not drawn: {exc}"))
             bar.update(1)
     return drawn, notes
@@ -585,7 +588,8 @@ def register(sub) -> None:
     p.add_argument("folders", nargs="+", metavar="RESULTS", help="results folders (one section each)")
     p.add_argument("--out", required=True, help="folder for index.html and its pictures")
     p.add_argument("--picture-scenes", type=int, default=PICTURE_SCENES, metavar="N",
-                   help=f"scenes of each folder with top-down pictures, first by name (0: none) [default: {PICTURE_SCENES}]")
+                   help="scenes of each folder with top-down pictures, first by name (0: none) "
+                   f"[default: {PICTURE_SCENES}]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
     p.set_defaults(handler=_cmd_report, on_interrupt="the page was not written")
 
