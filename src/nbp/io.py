@@ -57,21 +57,39 @@ def output_file(path: str | Path) -> Path:
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``."""
+    """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``. A write that
+    fails (a full disk, a folder made read-only) leaves no temporary behind and is a one-line
+    :class:`NbpError` naming ``path`` (the OS's own error names no file for a full disk)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         os.chmod(tmp, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as exc:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise NbpError(f"cannot write {path}: {exc.strerror or exc}") from None
         raise
+
+
+def atomic_write_torch(path: str | Path, obj) -> None:
+    """``torch.save(obj, path)``, atomically (:func:`atomic_write_bytes`): serialised in memory
+    first, because torch's own file writer meets a full disk with a ``RuntimeError`` and leaves
+    its half-written file."""
+    import io
+
+    import torch
+
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write_bytes(path, buffer.getbuffer())
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

@@ -12,12 +12,13 @@ that does not match the weights) raises :class:`nbp.errors.NbpError` with a one-
 
 from __future__ import annotations
 
-import os
+import re
 from pathlib import Path
 
 import torch
 
 from nbp.errors import NbpError
+from nbp.io import atomic_write_torch
 from nbp.model.config import ModelConfig
 from nbp.model.network import NbpNet
 
@@ -73,9 +74,7 @@ def save_checkpoint(path: str | Path, model: NbpNet, loss: torch.nn.Module | Non
         "loss_state": {} if loss is None else {k: v.detach().cpu() for k, v in loss.state_dict().items()},
         "meta": dict(meta or {}),
     }
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    atomic_write_torch(path, payload)  # a full disk: one line naming the file, no temporary left
 
 
 def read_checkpoint(path: str | Path) -> dict:
@@ -88,7 +87,10 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, not a torch file, unsafe pickle...
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", str(exc)).strip()  # torch marks words with terminal escapes
+        msg = text.splitlines()[0] if text else type(exc).__name__
+        if msg.startswith("Weights only load failed"):  # not torch's advice to load it unsafely
+            msg = "it holds Python objects besides tensors and plain types, which are never unpickled"
         if len(msg) > 120:
             msg = msg[:117] + "..."
         raise NbpError(f"checkpoint {path} is truncated, corrupt or not an nbp checkpoint (torch.load: "
