@@ -6,8 +6,7 @@ throughput and replay bytes per 1,000 samples.
 
 Decision = encoding the observations, the forward pass and planning (one `NBPPolicy._decide`),
 timed on the built-in `demo` scene after 30 steps of exploration, on the CPU unless --device.
-Prints one line per preset for the decision (median wall and CPU ms, its parts, the 8-fold test-time
-augmentation), one for training (samples/s, CPU s/sample, peak RSS; the paper preset is skipped on
+Prints one line per preset for the decision (median wall and CPU ms, its parts), one for training (samples/s, CPU s/sample, peak RSS; the paper preset is skipped on
 the CPU) and, with --collect, one for collection; figures are rounded there, --json keeps them whole.
 """
 
@@ -30,6 +29,7 @@ from nbp.model import NbpNet, UncertaintyLoss, preset
 from nbp.model.config import PRESETS
 from nbp.policies.base import EpisodeContext
 from nbp.policies.nbp import NBPPolicy
+from nbp.policies.nbp.maps import planning_graph
 from nbp.policies.random_walk import RandomPolicy
 from nbp.scenes.builtin import rooms_mesh
 from nbp.scenes.scene import build_scene
@@ -48,9 +48,9 @@ def decision_time(name: str, scene, sim, device: str, repeats: int) -> dict:
     run_episode(env, RandomPolicy(), scene.start_poses(1, 0)[0], seed=0, completeness_metrics=False)
     policy.reset(EpisodeContext(config=env.config, start=env.trajectory[0], seed=0, reconstruction=env.reconstruction))
     for p in env.trajectory:
-        policy.trajectory.append(np.array([p.x, p.z]))
-    if policy.voxels is not None:
-        policy.voxels.add(env.reconstruction.points)
+        policy.known.trajectory.append(np.array([p.x, p.z]))
+    if policy.known.voxels is not None:
+        policy.known.voxels.add(env.reconstruction.points)
     allowed = env.allowed_moves()
     times, parts = [], {"encode": [], "forward": [], "plan": []}
     cpu = []
@@ -67,24 +67,15 @@ def decision_time(name: str, scene, sim, device: str, repeats: int) -> dict:
 
         here = np.array([env.pose.x, env.pose.z])
         lat = window_lattice(here, env.config.agent.move_step, mcfg.extent)
-        plan = plan_greedy(lat, policy._graph(lat, env.pose, here, o, allowed), v, mcfg.extent, env.pose.heading)
+        graph = planning_graph("predicted", policy.known, lat, env.pose, here, o, allowed, policy.threshold, True)
+        plan = plan_greedy(lat, graph, v, mcfg.extent, env.pose.heading)
         t3 = time.perf_counter()
         if i >= 2:  # warm-up excluded
             times.append(t3 - t0)
             cpu.append(time.process_time() - c0)
             for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2)):
                 parts[k].append(dt)
-    # Test-time augmentation (``tta``): encoding and forward pass of the 8 turned scenes, mapped back.
-    policy.tta, tta, tta_cpu = True, [], []
-    for i in range(repeats + 2):
-        t0, c0 = time.perf_counter(), time.process_time()
-        policy.predict(env.pose)
-        if i >= 2:
-            tta.append(time.perf_counter() - t0)
-            tta_cpu.append(time.process_time() - c0)
     return {"preset": name, "device": device, "decision_ms_median": 1000 * float(np.median(times)),
-            "tta_encode_forward_ms": 1000 * float(np.median(tta)),
-            "tta_encode_forward_cpu_ms": 1000 * float(np.median(tta_cpu)),
             "decision_cpu_ms_median": 1000 * float(np.median(cpu)),
             **{f"{k}_ms": 1000 * float(np.median(v)) for k, v in parts.items()},
             "params": sum(p.numel() for p in model.parameters()), "points": int(len(env.reconstruction.points)),
@@ -175,8 +166,7 @@ def main() -> None:
         out["decision"].append(d)
         print(f"decision {name} on {d['device']}: {d['decision_ms_median']:.1f} ms median "
               f"(CPU {d['decision_cpu_ms_median']:.1f} ms; encode {d['encode_ms']:.1f} ms, forward "
-              f"{d['forward_ms']:.1f} ms, plan {d['plan_ms']:.1f} ms); tta encode+forward "
-              f"{d['tta_encode_forward_ms']:.1f} ms (CPU {d['tta_encode_forward_cpu_ms']:.1f} ms); "
+              f"{d['forward_ms']:.1f} ms, plan {d['plan_ms']:.1f} ms); "
               f"{d['params']:,} parameters, {d['points']:,} map points, planned path {d['path_length']} moves",
               flush=True)
     for name in presets:

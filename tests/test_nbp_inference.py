@@ -12,7 +12,8 @@ from nbp.eval.episode import run_episode
 from nbp.mapping.projection import window_centres, window_index
 from nbp.model import NbpNet, preset, save_checkpoint
 from nbp.model.planning import calibrate_threshold, map_graph, node_values, plan_greedy, window_lattice
-from nbp.policies.nbp import NBPPolicy, validation_threshold
+from nbp.policies.nbp import NBPPolicy
+from nbp.train.calibration import validation_threshold
 from nbp.sim.env import ExplorationEnv
 
 
@@ -69,75 +70,6 @@ def test_gain_per_move_prefers_a_near_goal_to_a_far_better_one():
     assert np.allclose(plan.positions[-1], far)
 
 
-def test_risk_weighted_planning_prefers_likely_free_paths_and_goals():
-    extent, step = 20.0, 1.5
-    lat = window_lattice(np.zeros(2), step, extent)
-    c = window_centres(np.zeros(2), extent, 40)
-    risk = np.zeros((40, 40))
-    # A doubtful band (probability 0.8 of a wall) across x = 3 m, open (0.05) far north.
-    risk[(np.abs(c[..., 0] - 3.0) < 0.5) & (c[..., 1] < 6.0)] = 0.8
-    risk[(np.abs(c[..., 0] - 3.0) < 0.5) & (c[..., 1] >= 6.0)] = 0.05
-    clear = np.ones((40, 40), dtype=bool)
-    value = np.zeros((8, 10, 10), dtype=np.float32)
-    far, near = np.array([6.0, 0.0]), np.array([-4.5, 0.0])
-    for p, v in ((far, 10.0), (near, 5.0)):
-        ij = window_index(p, np.zeros(2), extent, 10)
-        value[1, ij[0], ij[1]] = v
-    graph = map_graph(lat, clear, extent, risk=risk)
-    # The lattice column x = 3 m lies inside the band: the two moves onto it and off it each cross it.
-    # 10 x P(reach) = 10 x 0.2^2 straight, 10 x 0.95^2 around (> 5).
-    def cell(p):
-        return tuple(window_index(p, np.zeros(2), extent, 10))
-
-    plan = plan_greedy(lat, graph, value, extent, reach_weighted=True)
-    assert cell(plan.positions[-1]) == cell(far)
-    assert plan.positions[:, 1].max() >= 6.0  # went around through the likely-free gap, not straight
-    assert plan.goal_value == pytest.approx(10.0 * 0.95**2, rel=0.03)  # ~20 m of path cost 2 % more
-    # A doubtful gap too (0.8 everywhere on the band): 10 x 0.2^2 < 5, the sure goal wins.
-    risk[np.abs(c[..., 0] - 3.0) < 0.5] = 0.8
-    plan = plan_greedy(lat, map_graph(lat, clear, extent, risk=risk), value, extent, reach_weighted=True)
-    assert cell(plan.positions[-1]) == cell(near)
-    # Unweighted, the same graph sends the agent to the larger value.
-    plan = plan_greedy(lat, map_graph(lat, clear, extent, risk=risk), value, extent)
-    assert cell(plan.positions[-1]) == cell(far)
-
-
-def test_approach_plan_heads_for_the_best_goal_out_of_reach():
-    from nbp.model.planning import plan_approach
-
-    extent, step = 20.0, 1.5
-    lat = window_lattice(np.zeros(2), step, extent)
-    c = window_centres(np.zeros(2), extent, 40)
-    clear = ~(np.abs(c[..., 0] - 3.0) < 0.5)  # a wall across x = 3 m, no gap in the window
-    graph = map_graph(lat, clear, extent)
-    value = np.zeros((8, 10, 10), dtype=np.float32)
-    behind, here_side = np.array([6.0, 0.0]), np.array([-4.5, 0.0])
-    for p, v in ((behind, 10.0), (here_side, 5.0)):
-        ij = window_index(p, np.zeros(2), extent, 10)
-        value[1, ij[0], ij[1]] = v
-    plan, goal = plan_approach(lat, graph, value, extent)
-    assert abs(lat.xz[goal][0] - behind[0]) <= 1.5 and lat.xz[goal][0] > 3.0  # the best goal: behind the wall
-    end = plan.positions[-1]
-    assert end[0] < 3.0 and np.linalg.norm(end - lat.xz[goal]) <= 4.5  # the nearest point this side of it
-    assert plan.headings[-1] == 0  # facing the goal (+x)
-    assert path_ok(plan, clear, extent)
-    # Approached from there once (the wall was seen): that point is not used again for a goal.
-    used = np.zeros(len(lat.xz), dtype=bool)
-    used[lat.node_of(end)] = True
-    again = plan_approach(lat, graph, value, extent, used_targets=used)
-    assert again is None or not np.allclose(again[0].positions[-1], end)
-    # A reachable goal within the margin of the best: no approach (plan_greedy takes it).
-    assert plan_approach(lat, graph, value, extent, margin=6.0) is None
-    # The best goal reachable: no approach either.
-    assert plan_approach(lat, map_graph(lat, np.ones((40, 40), dtype=bool), extent), value, extent) is None
-
-
-def path_ok(plan, clear, extent):
-    from nbp.model.planning import path_is_clear
-
-    return path_is_clear(clear, np.zeros(2), extent, plan.positions)
-
-
 def _tiny_memory(root, model, n=6, seed=0):
     """A replay memory folder with one shard whose samples are all validation rows."""
     cfg = model.cfg
@@ -171,9 +103,6 @@ def test_threshold_precedence(tmp_path):
     save_checkpoint(path, model, meta={"obstacle_threshold": 0.42})
     assert NBPPolicy(checkpoint=path, device="cpu").threshold == pytest.approx(0.42)
     assert NBPPolicy(checkpoint=path, device="cpu", obstacle_threshold=0.3).threshold == pytest.approx(0.3)
-    _tiny_memory(tmp_path / "memory", model)
-    t, _ = validation_threshold(model, tmp_path / "memory")
-    assert NBPPolicy(checkpoint=path, device="cpu", calibration_memory=tmp_path / "memory").threshold == pytest.approx(t)
     save_checkpoint(path, model)
     assert NBPPolicy(checkpoint=path, device="cpu").threshold == pytest.approx(cfg.obstacle_threshold)
 
@@ -209,30 +138,15 @@ def test_visited_points_are_not_goals(small_scene, tiny_sim):
     assert len(unique) >= min(10, len(env.trajectory) // 3)
 
 
-def test_calibration_is_computed_once_per_checkpoint(tmp_path, monkeypatch):
-    import nbp.policies.nbp as mod
-
-    model = NbpNet(preset("tiny")[0]).eval()
-    path = tmp_path / "m.pt"
-    save_checkpoint(path, model)
-    _tiny_memory(tmp_path / "memory", model)
-    calls = []
-    real = mod.validation_threshold
-    monkeypatch.setattr(mod, "validation_threshold", lambda *a, **k: calls.append(1) or real(*a, **k))
-    a = NBPPolicy(checkpoint=path, device="cpu", calibration_memory=tmp_path / "memory").threshold
-    b = NBPPolicy(checkpoint=path, device="cpu", calibration_memory=tmp_path / "memory").threshold
-    assert a == b and len(calls) == 1
-
-
 def test_yes_no_options_are_checked():
-    from nbp.policies.nbp import _flag
+    from nbp.policies.options import parse_flag
 
-    assert _flag("x", True) is True and _flag("x", 0) is False
-    assert _flag("x", "yes") is True and _flag("x", "Off") is False and _flag("x", "true") is True
-    with pytest.raises(NbpError, match="approach_unreachable"):
-        _flag("approach_unreachable", "maybe")
+    assert parse_flag("x", True) is True and parse_flag("x", 0) is False
+    assert parse_flag("x", "yes") is True and parse_flag("x", "Off") is False and parse_flag("x", "true") is True
+    with pytest.raises(NbpError, match="avoid_visited"):
+        parse_flag("avoid_visited", "maybe")
     with pytest.raises(NbpError):
-        _flag("x", 2)
+        parse_flag("x", 2)
 
 
 def test_bad_policy_option_values_are_one_line_errors(tmp_path):
@@ -240,10 +154,14 @@ def test_bad_policy_option_values_are_one_line_errors(tmp_path):
 
     ckpt = tmp_path / "m.pt"
     save_checkpoint(ckpt, NbpNet(preset("tiny")[0]))
-    with pytest.raises(NbpError, match="bad option value"):
-        make_policy("nbp", checkpoint=str(ckpt), device="cpu", risk_threshold="abc")
+    with pytest.raises(NbpError, match="rate_offset must be a number"):
+        make_policy("nbp", checkpoint=str(ckpt), device="cpu", rate_offset="abc")
     with pytest.raises(NbpError, match="no option"):
         make_policy("nbp", checkpoint=str(ckpt), device="cpu", no_such_option=1)
+    with pytest.raises(NbpError, match="goal must be one of max, rate"):
+        make_policy("nbp", checkpoint=str(ckpt), device="cpu", goal="far")
+    with pytest.raises(NbpError, match="ground truth"):  # an oracle part in a policy not declared oracle
+        make_policy("nbp", checkpoint=str(ckpt), device="cpu", traversability="true")
 
 
 def test_frontier_fallback_without_a_limit_walks_like_fbe(tiny_sim):
@@ -261,7 +179,7 @@ def test_frontier_fallback_without_a_limit_walks_like_fbe(tiny_sim):
     longest = 0
     for start in scene.start_poses(3, seed=0):
         fbe = np.array(run_episode(env, FrontierPolicy(), start, seed=0).trajectory)
-        policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), frontier_fallback=float("inf"))
+        policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), fallback="frontier", fallback_gain=float("inf"))
         hybrid = np.array(run_episode(env, policy, start, seed=0).trajectory)
         stays = np.flatnonzero(np.all(np.isclose(fbe[1:, :2], fbe[:-1, :2]), axis=1))
         idle = int(stays[0]) + 1 if len(stays) else len(fbe)
@@ -276,7 +194,7 @@ def test_frontier_fallback_below_the_values_changes_nothing(small_scene, tiny_si
     env = ExplorationEnv(small_scene, tiny_sim)
     start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
     plain = run_episode(env, NBPPolicy(model=_NearFirst(preset("tiny")[0])), start, seed=0).trajectory
-    policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), frontier_fallback=-1e9)
+    policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), fallback="frontier", fallback_gain=-1e9)
     hybrid = run_episode(env, policy, start, seed=0).trajectory
     assert np.allclose(plain, hybrid)
     assert policy.stats["fallbacks"] == 0 and policy.stats["decisions"] > 0
@@ -310,7 +228,8 @@ def test_frontier_fallback_mixes_both_rules(small_scene, tiny_sim):
     run_episode(env, plain, start, seed=0)
     high, low = max(scores), min(scores)
     assert high - low >= 4
-    policy = NBPPolicy(model=_Alternating(preset("tiny")[0]), frontier_fallback=(high + low) / 2)
+    scale = preset("tiny")[0].value_scale  # fallback_gain is a coverage gain, the scores are label units
+    policy = NBPPolicy(model=_Alternating(preset("tiny")[0]), fallback="frontier", fallback_gain=(high + low) / 2 / scale)
     result = run_episode(env, policy, start, seed=0)
     st = policy.stats
     assert 0 < st["fallbacks"] < st["decisions"] and 0 < st["fallback_moves"] < tiny_sim.max_steps
@@ -318,21 +237,22 @@ def test_frontier_fallback_mixes_both_rules(small_scene, tiny_sim):
     assert result.to_dict()["policy_stats"] == st  # the counters reach the episode file
 
 
-def test_nbp_frontier_is_nbp_with_the_fallback_on():
-    from nbp.policies.registry import make_policy
+def test_named_policies_are_configs_of_parts():
+    from nbp.policies.nbp import POLICY_CONFIGS, NBPConfig
+    from nbp.policies.registry import is_oracle, make_policy
 
-    assert make_policy("nbp", device="cpu").frontier_fallback is None
-    assert make_policy("nbp-frontier", device="cpu").frontier_fallback == 10.0
-    assert make_policy("nbp-frontier", device="cpu", frontier_fallback=3).frontier_fallback == 3.0
+    assert make_policy("nbp", device="cpu").nbp == NBPConfig()
+    frontier = make_policy("nbp-frontier", device="cpu")
+    assert frontier.nbp.fallback == "frontier" and frontier.fallback_below == pytest.approx(10.0)  # 0.10 x 100
+    assert make_policy("nbp-frontier", device="cpu", fallback_gain=0.03).fallback_below == pytest.approx(3.0)
     with pytest.raises(NbpError, match="no option"):
-        make_policy("nbp-frontier", frontier_fallbak=3)
-    assert make_policy("nbp", device="cpu").rate_offset is None
-    assert make_policy("nbp-rate", device="cpu").rate_offset == 3.0
-    assert make_policy("nbp-rate", device="cpu", rate_offset=1).rate_offset == 1.0
-    assert make_policy("nbp-rate", device="cpu").random_headings == 0.0
-    rh = make_policy("nbp-rate-random-headings", device="cpu")
-    assert rh.random_headings == 1.0 and rh.rate_offset == 3.0
-    assert make_policy("nbp-rate-random-headings", device="cpu", random_headings="0.5").random_headings == 0.5
+        make_policy("nbp-frontier", fallback_gian=3)
+    assert make_policy("nbp-rate", device="cpu").nbp.goal == "rate"
+    rh = make_policy("nbp-rate-random-headings", device="cpu").nbp
+    assert (rh.goal, rh.headings, rh.rate_offset) == ("rate", "uniform", 3.0)
+    assert make_policy("nbp", device="cpu", goal="rate", headings="uniform").nbp == rh
+    for name, config in POLICY_CONFIGS.items():  # an oracle is a swapped part, declared by its config
+        assert is_oracle(name) == config.oracle == name.startswith("nbp-oracle")
 
 
 class _WallsEverywhere(_NearFirst):
@@ -363,12 +283,14 @@ def test_moves_the_bump_sensor_allowed_stay_open(tiny_sim, remember):
     allowed = np.ones(len(MOVES), dtype=bool)
     allowed[west] = False
     policy.act({"pose": start, "frames": []}, {"allowed_moves": allowed, "blocked": False})
+    known = policy.known
     there = MOVES[east] * step  # the agent walked east; there only the way back is allowed
-    policy.trajectory.append(there)
+    known.trajectory.append(there)
     back = np.zeros(len(MOVES), dtype=bool)
     back[[0, west]] = True
     prob = np.ones((cfg.obstacle_size, cfg.obstacle_size), np.float32)
-    clear, _ = policy._clear_map(Pose(float(there[0]), 1.0, float(there[1]), 0, n_h), there, prob, back)
+    clear, _ = known.clear_map(Pose(float(there[0]), 1.0, float(there[1]), 0, n_h), there, prob, back, policy.threshold,
+                               remember)
     origin = np.zeros(2)
     assert path_is_clear(clear, there, cfg.extent, np.array([origin, there]))  # walked
     for m in along_z:
@@ -376,43 +298,23 @@ def test_moves_the_bump_sensor_allowed_stay_open(tiny_sim, remember):
     assert not path_is_clear(clear, there, cfg.extent, np.array([origin, MOVES[west] * step]))
 
 
-def test_test_time_augmentation_runs_eight_passes_a_decision(small_scene, tiny_sim):
-    env = ExplorationEnv(small_scene, tiny_sim)
-    torch.manual_seed(0)
-    model = NbpNet(preset("tiny")[0]).eval()
-    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
-    policy = NBPPolicy(model=model, tta=True)
-    batches = []
-    forward = model.forward
-    model.forward = lambda x: (batches.append(x.shape[0]), forward(x))[1]
-    run_episode(env, policy, start, seed=0)
-    assert policy.stats["decisions"] > 0 and set(batches) == {8}
-    cfg = model.cfg
-    assert policy.last_value.shape == (cfg.n_headings, cfg.value_size, cfg.value_size)
-    assert policy.last_obstacle.shape == (cfg.obstacle_size, cfg.obstacle_size)
-    assert 0 <= policy.last_obstacle.min() and policy.last_obstacle.max() <= 1
-    assert np.array_equal(policy._inputs(env.pose, (0,))[0], policy._inputs(env.pose))  # transform 0: the plain input
-    with pytest.raises(NbpError, match="tta"):
-        NBPPolicy(model=model, tta="maybe")
-
-
-def test_random_headings_draw_the_path_headings_seeded(small_scene, tiny_sim):
-    """``random_headings``: the path's headings drawn uniformly (seeded by the episode); the goals'
+def test_uniform_headings_draw_the_path_headings_seeded(small_scene, tiny_sim):
+    """``headings="uniform"``: the path's headings drawn uniformly (seeded by the episode); the goals'
     headings stay the model's. (What the camera sees changes the planning map, so the paths may
     differ too.)"""
     env = ExplorationEnv(small_scene, tiny_sim)
     start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
 
-    def poses(share, seed=0):
-        policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), random_headings=share)
+    def poses(rule, seed=0):
+        policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), headings=rule)
         traj = np.array(run_episode(env, policy, start, seed=seed).trajectory)  # (n, 3) x, z, heading
         return traj[:, 2].astype(int), policy
 
-    head, _ = poses(0.0)
+    head, _ = poses("value")
     assert (head[1:] == 0).all()  # _NearFirst's values are the same for every heading: the first wins
-    head1, policy = poses(1.0)
+    head1, policy = poses("uniform")
     assert policy.stats["decisions"] > 0 and policy.stats["path_moves"] > policy.stats["decisions"]
     assert len(set(head1[1:].tolist())) >= 4  # one-move plans keep the goal heading, 0
-    assert np.array_equal(head1, poses(1.0)[0]) and not np.array_equal(head1, poses(1.0, seed=1)[0])
-    with pytest.raises(NbpError, match="random_headings"):
-        NBPPolicy(model=_NearFirst(preset("tiny")[0]), random_headings=1.5)
+    assert np.array_equal(head1, poses("uniform")[0]) and not np.array_equal(head1, poses("uniform", seed=1)[0])
+    with pytest.raises(NbpError, match="headings must be one of"):
+        NBPPolicy(model=_NearFirst(preset("tiny")[0]), headings="random")

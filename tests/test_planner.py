@@ -63,7 +63,7 @@ def test_refused_moves_without_a_bump_sensor_are_learnt_from_reports(small_scene
     planner = Planner("nbp", sim)
     trajectory = _drive(env, planner, start, give_allowed=False)
     refused = sum(np.allclose(a[:2], b[:2]) for a, b in zip(trajectory, trajectory[1:]))
-    assert refused >= 1 and len(planner.policy.blocked) >= refused
+    assert refused >= 1 and len(planner.policy.known.blocked) >= refused
     assert len({(round(x, 2), round(z, 2)) for x, z, _ in trajectory}) >= 10
     assert env.coverage.fraction > 0.5
 
@@ -197,7 +197,7 @@ def test_policy_options_reach_the_policy_and_mismatches_are_refused(tiny_sim):
     from nbp.config import AgentConfig
 
     assert Planner("fbe", tiny_sim, goal_radius=2.0).policy.cfg.goal_radius == 2.0
-    assert Planner("nbp", tiny_sim, rate_offset=3).policy.rate_offset == 3.0
+    assert Planner("nbp", tiny_sim, rate_offset=3).policy.nbp.rate_offset == 3.0
     with pytest.raises(NbpError, match="no option bananas"):
         Planner("fbe", tiny_sim, bananas=1)
     four = tiny_sim.replace(agent=AgentConfig(n_headings=4))

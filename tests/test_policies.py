@@ -37,29 +37,6 @@ def test_lattice_planning_goes_around_a_wall():
     assert dist[b] == pytest.approx(4 + 2 * 3)  # 4 m across, plus up to z = 3 (the free row) and back
 
 
-def test_shortest_paths_go_round_avoided_points_only_when_as_short():
-    frame = GridFrame(-5.0, -5.0, 0.1, (100, 100))
-    lat = Lattice(np.array([0.0, 0.0]), 1.0, 4)
-    g = lat.graph(np.ones(frame.shape, dtype=bool), frame)
-    a, b = lat.node_of(np.array([-3.0, -3.0])), lat.node_of(np.array([3.0, 3.0]))
-    dist, pred = shortest_paths(g, a)
-    first = path_to(pred, a, b)
-    avoid = np.zeros(len(lat.xz), dtype=bool)
-    avoid[first[1:-1]] = True
-    dist2, pred2 = shortest_paths(g, a, avoid)
-    second = path_to(pred2, a, b)
-    assert len(second) == len(first) and not set(second[1:-1]) & set(first[1:-1])  # as short, all new points
-    assert np.all(np.abs(dist2 - dist) < 1.0) and dist2[b] == pytest.approx(12.0, abs=1e-2)
-    # a corridor one point wide: the only way passes the avoided points, and is still taken
-    clear = np.zeros(frame.shape, dtype=bool)
-    clear[48:53, :] = True  # z = -0.2..0.3
-    g = lat.graph(clear, frame)
-    a, b = lat.node_of(np.array([-3.0, 0.0])), lat.node_of(np.array([3.0, 0.0]))
-    avoid = np.ones(len(lat.xz), dtype=bool)
-    _, pred3 = shortest_paths(g, a, avoid)
-    assert len(path_to(pred3, a, b)) == 7
-
-
 def test_occupancy_grid_marks_free_and_occupied():
     grid = OccupancyGrid(np.array([0.0, 0.0]), plane_y=1.65, extent=20, cell=0.1, ray_stride=1)
     cam = np.array([0.0, 1.65, 0.0])
@@ -143,14 +120,6 @@ def test_fbe_leaves_a_cell_that_looks_too_close_to_a_wall(tiny_sim, slack, moves
 def test_unknown_policy_is_a_clear_error():
     with pytest.raises(NbpError, match="unknown policy"):
         make_policy("teleport")
-
-
-def test_prefer_new_points_is_an_option_of_fbe_and_nbp():
-    assert make_policy("fbe", prefer_new_points=True).cfg.prefer_new_points
-    assert not make_policy("fbe").cfg.prefer_new_points
-    assert make_policy("nbp-rate", prefer_new_points="true").prefer_new_points
-    with pytest.raises(NbpError):
-        make_policy("nbp", prefer_new_points="maybe")
 
 
 @pytest.mark.parametrize("use", [True, False])

@@ -298,16 +298,16 @@ def test_nbp_policies_run_an_episode_and_decide_fast_enough(tmp_path):
     mcfg = preset("tiny")[0]
     ckpt = tmp_path / "m.pt"
     save_checkpoint(ckpt, NbpNet(mcfg))
-    for name, kw in (("nbp", {}), ("nbp", {"redecide_every_step": True}), ("nbp", {"replan_on_sight": True}),
-                     ("nbp", {"reach_weighting": True}), ("nbp", {"approach_unreachable": True}),
-                     ("nbp-oracle-obstacles", {}),
-                     ("nbp-oracle-no-false-free", {}), ("nbp-oracle-no-missed-free", {})):
+    for name, kw in (("nbp", {}), ("nbp", {"replan": "step"}), ("nbp-rate-random-headings", {}),
+                     ("nbp-frontier", {}), ("nbp-oracle-obstacles", {}), ("nbp-oracle-no-false-free", {}),
+                     ("nbp-oracle-no-missed-free", {}), ("nbp-oracle-value", {})):
         policy = make_policy(name, checkpoint=str(ckpt), device="cpu", **kw)
         env = ExplorationEnv(scene, sim)
+        policy_scene_ok = policy.oracle == name.startswith("nbp-oracle")
         res = run_episode(env, policy, scene.start_poses(1, 0)[0], seed=0, completeness_metrics=False)
-        assert res.steps == sim.max_steps and res.final_coverage > 0.05
+        assert policy_scene_ok and res.steps == sim.max_steps and res.final_coverage > 0.05
         assert policy.timings["decisions"] >= 1
-        if kw.get("redecide_every_step"):
+        if kw.get("replan") == "step":
             assert policy.timings["decisions"] == sim.max_steps
     with pytest.raises(NbpError, match="preset"):
         make_policy("nbp", checkpoint=str(ckpt), preset="cpu")

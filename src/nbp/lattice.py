@@ -74,21 +74,9 @@ class Lattice:
         return csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
 
 
-def shortest_paths(graph: csr_matrix, source: int, avoid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Distances ``(n,)`` (inf where unreachable) and predecessors from ``source``.
-
-    ``avoid`` (``(n,)`` bool, optional): nodes to go round where a path as short exists, e.g. the
-    points already stood on, so that of the many equally short paths of a lattice the one through
-    new points is taken. Entering such a node costs ``w_min / (n + 1)`` more (``w_min`` the lightest
-    edge): together less than one edge on any path, so it only breaks ties between equally short
-    paths; the distances grow by less than ``w_min``."""
-    if avoid is None or not np.any(avoid):
-        return dijkstra(graph, directed=False, indices=source, return_predecessors=True)
-    g = graph.tocsr(copy=True)
-    if g.nnz:
-        tie = g.data.min() / (g.shape[0] + 1)
-        g.data = g.data + tie * np.asarray(avoid, dtype=bool)[g.indices]  # the edge i -> j costs more into j
-    return dijkstra(g, directed=True, indices=source, return_predecessors=True)
+def shortest_paths(graph: csr_matrix, source: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distances ``(n,)`` (inf where unreachable) and predecessors from ``source``."""
+    return dijkstra(graph, directed=False, indices=source, return_predecessors=True)
 
 
 def path_to(pred: np.ndarray, source: int, target: int) -> list[int]:

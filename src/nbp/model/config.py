@@ -142,6 +142,11 @@ class TrainConfig:
     batch_size: int = 56
     accum_steps: int = 8
     lr: float = 1e-3
+    # Learning rate of the loss's two uncertainty weights (Eq. 3's log sigmas; None = lr). At lr 1e-3
+    # they move by about 0.05 in a 50-step iteration and stay near 1 for a whole CPU run, so the
+    # value MSE (label units^2, tens to hundreds) drowns the obstacle BCE (~0.5) and the obstacle
+    # head barely learns; a larger rate lets them reach their balance within an iteration.
+    loss_weight_lr: float | None = None
     weight_decay: float = 0.01
     lr_factor: float = 0.1
     lr_patience: int = 2
@@ -231,6 +236,8 @@ class TrainConfig:
         if self.max_train_samples is not None and not (isinstance(self.max_train_samples, int)
                                                        and self.max_train_samples >= 1):
             raise NbpError(f"train: max_train_samples must be an integer >= 1 or null, got {self.max_train_samples!r}")
+        if self.loss_weight_lr is not None and not (self.loss_weight_lr > 0 and math.isfinite(self.loss_weight_lr)):
+            raise NbpError(f"train: loss_weight_lr must be positive or null, got {self.loss_weight_lr}")
         if not (self.lr > 0 and self.min_lr >= 0 and self.weight_decay >= 0 and self.replay_ratio >= 0
                 and all(math.isfinite(v) for v in (self.lr, self.min_lr, self.weight_decay, self.replay_ratio))):
             raise NbpError("train: lr must be > 0; min_lr, weight_decay and replay_ratio finite and >= 0")

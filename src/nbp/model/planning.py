@@ -38,24 +38,9 @@ def window_lattice(center_xz: np.ndarray, step: float, extent: float) -> Lattice
     return Lattice(center_xz, step, half)
 
 
-def map_graph(lat: Lattice, clear: np.ndarray, extent: float, blocked_edges: set | None = None,
-              risk: np.ndarray | None = None):
-    """Graph of moves whose segment crosses only ``clear`` cells of a window map ``(O, O)`` bool.
-
-    ``risk`` (``(O, O)`` float in [0, 1), optional): each cell's probability of being blocked. The
-    edge weight is then ``-log(1 - the largest risk on the segment)`` (+ ``RISK_LENGTH_WEIGHT`` per
-    metre, so that among risk-free paths the shortest wins): a shortest path is the path most
-    likely to be free, and ``exp(-distance)`` about its probability (see :func:`plan_greedy`)."""
-    frame = window_frame(lat.origin, extent, clear.shape[0])
-    if risk is None:
-        return lat.graph(clear, frame, blocked_edges)
-    cost = -np.log1p(-np.clip(np.asarray(risk, dtype=np.float64), 0.0, 0.999))
-    return lat.graph(clear, frame, blocked_edges, cell_cost=cost, length_weight=RISK_LENGTH_WEIGHT)
-
-
-#: Metres are worth this little in a risk-weighted graph (:func:`map_graph`): 20 m cost a factor of
-#: exp(-0.02) = 0.98 on a goal's probability of being reached.
-RISK_LENGTH_WEIGHT = 1e-3
+def map_graph(lat: Lattice, clear: np.ndarray, extent: float, blocked_edges: set | None = None):
+    """Graph of moves whose segment crosses only ``clear`` cells of a window map ``(O, O)`` bool."""
+    return lat.graph(clear, window_frame(lat.origin, extent, clear.shape[0]), blocked_edges)
 
 
 def freespace_graph(lat: Lattice, free):
@@ -129,9 +114,9 @@ def _softmax_sample(logits: np.ndarray, rng: np.random.Generator) -> int:
     return int(rng.choice(len(p), p=p))
 
 
-def _reachable(lat: Lattice, graph, avoid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     source = lat.node_of(lat.origin)
-    dist, pred = shortest_paths(graph, source, avoid)
+    dist, pred = shortest_paths(graph, source)
     ok = np.isfinite(dist)
     ok[source] = False
     return ok, pred, source, dist
@@ -139,29 +124,19 @@ def _reachable(lat: Lattice, graph, avoid: np.ndarray | None = None) -> tuple[np
 
 def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
                 penalty: np.ndarray | None = None, exclude: np.ndarray | None = None,
-                reach_weighted: bool = False, rate_offset: float | None = None,
-                avoid: np.ndarray | None = None) -> Plan:
+                rate_offset: float | None = None) -> Plan:
     """Inference: goal = reachable point and heading of maximum ``value`` ``(N_c, V, V)`` (minus
     ``penalty`` ``(V, V)`` if given); every point of the path gets its best heading.
-
-    ``reach_weighted``: the graph is a risk graph (:func:`map_graph` with ``risk``) and a goal's
-    value (its positive part) is multiplied by its probability of being reached, ``exp(-distance)``,
-    before the penalty: the expected gain of going there when a predicted-free cell may be a wall.
 
     ``exclude``: ``(n_nodes,)`` bool, points not to take as a goal (e.g. already visited: the
     value map is relative to the current pose, so without it two neighbours can each rate the
     other best and the agent shuttles between them); ignored when it excludes every reachable point.
 
     ``rate_offset`` (moves): rank the goals of positive score by gain per move instead,
-    ``score / (moves to the goal + rate_offset)``; goals of score <= 0 only when no other is left.
-
-    ``avoid``: ``(n_nodes,)`` bool, points the path goes round where an equally short path exists
-    (:func:`nbp.lattice.shortest_paths`)."""
-    ok, pred, source, dist = _reachable(lat, graph, avoid)
+    ``score / (moves to the goal + rate_offset)``; goals of score <= 0 only when no other is left."""
+    ok, pred, source, dist = _reachable(lat, graph)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)
-    if reach_weighted:
-        score = np.maximum(score, 0.0) * np.exp(-np.where(ok, dist, np.inf))
     if penalty is not None:
         score = score - node_values(lat, penalty[None], extent)[:, 0]
     if not ok.any():
@@ -179,48 +154,6 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
     headings = vals[nodes].argmax(axis=1).astype(np.int64)
     headings[0] = current_heading
     return Plan(lat.xz[nodes], headings, float(score[goal]), int(ok.sum()))
-
-
-def plan_approach(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
-                  penalty: np.ndarray | None = None, candidates: np.ndarray | None = None,
-                  used_targets: np.ndarray | None = None, margin: float = 0.0, max_gap: float | None = None,
-                  seen_clear: np.ndarray | None = None, avoid: np.ndarray | None = None) -> tuple[Plan, int] | None:
-    """Inference, when the best goals are out of reach on the planning map: a path to the reachable
-    point nearest (straight-line distance) to the best such goal, ending facing it, so that the
-    camera looks at the unseen way there. Returns ``(plan, goal node)``, or ``None`` when no goal
-    out of reach scores more than ``margin`` above every reachable one.
-
-    ``candidates``: ``(n_nodes,)`` bool, the points that may be the goal (e.g. not visited, not
-    predicted surely blocked); ``used_targets``: ``(n_nodes,)`` bool, points not to approach from
-    again (a goal behind a wall seen from there is skipped for the next best); scores as in
-    :func:`plan_greedy`, ``avoid`` too."""
-    ok, pred, source, _ = _reachable(lat, graph, avoid)
-    vals = node_values(lat, value, extent)
-    score = vals.max(axis=1)
-    if penalty is not None:
-        score = score - node_values(lat, penalty[None], extent)[:, 0]
-    cand = np.ones(len(score), dtype=bool) if candidates is None else candidates.copy()
-    cand[source] = False
-    reach = ok & cand
-    floor = score[reach].max() + margin if reach.any() else -np.inf
-    ids = np.flatnonzero(ok | (np.arange(len(ok)) == source))
-    out_of_reach = np.flatnonzero(cand & ~ok & (score > floor))
-    for goal in out_of_reach[np.argsort(-score[out_of_reach])]:
-        target = int(ids[np.argmin(np.linalg.norm(lat.xz[ids] - lat.xz[goal], axis=1))])
-        if target == source or (used_targets is not None and used_targets[target]):
-            continue
-        if max_gap is not None and np.linalg.norm(lat.xz[target] - lat.xz[goal]) > max_gap + 1e-6:
-            continue
-        if seen_clear is not None and not path_is_clear(seen_clear, lat.origin, extent, lat.xz[[target, goal]]):
-            continue
-        nodes = path_to(pred, source, target)
-        headings = vals[nodes].argmax(axis=1).astype(np.int64)
-        headings[0] = current_heading
-        n_c = vals.shape[1]
-        to_goal = lat.xz[goal] - lat.xz[target]
-        headings[-1] = int(np.round(np.arctan2(to_goal[1], to_goal[0]) / (2 * np.pi / n_c))) % n_c
-        return Plan(lat.xz[nodes], headings, float(score[goal]), int(ok.sum())), int(goal)
-    return None
 
 
 def plan_boltzmann(lat: Lattice, graph, value: np.ndarray, extent: float, beta: float, heading_random: float,

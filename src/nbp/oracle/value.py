@@ -56,14 +56,13 @@ class PathGains:
         return base | views.bits(views.keys(self.lattice.xz[[goal]]))[0, heading]
 
 
-def path_gains(views: LatticeViews, lattice: Lattice, graph, covered: np.ndarray, source: int | None = None,
-               avoid: np.ndarray | None = None) -> PathGains:
+def path_gains(views: LatticeViews, lattice: Lattice, graph, covered: np.ndarray, source: int | None = None) -> PathGains:
     """:class:`PathGains` of the paths on ``graph`` (a lattice graph, e.g.
     :func:`nbp.model.planning.freespace_graph`) from ``source`` (default: the node at the
     lattice's origin), with ``covered`` ``(n_words,)`` uint64 already covered (a bitset of
-    ``views``). ``avoid``: as in :func:`nbp.lattice.shortest_paths`."""
+    ``views``)."""
     source = lattice.node_of(lattice.origin) if source is None else int(source)
-    dist, pred = shortest_paths(graph, source, avoid)
+    dist, pred = shortest_paths(graph, source)
     n_nodes, h, w = len(lattice.xz), views.n_headings, views.n_words
     moves = np.where(np.isfinite(dist), np.round(dist / lattice.step), np.inf)
     gains = np.full((n_nodes, h), np.nan)

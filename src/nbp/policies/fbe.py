@@ -21,7 +21,6 @@ optimistic plan safe (a refused move costs one step and removes that edge).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +29,7 @@ from scipy import ndimage
 from nbp.errors import NbpError
 from nbp.mapping.occupancy import FREE, OCCUPIED, OccupancyGrid, no_return_ends
 from nbp.policies.base import EpisodeContext, Policy
+from nbp.policies.options import with_options
 from nbp.lattice import Lattice, path_to, shortest_paths
 from nbp.grid import GridFrame
 from nbp.render.camera import pixel_rays
@@ -48,8 +48,6 @@ class FBEConfig:
     # A pixel without depth saw nothing within camera.max_range: its ray clears the cells it crosses.
     # Exact in the simulator; turn it off for a sensor that also drops out on near or dark surfaces.
     clear_no_return: bool = True
-    # Of the equally short paths to the nearest frontier, one through lattice points not stood on yet.
-    prefer_new_points: bool = False
     # The moves the bump sensor (info["allowed_moves"]) refuses from a point are never planned; off,
     # FBE learns of them only by bumping (a refused move costs a step), as before 2026-12-17.
     use_allowed_moves: bool = True
@@ -60,11 +58,7 @@ class FrontierPolicy(Policy):
 
     def __init__(self, config: FBEConfig | None = None, **options):
         """``config``, or single :class:`FBEConfig` fields as keywords (``goal_radius=2.0``)."""
-        fields = {f.name for f in dataclasses.fields(FBEConfig)}
-        unknown = sorted(set(options) - fields)
-        if unknown:
-            raise NbpError(f"policy 'fbe' has no option {', '.join(unknown)} (options: {', '.join(sorted(fields))})")
-        self.cfg = dataclasses.replace(config or FBEConfig(), **options)
+        self.cfg = with_options(config or FBEConfig(), options, "fbe")
 
     def reset(self, context: EpisodeContext) -> None:
         super().reset(context)
@@ -226,14 +220,10 @@ class FrontierPolicy(Policy):
             near[list(self.visited)] = False
         tiers = ((state == FREE) & far_from_walls, (state != OCCUPIED) & far_from_walls,
                  (state != OCCUPIED) & (wall_distance > self.radius - self.cfg.clearance_slack))
-        avoid = None
-        if self.cfg.prefer_new_points and self.visited:
-            avoid = np.zeros(len(self.lattice.xz), dtype=bool)
-            avoid[list(self.visited)] = True
         self.stats["plans"] += 1
         for tier, clear in enumerate(tiers if near.any() else ()):
             graph = self.lattice.graph(clear, self.win_frame, self.blocked_edges)
-            dist, pred = shortest_paths(graph, here, avoid)
+            dist, pred = shortest_paths(graph, here)
             candidates = near & np.isfinite(dist)
             if candidates.any():
                 ids = np.flatnonzero(candidates)

@@ -15,7 +15,6 @@ paper: a ceiling to measure the others against (docs/oracle.md).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +25,7 @@ from nbp.mapping.coverage import CoverageTracker
 from nbp.oracle.value import path_gains
 from nbp.oracle.views import LatticeViews, pack_ids
 from nbp.policies.base import EpisodeContext, Policy
+from nbp.policies.options import with_options
 from nbp.sim.motion import move_between
 
 
@@ -84,13 +84,7 @@ class OraclePolicy(Policy):
     oracle = True
 
     def __init__(self, config: OracleConfig | None = None, **options):
-        fields = {f.name: f.type for f in dataclasses.fields(OracleConfig)}
-        unknown = sorted(set(options) - set(fields))
-        if unknown:
-            raise NbpError(f"oracle has no option {', '.join(unknown)} (options: {', '.join(fields)})")
-        base = config or OracleConfig()
-        parsed = {k: _parse(v, type(getattr(base, k))) for k, v in options.items()}
-        self.cfg = dataclasses.replace(base, **parsed)
+        self.cfg = with_options(config or OracleConfig(), options, self.name)
 
     def reset(self, context: EpisodeContext) -> None:
         super().reset(context)
@@ -181,18 +175,3 @@ class OraclePolicy(Policy):
             return 0.0, 0.0
         j, h = np.unravel_index(int(np.nanargmax(rate)), rate.shape)
         return float(pg.gains[j, h]), float(max(pg.moves[j], 1.0))
-
-
-def _parse(value, kind: type):
-    """An option given on the command line (a string) as the type of its field."""
-    if not isinstance(value, str):
-        return value
-    if kind is bool:
-        words = {"true": True, "yes": True, "on": True, "1": True, "false": False, "no": False, "off": False, "0": False}
-        if value.strip().lower() not in words:
-            raise NbpError(f"oracle option must be true or false, got {value!r}")
-        return words[value.strip().lower()]
-    try:
-        return kind(value)
-    except ValueError:
-        raise NbpError(f"oracle option: {value!r} is not a {kind.__name__}") from None

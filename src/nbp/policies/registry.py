@@ -23,6 +23,7 @@ POLICIES = {
     "nbp-oracle-obstacles": "nbp.policies.nbp:NBPOracleObstaclesPolicy",
     "nbp-oracle-no-false-free": "nbp.policies.nbp:NBPOracleNoFalseFreePolicy",
     "nbp-oracle-no-missed-free": "nbp.policies.nbp:NBPOracleNoMissedFreePolicy",
+    "nbp-oracle-value": "nbp.policies.nbp:NBPOracleValuePolicy",
 }
 
 

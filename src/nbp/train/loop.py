@@ -298,8 +298,11 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     # Model, uncertainty weights, optimiser, scheduler; restored from the last save when resuming.
     model = NbpNet(mcfg).to(device)
     loss_fn = UncertaintyLoss().to(device)
-    opt = torch.optim.AdamW(list(model.parameters()) + list(loss_fn.parameters()), lr=tcfg.lr,
-                            weight_decay=tcfg.weight_decay)
+    groups = [{"params": list(model.parameters()) + list(loss_fn.parameters())}]
+    if tcfg.loss_weight_lr is not None:  # the uncertainty weights at their own rate, without weight decay
+        groups = [{"params": list(model.parameters())},
+                  {"params": list(loss_fn.parameters()), "lr": tcfg.loss_weight_lr, "weight_decay": 0.0}]
+    opt = torch.optim.AdamW(groups, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=tcfg.lr_factor,
                                                        patience=tcfg.lr_patience, min_lr=tcfg.min_lr)
     # train_state.pt is the one source of truth: weights, optimiser, scheduler and the loop's
@@ -456,7 +459,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             improved = state["best_val"] is None or val["loss"] < state["best_val"]
             meta = {"iteration": n, "val": val, "config": config["train"]}
             try:  # the obstacle threshold of best IoU on the validation samples travels with the weights
-                from nbp.policies.nbp import validation_threshold
+                from nbp.train.calibration import validation_threshold
 
                 meta["obstacle_threshold"] = float(validation_threshold(model, out / "memory")[0])
                 meta["obstacle_threshold_source"] = "best IoU on the run's validation samples"

@@ -1,0 +1,288 @@
+"""The learned next-best-path policy (section 4.3, inference), composed of named parts.
+
+At a decision the policy encodes what it observed (:mod:`nbp.mapping.projection`), runs the model
+once, and plans on the pose lattice of its window. The parts (:mod:`nbp.policies.nbp.config`):
+
+- **value**: the model's value map, or (oracle) the scene's true one (:mod:`nbp.oracle.value`);
+- **traversability** (:func:`nbp.policies.nbp.maps.planning_graph`): the predicted obstacle map
+  thresholded, merged with what the agent knows; or (oracles) the true free space, or the
+  predicted map with one kind of its errors corrected;
+- **goal**: the reachable point and heading of highest value (minus the observed penalty, never a
+  point already stood on while another is reachable), or of highest value per move;
+- **headings** along the path: the value map's best at each point, or uniform;
+- **fallback**: none, or FBE's nearest frontier of the whole map when the best goal is worth
+  less than ``fallback_gain``;
+- **replan**: at the end of the path (a refused move halts it), or after every move.
+
+Every built-in NBP policy is one config of parts (:data:`POLICY_CONFIGS`); :func:`named_policy`
+makes its class. ``NBPPolicy(checkpoint, goal="rate", ...)`` swaps parts of any of them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nbp.errors import NbpError
+from nbp.mapping.projection import encode_state
+from nbp.model.checkpoint import load_checkpoint, shipped_checkpoint
+from nbp.model.planning import node_values, observed_penalty_map, plan_greedy, window_frame, window_lattice
+from nbp.policies.base import EpisodeContext, Policy
+from nbp.policies.nbp.config import POLICY_CONFIGS, NBPConfig
+from nbp.policies.nbp.maps import Knowledge, planning_graph, true_free_window
+from nbp.policies.options import with_options
+from nbp.sim.motion import MOVES, move_between
+
+
+class NBPPolicy(Policy):
+    """``checkpoint``: path of a model checkpoint (default: the shipped Simple one); ``preset``:
+    refuse a checkpoint of another preset; ``device``: torch device (default CUDA when present);
+    ``model``: a model object instead of a checkpoint; ``config``: an :class:`NBPConfig`; further
+    keywords set single fields of it (``goal="rate"``, ``fallback_gain=0.2``).
+
+    ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
+    ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
+    ``fallbacks`` (frontier legs started), ``fallback_moves``."""
+
+    name = "nbp"
+    oracle = False
+    needs_checkpoint = True
+    config = POLICY_CONFIGS["nbp"]
+
+    def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None, device: str | None = None,
+                 model=None, config: NBPConfig | None = None, **parts):
+        self.nbp = with_options(config or type(self).config, parts, self.name)
+        if self.nbp.oracle != self.oracle:
+            raise NbpError(f"policy {self.name!r}: value={self.nbp.value}, traversability={self.nbp.traversability} "
+                           f"need{'s' if self.nbp.oracle else ' no'} ground truth; the {'oracle ' if self.nbp.oracle else ''}"
+                           "policies with those parts are named nbp-oracle-...")
+        meta: dict = {}
+        if model is None:
+            path = Path(checkpoint) if checkpoint else shipped_checkpoint(None)  # the Simple one
+            if checkpoint is None and not path.exists():
+                raise NbpError(f"no checkpoint given and no shipped checkpoint at {path}: pass --checkpoint")
+            model, payload = load_checkpoint(path, preset=preset, device=device)
+            meta = payload.get("meta") or {}
+        self.model = model.eval()
+        self.cfg = model.cfg
+        self.device = next(model.parameters()).device
+        n = self.nbp
+        self.penalty = self.cfg.observed_penalty if n.observed_penalty is None else float(n.observed_penalty)
+        if n.obstacle_threshold is not None:
+            self.threshold = float(n.obstacle_threshold)
+        elif isinstance(meta.get("obstacle_threshold"), (int, float)):
+            self.threshold = float(meta["obstacle_threshold"])
+        else:
+            self.threshold = self.cfg.obstacle_threshold
+        #: label units below which a decision falls back (fallback="frontier"); None: never
+        self.fallback_below = n.fallback_gain * self.cfg.value_scale if n.fallback == "frontier" else None
+        self.timings: dict[str, float] = {"decisions": 0}
+        self.stats: dict[str, int] = {}
+
+    # -- episode ------------------------------------------------------------------------------
+    def check_config(self, config) -> None:
+        if config.agent.n_headings != self.cfg.n_headings:  # the value map has one channel per heading
+            raise NbpError(f"the NBP model plans over {self.cfg.n_headings} headings, the agent has "
+                           f"{config.agent.n_headings} (agent.n_headings)")
+
+    def reset(self, context: EpisodeContext) -> None:
+        super().reset(context)
+        n = self.nbp
+        if n.oracle and context.scene is None:
+            raise NbpError(f"{self.name} needs the scene (it is an oracle policy)")
+        self.agent = context.config.agent
+        self.step = self.agent.move_step
+        self.known = Knowledge(self.cfg, context, n.observed_free, n.max_frame_points)
+        self.plan = None
+        self.k = 0
+        self.expected: np.ndarray | None = None  # where the last move should have taken us
+        self.last_value = self.last_obstacle = None
+        self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0, "fallbacks": 0,
+                      "fallback_moves": 0}
+        self.rng = np.random.default_rng(context.seed)  # headings="uniform" only
+        self.frontier = None
+        self.leg_goal: int | None = None  # the frontier goal (FBE lattice node) being walked to
+        if n.fallback == "frontier":
+            from nbp.policies.fbe import FrontierPolicy
+
+            self.frontier = FrontierPolicy()
+            self.frontier.reset(context)
+        self.truth = _TrueValues(context, n.truth_stride) if n.value == "truth" else None
+
+    def act(self, obs: dict, info: dict) -> tuple[int, int]:
+        pose = obs["pose"]
+        here = np.array([pose.x, pose.z])
+        allowed = self.known.observe(obs, info, self.nbp.remember_allowed)
+        if self.truth is not None:
+            self.truth.observe(obs)
+        if info.get("blocked") and self.expected is not None:
+            self.known.blocked.append((here.copy(), self.expected.copy()))
+            self.plan = None
+        if self.frontier is not None:
+            self.frontier.observe(obs, info)
+            if self.leg_goal is not None:
+                action = self._frontier_move(pose, here, allowed, keep_goal=True)
+                if action is not None:
+                    return action
+        if self.plan is not None and (self.k >= len(self.plan.positions) or self.nbp.replan == "step"
+                                      or not np.allclose(self.plan.positions[self.k - 1], here, atol=1e-3)):
+            self.plan = None
+        for attempt in range(2):
+            if self.plan is None:
+                self.plan = self._decide(pose, allowed)
+                self.k = 1
+                if self.frontier is not None and (self.plan.reachable == 0
+                                                  or self.plan.goal_value < self.fallback_below):
+                    dropped = self.plan
+                    action = self._frontier_move(pose, here, allowed, keep_goal=False)
+                    if action is not None:
+                        self.stats["fallbacks"] += 1
+                        self.stats["path_moves"] -= int(dropped.reachable > 0) * (len(dropped.positions) - 1)
+                        return action
+            target = self.plan.positions[self.k]
+            move = move_between(here, target, self.step)
+            if allowed[move]:
+                break
+            # The bump sensor already says no: remember it and decide again.
+            self.known.blocked.append((here.copy(), target.copy()))
+            self.plan = None
+        else:
+            move = 0
+        heading = int(self.plan.headings[self.k]) if self.plan is not None else pose.heading
+        self.expected = here + MOVES[move] * self.step
+        self.k += 1
+        if self.frontier is not None:
+            self.frontier.moved_to(self.expected if move else None)
+        return int(move), heading
+
+    def planned_path(self) -> np.ndarray:
+        if self.leg_goal is not None:
+            return self.frontier.planned_path()
+        if self.plan is None or self.k > len(self.plan.positions):
+            return np.zeros((0, 2))
+        return np.asarray(self.plan.positions[self.k - 1:], dtype=np.float64).reshape(-1, 2)
+
+    def _frontier_move(self, pose, here: np.ndarray, allowed: np.ndarray, keep_goal: bool) -> tuple[int, int] | None:
+        """The frontier policy's next move (starting a leg, or continuing the one towards
+        ``leg_goal`` when ``keep_goal``), or ``None`` when it has no move to give: no reachable
+        frontier, the leg's goal reached or given up, or a move the bump sensor refuses."""
+        move, heading = self.frontier.choose(pose)
+        goal = self.frontier.goal
+        if move == 0 or not allowed[move] or (keep_goal and goal != self.leg_goal):
+            self.leg_goal = None
+            self.frontier.moved_to(None)
+            if move and not allowed[move]:
+                self.known.blocked.append((here.copy(), here + MOVES[move] * self.step))
+                self.frontier.refuse(here, here + MOVES[move] * self.step)
+            return None
+        self.leg_goal = goal
+        self.plan = None
+        self.stats["fallback_moves"] += 1
+        self.expected = here + MOVES[move] * self.step
+        return int(move), int(heading)
+
+    # -- one decision -------------------------------------------------------------------------
+    def _inputs(self, pose) -> np.ndarray:
+        """The encoder input ``(K+1, S, S)``."""
+        known = self.known
+        raw = known.voxels is not None
+        points = known.voxels.points() if raw else self.context.reconstruction.points
+        return encode_state(points, np.array(known.trajectory), pose.y, self.agent.camera_height, self.cfg, raw=raw)
+
+    def predict(self, pose) -> tuple[np.ndarray, np.ndarray]:
+        """``(value (N_c, V, V), obstacle probability (O, O))`` for the current observations."""
+        x = torch.from_numpy(self._inputs(pose)[None]).to(self.device)
+        v, o = self.model.predict(x)
+        self.last_value, self.last_obstacle = v[0].float().cpu().numpy(), o[0].float().cpu().numpy()
+        return self.last_value, self.last_obstacle
+
+    def _decide(self, pose, allowed: np.ndarray):
+        n, known = self.nbp, self.known
+        here = np.array([pose.x, pose.z])
+        value, prob = self.predict(pose)
+        if self.truth is not None:
+            value = self.truth.value_map(here, self.cfg)
+        lat = window_lattice(here, self.step, self.cfg.extent)
+        graph = planning_graph(n.traversability, known, lat, pose, here, prob, allowed, self.threshold,
+                               n.remember_allowed, self.context.scene)
+        self.timings["decisions"] += 1
+        exclude = None
+        if n.avoid_visited:
+            exclude = np.fromiter((known.key(p) in known.visited for p in lat.xz), dtype=bool, count=len(lat.xz))
+        penalty = None
+        if self.penalty > 0:  # before gathering the observed points, which costs
+            penalty = observed_penalty_map(known.observed_points(), here, self.cfg.extent, self.cfg.value_size,
+                                           self.penalty)
+        plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, penalty, exclude,
+                           rate_offset=n.rate_offset if n.goal == "rate" else None)
+        if n.headings == "uniform":  # the path's headings, not the goal's
+            for i in range(1, len(plan.headings) - 1):
+                if self.rng.random() < 1.0:  # kept: the episodes' random stream is that of a share of 1
+                    plan.headings[i] = self.rng.integers(self.cfg.n_headings)
+        st = self.stats
+        st["decisions"] += 1
+        st["no_path"] += int(plan.reachable == 0)
+        st["path_moves"] += int(plan.reachable > 0) * (len(plan.positions) - 1)
+        st["visited_goal"] += int(plan.reachable > 0 and known.key(plan.positions[-1]) in known.visited)
+        return plan
+
+
+class _TrueValues:
+    """The ``truth`` value part: the scene's true value map in the model's window, from view sets
+    of the episode's lattice and the coverage the agent's own frames made (on the views' subsample)."""
+
+    def __init__(self, context: EpisodeContext, stride: int):
+        from nbp.mapping.coverage import CoverageTracker
+        from nbp.policies.oracle import scene_views
+
+        scene, sim = context.scene, context.config
+        self.scene, self.step = scene, sim.agent.move_step
+        self.views = scene_views(scene, sim, np.array([context.start.x, context.start.z]), stride, 50_000)
+        self.tracker = CoverageTracker(scene.gt_points[self.views.gt_ids], sim.coverage.epsilon, parallel=False)
+        self.covered = np.zeros(self.views.n_points, dtype=bool)
+
+    def observe(self, obs: dict) -> None:
+        for f in obs["frames"]:
+            self.covered[self.tracker.update(f.points)] = True
+
+    def value_map(self, here: np.ndarray, cfg) -> np.ndarray:
+        """``(N_c, V, V)`` float32 label units; 0 where no point is truly reachable."""
+        from nbp.model.planning import freespace_graph
+        from nbp.oracle.value import path_gains, value_window
+        from nbp.oracle.views import pack_ids
+
+        lat = window_lattice(here, self.step, cfg.extent)
+        covered = pack_ids(np.flatnonzero(self.covered), self.views.n_points)
+        flat, val = value_window(path_gains(self.views, lat, freespace_graph(lat, self.scene.free), covered),
+                                 cfg.extent, cfg.value_size, cfg.value_scale)
+        value = np.zeros(cfg.n_headings * cfg.value_size ** 2, dtype=np.float32)
+        value[flat] = val
+        return value.reshape(cfg.n_headings, cfg.value_size, cfg.value_size)
+
+
+def named_policy(name: str, doc: str) -> type:
+    """The class of the built-in NBP policy ``name``: :class:`NBPPolicy` with the parts of
+    :data:`POLICY_CONFIGS` ``[name]`` (its ``oracle`` flag follows from them)."""
+    config = POLICY_CONFIGS[name]
+    cls_name = "NBP" + "".join(w.capitalize() for w in name.split("-")[1:]) + "Policy"
+    return type(cls_name, (NBPPolicy,), {"name": name, "config": config, "oracle": config.oracle,
+                                         "__doc__": doc, "__module__": __name__, "__qualname__": cls_name})
+
+
+NBPRatePolicy = named_policy("nbp-rate", "NBP ranking goals by predicted gain per move (goal=rate; our addition).")
+NBPRateRandomHeadingsPolicy = named_policy(
+    "nbp-rate-random-headings", "nbp-rate with uniform headings along its paths (headings=uniform; our addition).")
+NBPFrontierPolicy = named_policy("nbp-frontier", "NBP with FBE's nearest frontier when the best goal is worth less "
+                                 "than 0.10 coverage (fallback=frontier; our addition).")
+NBPOracleObstaclesPolicy = named_policy("nbp-oracle-obstacles", "NBP planning on the true free space (an oracle).")
+NBPOracleNoFalseFreePolicy = named_policy("nbp-oracle-no-false-free", "NBP's map minus the cells it wrongly calls "
+                                          "clear: what its false free cells cost (a diagnostic oracle).")
+NBPOracleNoMissedFreePolicy = named_policy("nbp-oracle-no-missed-free", "NBP's map plus the truly free cells it calls "
+                                           "blocked: what its missed free cells cost (a diagnostic oracle).")
+NBPOracleValuePolicy = named_policy("nbp-oracle-value", "NBP with the scene's true value map in place of the "
+                                    "model's, its own traversability: what the value head costs (an oracle).")
+
+__all__ = ["NBPConfig", "NBPPolicy", "POLICY_CONFIGS", "named_policy", "true_free_window", "window_frame",
+           "node_values"]
