@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from nbp.cli import main
-from nbp.eval.table2 import PAPER, reproduce
+from nbp.eval.table2 import PAPER, reproduce, write_docs
 from nbp.model import checkpoint as ckpt_module
 from nbp.model.checkpoint import shipped_checkpoint
 from nbp.scenes.builtin import rooms_mesh
@@ -37,6 +37,11 @@ def test_reproduce_two_levels_then_resume(tmp_path):
     fbe = next(r for r in rows if r["level"] == "normal" and r["policy"] == "fbe")
     assert fbe["paper_final"] == PAPER["fbe"]["normal"]["test"][0] and fbe["ratio_to_fbe"] == pytest.approx(1.0)
     assert all(0.0 <= r["final_mean"] <= 1.0 for r in rows)
+    doc = write_docs(out, tmp_path / "docs" / "results.md", ("simple", "normal"), "How the runs were made.")
+    text = doc.read_text()
+    assert text.startswith("# Results") and "How the runs were made." in text and "## normal, test split" in text
+    assert "![simple test](figures/table2-simple-test.png)" in text
+    assert (tmp_path / "docs" / "figures" / "table2-normal-test.png").is_file()
     # killed after part of the work: the finished episodes stay, only the missing one runs again
     episodes = sorted((out / "normal-test" / "episodes").rglob("*.json"))
     kept = {p: p.stat().st_mtime_ns for p in episodes[1:]}
