@@ -160,3 +160,151 @@ def test_a_centred_mesh_too_large_is_told_about_its_size_not_its_place():
     far.apply_translation([1e6, 0, 0])  # small, but far from the origin: moving it is the remedy
     with pytest.raises(NbpError, match="near the origin"):
         check_size(far, coverage, "far")
+
+
+# -- 2. training on a full disk -------------------------------------------------------------------
+def test_train_on_a_full_disk_is_one_line_leaves_no_temporary_and_resumes(tmp_path, small_disk, capsys):
+    scene = _write_small_scene(tmp_path / "scenes" / "small")
+    # a tiny run writes about 110 KB before its first training state (240 KB): that save meets the full disk
+    disk = small_disk(tmp_path / "disk", size="256k")
+    run = disk / "run"
+    base = ["train", "--scenes", str(scene), "--preset", "tiny", "--sim-preset", "tiny", "--no-progress",
+            "--iterations", "1", "--out", str(run)]
+    assert main(base) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "No space left on device" in line and str(run) in line, line
+    assert not _temporaries(run)
+    subprocess.run(["mount", "-o", "remount,size=8m", str(disk)], check=True)
+    assert main(base + ["--resume"]) == 0
+    assert (run / "final.pt").exists() and not _temporaries(run)
+
+
+# -- 3. a results folder whose records are gone or damaged ----------------------------------------
+def test_evaluate_fails_closed_without_config_json_or_with_a_damaged_policies_json(small_scene_dir, tmp_path, capsys):
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "1",
+            "--workers", "1", "--preset", "tiny", "--no-progress"]
+    out = tmp_path / "res"
+    assert main(base + ["--out", str(out), "--steps", "3"]) == 0
+    (out / "config.json").unlink()
+    assert main(base + ["--out", str(out), "--steps", "4"]) == 2
+    assert "holds episodes but no config.json" in _one_error_line(capsys.readouterr().err)
+    assert json.loads(next((out / "episodes").rglob("*.json")).read_text())["steps"] == 3  # kept, not mixed
+    assert not (out / "config.json").exists()
+    other = tmp_path / "res2"
+    assert main(base + ["--out", str(other), "--steps", "3"]) == 0
+    (other / "policies.json").write_text("{damaged")
+    assert main(base + ["--out", str(other), "--steps", "3"]) == 2
+    assert "policies.json is damaged" in _one_error_line(capsys.readouterr().err)
+
+
+# -- 4. Infinity is no setting ---------------------------------------------------------------------
+@pytest.mark.parametrize("key", ["agent.move_step", "agent.camera_height", "agent.body_radius", "agent.body_above",
+                                 "agent.grid_cell", "coverage.gt_spacing", "camera.max_range"])
+def test_infinite_settings_are_refused_in_one_line(small_scene_dir, tmp_path, capsys, key):
+    args = ["explore", "--scene", str(small_scene_dir), "--policy", "random", "--out", str(tmp_path / "x")] + TINY
+    for value in ("Infinity", "-Infinity", "NaN"):
+        assert main(args + ["--set", f"{key}={value}"]) == 2
+        assert f"{key} must be a finite number" in _one_error_line(capsys.readouterr().err)
+    assert not (tmp_path / "x").exists()
+
+
+# -- 5. absurd start counts -----------------------------------------------------------------------
+def test_an_absurd_number_of_start_poses_is_refused_before_any_work(small_scene_dir, tmp_path, capsys):
+    out = tmp_path / "res"
+    assert main(["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories",
+                 "1000000000000", "--out", str(out), "--workers", "1"] + TINY) == 2
+    assert "at most 10000" in _one_error_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
+# -- 7. a broken scene among good ones -------------------------------------------------------------
+def test_a_broken_scene_is_refused_before_the_run_skipped_on_request_and_the_good_ones_get_tables(tmp_path, capsys):
+    root = tmp_path / "scenes"
+    _write_small_scene(root / "good")
+    (root / "bad").mkdir()
+    (root / "bad" / "mesh.obj").write_text("not a mesh\n")
+    out = tmp_path / "res"
+
+    def evaluate(out):
+        return ["evaluate", "--scenes", str(root), "--policies", "random", "--trajectories", "1", "--out", str(out),
+                "--workers", "1"] + TINY
+
+    base = evaluate(out)
+    assert main(base) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "1 of the 2 scene(s) cannot be loaded" in line and "--skip-broken" in line and "bad" in line
+    assert not (out / "episodes").exists()
+    with pytest.warns(NbpWarning, match="scene left out: mesh .*bad.* has no triangles"):
+        assert main(base + ["--skip-broken"]) == 0
+    assert [r["scene"] for r in json.loads((out / "episodes.json").read_text())] == ["good"]
+    # a scene that loads but has no room for the agent fails its episodes in the workers: the others get tables
+    (root / "bad" / "mesh.obj").unlink()
+    trimesh.creation.box(extents=[12.0, 0.2, 12.0]).export(root / "bad" / "mesh.obj")  # a floor, no walls
+    out2 = tmp_path / "res2"
+    assert main(evaluate(out2)) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "episode(s) failed" in line and "the tables hold the 1 finished episode(s)" in line
+    assert [r["scene"] for r in json.loads((out2 / "episodes.json").read_text())] == ["good"]
+    assert (out2 / "summary.md").exists()
+
+
+# -- 10. the small ones -----------------------------------------------------------------------------
+def test_a_checkpoint_with_a_pickled_payload_is_refused_in_plain_text_and_never_run(small_scene_dir, tmp_path, capsys):
+    import torch
+
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    torch.save({"format": "nbp-checkpoint", "version": 1, "x": Payload()}, tmp_path / "evil.pt")
+    assert not marker.exists()  # saving does not run it; loading must not either
+    assert main(["explore", "--scene", str(small_scene_dir), "--policy", "nbp", "--checkpoint",
+                 str(tmp_path / "evil.pt"), "--out", str(tmp_path / "x")] + TINY) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "evil.pt" in line and "\x1b" not in line and "never unpickled" in line, repr(line)
+    assert not marker.exists()
+
+
+def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temporary(small_scene_dir, tmp_path, small_disk, capsys):
+    from nbp.io import atomic_write_bytes
+
+    disk = small_disk(tmp_path / "disk")
+    filler = _fill(disk)
+    with pytest.raises(NbpError, match=f"cannot write {disk / 'a.bin'}: No space left on device"):
+        atomic_write_bytes(disk / "a.bin", b"x" * 100_000)
+    assert not _temporaries(disk)
+    out = disk / "run"
+    assert main(["explore", "--scene", str(small_scene_dir), "--policy", "random", "--out", str(out)] + TINY) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "No space left on device" in line and str(out) in line, line
+    assert not _temporaries(disk)
+    # a map being generated: its hidden temporary folder goes too
+    assert main(["dataset", "generate", "--level", "simple", "--count", "1", "--out", str(disk / "ds"),
+                 "--workers", "1", "--no-progress"]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "No space left on device" in line and "simple_000000" in line, line
+    assert not [p for p in disk.rglob("*") if ".tmp" in p.name]
+    filler.unlink()
+
+
+def test_progress_in_a_log_is_a_line_now_and_then(small_scene_dir, tmp_path, capsys):
+    import io
+
+    from nbp.progress import progress_bar
+
+    log = io.StringIO()  # not a terminal
+    bar = progress_bar(total=1000, desc="steps", file=log)
+    for _ in range(1000):
+        bar.update(1)
+        bar.set_postfix(coverage="0.5")
+    bar.close()
+    lines = log.getvalue().splitlines()
+    assert "\r" not in log.getvalue() and len(lines) == 2, lines  # the start and the end
+    assert "1000/1000" in lines[-1]
+    # an episode's bar written into a log (pytest's captured stderr is no terminal)
+    assert main(["explore", "--scene", str(small_scene_dir), "--policy", "random", "--out", str(tmp_path / "x"),
+                 "--preset", "tiny", "--steps", "40"]) == 0
+    err = capsys.readouterr().err
+    assert "\r" not in err and len(err.splitlines()) <= 3, err

@@ -425,6 +425,22 @@ def test_lump_past_end_fails_only_that_map(tmp_path):
     assert "SIDEDEFS" in res[1].message and "past the end" in res[1].message
 
 
+def test_a_negative_lump_size_is_told_as_negative(tmp_path):
+    # The directory's fields are signed 32-bit: -5 is shown as -5, not as 4294967291.
+    p = _two_map_wad(tmp_path)
+    data = bytearray(p.read_bytes())
+    struct.pack_into("<i", data, _lump_entry(data, 1, "SIDEDEFS") + 4, -5)
+    p.write_bytes(bytes(data))
+    res = import_wad(p, tmp_path / "out", analyse_free_space=False)
+    assert [r.ok for r in res] == [True, False]
+    assert "SIDEDEFS" in res[1].message and "-5 bytes" in res[1].message
+    assert "4294967291" not in res[1].message
+    bad = bytearray(data)
+    struct.pack_into("<i", bad, 4, -5)  # the header's lump count
+    with pytest.raises(NbpError, match="claims -5 lumps"):
+        parse_wad_bytes(bytes(bad))
+
+
 def test_missing_lump(tmp_path):
     p = _two_map_wad(tmp_path)
     data = bytearray(p.read_bytes())

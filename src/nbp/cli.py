@@ -60,7 +60,7 @@ def _policy_kwargs(args, policies: list[str]) -> dict:
         key, raw = item.split("=", 1)
         try:
             options[key.strip()] = json.loads(raw)
-        except json.JSONDecodeError:
+        except ValueError:  # not JSON (a plain string), or an integer of more digits than Python reads
             options[key.strip()] = raw
     learned = _learned(policies)
     if (options or getattr(args, "checkpoint", None)) and not learned:
@@ -249,7 +249,10 @@ def _same_setting(key: str, old, new) -> bool:
 
 
 def cmd_evaluate(args) -> int:
-    from nbp.eval.benchmark import check_fingerprints, check_run, discover_scenes, evaluate
+    import warnings
+
+    from nbp.errors import NbpWarning
+    from nbp.eval.benchmark import EpisodesFailed, check_fingerprints, check_run, check_scenes, discover_scenes, evaluate
     from nbp.eval.report import write_reports
     from nbp.io import folder_lock, output_folder, read_json_object, setting_changes, write_json
     from nbp.provenance import code_record
@@ -267,6 +270,15 @@ def cmd_evaluate(args) -> int:
     root = Path(args.scenes)
     scenes = discover_scenes(root, args.split)
     sim = _sim_config(args)
+    broken = check_scenes(scenes, sim, args.up, args.scale)  # before any worker starts
+    if broken and not args.skip_broken:
+        raise NbpError(f"{len(broken)} of the {len(scenes)} scene(s) cannot be loaded (--skip-broken leaves them "
+                       f"out); first: {broken[0][1]}")
+    for path, error in broken:
+        warnings.warn(f"scene left out: {error}", NbpWarning)
+    scenes = [p for p in scenes if p not in {b for b, _ in broken}]
+    if not scenes:
+        raise NbpError(f"none of the scenes under {root} can be loaded")
     metas = [read_meta(find_mesh(p)) for p in scenes]
     sim = _level_budget(sim, args, {m.get("level") for m in metas})
     _load_policy_modules(args.policy_module)
@@ -291,6 +303,9 @@ def cmd_evaluate(args) -> int:
         run_config["nbp"] = code_record()  # of this run; each episode file records its own
         previous = out / "config.json"
         # A folder whose runs all failed before finishing an episode holds nothing to protect.
+        if not previous.exists() and any((out / "episodes").rglob("*.json")):  # fail closed, not open
+            raise NbpError(f"{out} holds episodes but no config.json: the settings that made them are unknown; "
+                           f"choose another --out (or remove {out / 'episodes'} to start it again)")
         if previous.exists() and any((out / "episodes").rglob("*.json")):
             # Adding policies or start poses to a results folder is fine (start k and its episode seed do not
             # depend on how many are asked for); changing anything that shapes the episodes is not.
@@ -305,10 +320,10 @@ def cmd_evaluate(args) -> int:
             # A learned policy's checkpoint is checked by content (policies.json); a folder written
             # before that file existed has only the checkpoint's path to go by.
             learned = _learned(policies)
-            if (not (out / "policies.json").exists() and learned and old.get("checkpoint") not in (None, args.checkpoint)
+            if (not (out / "policies.json").exists() and learned and args.checkpoint not in (None, old.get("checkpoint"))
                     and any(p in old.get("policies", []) for p in learned)):
-                raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint {old['checkpoint']}; "
-                               "choose another --out")
+                raise NbpError(f"{out} holds {', '.join(learned)} results of checkpoint "
+                               f"{old.get('checkpoint') or 'shipped'}; choose another --out")
             # The tables cover every policy of the folder with finished episodes (one whose first run was
             # stopped before any finished is forgotten): the earlier ones are evaluated again (their
             # finished episodes are kept), with the folder's checkpoint unless another is given, and
@@ -339,8 +354,14 @@ def cmd_evaluate(args) -> int:
         if args.seed != 0 and recorded >= trajectories:
             print(f"note: every scene records at least {recorded} start poses, so all {trajectories} are recorded "
                   f"ones: --seed {args.seed} does not change them (it draws only starts beyond them)")
-        results = evaluate(scenes, root, policies, trajectories, args.seed, out, sim, workers=args.workers,
-                           policy_kwargs=kwargs, progress=not args.no_progress, up=args.up, scale=args.scale)
+        failed = None
+        try:
+            results = evaluate(scenes, root, policies, trajectories, args.seed, out, sim, workers=args.workers,
+                               policy_kwargs=kwargs, progress=not args.no_progress, up=args.up, scale=args.scale)
+        except EpisodesFailed as exc:  # the episodes that finished still get their tables
+            failed, results = exc, exc.results
+            if not results:
+                raise
         table = write_reports(out, results, policies, sim.coverage.epsilon, sim.max_steps, reference=args.reference,
                               oracles=[p for p in policies if is_oracle(p)])
         curves = {p: [padded_curve(r["coverage_curve"], sim.max_steps) for r in results if r["policy"] == p]
@@ -350,6 +371,8 @@ def cmd_evaluate(args) -> int:
                       f"{trajectories} start(s), {sim.max_steps} steps, epsilon {sim.coverage.epsilon:g} m")
         print(table)
         print(f"results in {out}/ (summary.md/csv/json, episodes.csv/json, coverage.png/pdf)")
+        if failed:
+            raise NbpError(f"{failed}; the tables hold the {len(results)} finished episode(s)")
     return 0
 
 
@@ -435,6 +458,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="policy the others are paired against [default: fbe if evaluated, else the first]")
     p.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
+    p.add_argument("--skip-broken", action="store_true", help="leave out, with a warning each, the scenes that "
+                   "cannot be loaded (bad meta.json, unreadable mesh) [default: refuse the run]")
     _add_policy_module_option(p)
     _add_mesh_options(p)
     _add_sim_options(p)
@@ -530,6 +555,18 @@ def _import_trimesh_uninterrupted() -> None:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
 
 
+def _os_error(exc: OSError, out) -> str:
+    """``exc`` in one line that names the file, or for a full disk (the OS names none) the output folder."""
+    import errno
+
+    reason = exc.strerror or str(exc)
+    if exc.filename:
+        return f"{exc.filename}: {reason}"
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT) and out:
+        return f"cannot write into {out}: {reason}"
+    return reason
+
+
 def _run(args) -> int:
     from nbp.io import remove_empty_created
 
@@ -542,7 +579,7 @@ def _run(args) -> int:
         return 2
     except OSError as exc:  # a disk or permission problem met during the work: one line, not a traceback
         remove_empty_created()
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_os_error(exc, getattr(args, 'out', None))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         remove_empty_created()

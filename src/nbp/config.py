@@ -8,11 +8,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from typing import Any
 
 from nbp.errors import NbpError
+
+
+#: Limits of settings beyond which the simulator's arrays would not fit in memory or an episode
+#: would not end in a day: a mistyped value is refused in one line, not met as an exception later.
+MAX_IMAGE_SIDE = 8192
+MAX_IMAGE_PIXELS = 4096 * 4096
+MAX_HEADINGS = 360
+MAX_INTERP_FRAMES = 100
+MAX_STEPS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -30,11 +40,14 @@ class CameraConfig:
             raise NbpError("camera: set exactly one of vfov_deg and hfov_deg")
         if self.width <= 0 or self.height <= 0:
             raise NbpError(f"camera: image size must be positive, got {self.width}x{self.height}")
+        if max(self.width, self.height) > MAX_IMAGE_SIDE or self.width * self.height > MAX_IMAGE_PIXELS:
+            raise NbpError(f"camera: an image of {self.width}x{self.height} is too large (at most {MAX_IMAGE_SIDE} "
+                           f"pixels a side and {MAX_IMAGE_PIXELS} in all)")
         fov = self.vfov_deg if self.vfov_deg is not None else self.hfov_deg
         if not 1.0 <= fov < 179.0:
             raise NbpError(f"camera: field of view must be in [1, 179) degrees, got {fov}")
-        if not self.max_range > 0:
-            raise NbpError(f"camera: max_range must be positive, got {self.max_range}")
+        if not 0 < self.max_range < math.inf:
+            raise NbpError(f"camera: max_range must be positive and finite, got {self.max_range}")
 
 
 @dataclass(frozen=True)
@@ -58,13 +71,17 @@ class AgentConfig:
 
     def __post_init__(self):
         for name in ("camera_height", "move_step", "body_radius", "grid_cell"):
-            if not getattr(self, name) > 0:  # also refuses NaN
-                raise NbpError(f"agent: {name} must be positive, got {getattr(self, name)}")
+            if not 0 < getattr(self, name) < math.inf:  # also refuses NaN
+                raise NbpError(f"agent: {name} must be positive and finite, got {getattr(self, name)}")
         for name in ("body_below", "body_above"):
-            if not getattr(self, name) >= 0:
-                raise NbpError(f"agent: {name} must be >= 0, got {getattr(self, name)}")
-        if self.n_headings < 1 or self.interp_frames < 0:
-            raise NbpError("agent: n_headings must be >= 1 and interp_frames >= 0")
+            if not 0 <= getattr(self, name) < math.inf:
+                raise NbpError(f"agent: {name} must be a finite number >= 0, got {getattr(self, name)}")
+        if not 1 <= self.n_headings <= MAX_HEADINGS or not 0 <= self.interp_frames <= MAX_INTERP_FRAMES:
+            raise NbpError(f"agent: n_headings must be in [1, {MAX_HEADINGS}] and interp_frames in "
+                           f"[0, {MAX_INTERP_FRAMES}], got {self.n_headings} and {self.interp_frames}")
+        if not self.move_step >= self.grid_cell:
+            raise NbpError(f"agent: move_step ({self.move_step} m) must be at least grid_cell ({self.grid_cell} m): "
+                           "the free-space grid cannot tell a shorter move from standing still")
         if not self.body_below < self.camera_height:
             raise NbpError(f"agent: body_below ({self.body_below} m under the camera) must be less than "
                            f"camera_height ({self.camera_height} m): the body would reach below the floor")
@@ -84,10 +101,13 @@ class CoverageConfig:
     completeness: bool = False  # also report the MP3D pair Comp.(%) / Comp.(cm) per episode (costs a k-d tree query)
 
     def __post_init__(self):
-        if not (self.epsilon > 0 and self.gt_spacing > 0 and self.recon_voxel > 0):  # also refuses NaN
-            raise NbpError("coverage: epsilon, gt_spacing and recon_voxel must be positive")
-        if self.pixel_stride < 1:
-            raise NbpError("coverage: pixel_stride must be >= 1")
+        if not all(0 < v < math.inf for v in (self.epsilon, self.gt_spacing, self.recon_voxel)):  # also refuses NaN
+            raise NbpError("coverage: epsilon, gt_spacing and recon_voxel must be positive and finite, got "
+                           f"{self.epsilon}, {self.gt_spacing} and {self.recon_voxel}")
+        if not 1 <= self.pixel_stride <= MAX_IMAGE_SIDE:
+            raise NbpError(f"coverage: pixel_stride must be in [1, {MAX_IMAGE_SIDE}], got {self.pixel_stride}")
+        if self.gt_seed < 0:
+            raise NbpError(f"coverage: gt_seed must be >= 0, got {self.gt_seed}")
         if self.gt_max_points is not None and self.gt_max_points < 1:
             raise NbpError(f"coverage: gt_max_points must be >= 1 or null, got {self.gt_max_points}")
 
@@ -105,8 +125,8 @@ class SimConfig:
     face_ids: bool = False  # also give each frame the (H, W) int32 ids of the triangles hit
 
     def __post_init__(self):
-        if self.max_steps <= 0:
-            raise NbpError(f"max_steps must be positive, got {self.max_steps}")
+        if not 0 < self.max_steps <= MAX_STEPS:
+            raise NbpError(f"max_steps must be in [1, {MAX_STEPS}], got {self.max_steps}")
         if self.backend not in ("auto", "mitsuba", "embree"):
             raise NbpError(f"unknown ray-casting backend {self.backend!r} (auto, mitsuba, embree)")
 
@@ -203,7 +223,7 @@ def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
             raise NbpError(_unknown_setting(key, d))
         try:
             value = json.loads(raw)
-        except json.JSONDecodeError:
+        except ValueError:  # not JSON (a plain string), or an integer of more digits than Python reads
             value = raw
         sections = {"camera": CameraConfig, "agent": AgentConfig, "coverage": CoverageConfig}
         section = sections.get(parts[0], SimConfig) if len(parts) > 1 else SimConfig
@@ -235,18 +255,26 @@ def typed_field(cls, name: str, value, key: str):
         return None
     null = " or null" if optional else ""
     is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    got = repr(value) if len(repr(value)) <= 40 else repr(value)[:37] + "..."
     if bool in kinds:
         if isinstance(value, bool):
             return value
-        raise NbpError(f"{key} must be true or false, got {value!r}")
+        raise NbpError(f"{key} must be true or false, got {got}")
     if int in kinds:
-        if is_number and float(value).is_integer():
+        whole = isinstance(value, int) and is_number or isinstance(value, float) and value.is_integer()  # not inf, NaN
+        if whole and abs(value) < 2**63:  # beyond, no array or seed takes it
             return int(value)
-        raise NbpError(f"{key} must be an integer{null}, got {value!r}")
+        raise NbpError(f"{key} must be an integer{' of at most 64 bits' if whole else ''}{null}, got {got}")
     if float in kinds:
-        if is_number:
-            return float(value)
-        raise NbpError(f"{key} must be a number{null}, got {value!r}")
+        if not is_number:
+            raise NbpError(f"{key} must be a number{null}, got {got}")
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond any float
+            number = math.inf
+        if not math.isfinite(number):  # Infinity and NaN are JSON to Python, never a length or an angle
+            raise NbpError(f"{key} must be a finite number{null}, got {got}")
+        return number
     if str in kinds and not isinstance(value, str):
-        raise NbpError(f"{key} must be a string, got {value!r}")
+        raise NbpError(f"{key} must be a string, got {got}")
     return value

@@ -28,11 +28,11 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from tqdm import tqdm
 
 from nbp.config import SimConfig
 from nbp.errors import NbpError, NbpWarning
 from nbp.io import atomic_write_text
+from nbp.progress import progress_bar
 from nbp.provenance import source_tag
 from nbp.scenes.mesh import MESH_SUFFIXES
 from nbp.scenes.scene import find_mesh
@@ -226,28 +226,37 @@ def _file_sha256(path: str, mtime_ns: int, size: int) -> str:
     return h.hexdigest()
 
 
-def _stored_fingerprints(out: Path) -> dict:
+def _stored_fingerprints(out: Path) -> dict | None:
+    """The fingerprints of ``out``'s policies.json (``{}`` without one); ``None`` when the file is
+    damaged: then what made the folder's episodes is unknown."""
     path = out / "policies.json"
+    if not path.exists():
+        return {}
     try:
-        stored = json.loads(path.read_text()) if path.exists() else {}
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        stored = {}
-    return stored if isinstance(stored, dict) else {}
+        stored = json.loads(path.read_text())
+    except (OSError, ValueError):  # ValueError: bad JSON or bad UTF-8
+        return None
+    return stored if isinstance(stored, dict) and all(isinstance(v, dict) for v in stored.values()) else None
 
 
 def changed_policies(out: Path, policies: list[str], policy_kwargs: dict,
                      fingerprints: dict | None = None) -> list[str]:
     """The policies among ``policies`` that have episodes in ``out`` made with other options or
-    another checkpoint (by content) than ``policy_kwargs`` give: reusing those would mix runs."""
+    another checkpoint (by content) than ``policy_kwargs`` give, or of unknown origin (a damaged
+    policies.json): reusing those would mix runs."""
     stored = _stored_fingerprints(out)
     fingerprints = fingerprints or {n: policy_fingerprint(n, policy_kwargs.get(n, {})) for n in policies}
-    return [n for n in policies if stored.get(n) not in (None, fingerprints[n])
+    return [n for n in policies if (stored is None or stored.get(n) not in (None, fingerprints[n]))
             and any(out.glob(f"episodes/*/{n}__*.json"))]
 
 
 def check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, fingerprints: dict | None = None) -> None:
     """Refuse (``NbpError``) a run whose policies' episodes in ``out`` were made otherwise."""
     changed = changed_policies(out, policies, policy_kwargs, fingerprints)
+    if changed and _stored_fingerprints(out) is None:
+        raise NbpError(f"{out / 'policies.json'} is damaged: what made the folder's {', '.join(changed)} episodes "
+                       "(options, checkpoint) is unknown; choose another --out (or delete the file if they were made as this run "
+                       "makes them)")
     if changed:
         raise NbpError(f"{out} holds {', '.join(changed)} episodes made with other options, another checkpoint or "
                        "another version of the policy's file; choose another --out")
@@ -260,7 +269,7 @@ def _check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, on_
     for name in changed_policies(out, policies, policy_kwargs, fingerprints):
         for f in out.glob(f"episodes/*/{name}__*.json"):
             f.unlink()
-    stored = _stored_fingerprints(out)
+    stored = _stored_fingerprints(out) or {}  # a damaged one: its policies' episodes were removed above
     stored.update(fingerprints)
     atomic_write_text(out / "policies.json", json.dumps(stored, indent=1))
 
@@ -301,6 +310,42 @@ def valid_episode(d) -> bool:
             and isinstance(start, dict) and all(number(start.get(k)) for k in ("x", "z", "heading")))
 
 
+#: Start poses a scene at most (:func:`check_run`): days of episodes a scene, far more than a map has
+#: distinct starts on its lattice.
+MAX_TRAJECTORIES = 10_000
+
+
+class EpisodesFailed(NbpError):
+    """Some episodes of :func:`evaluate` failed (the message says how many, and the first);
+    ``results`` holds the episodes that finished, for the tables."""
+
+    def __init__(self, message: str, results: list[dict]):
+        super().__init__(message)
+        self.results = results
+
+
+def check_scenes(scenes: list[Path], sim: SimConfig, up: str | None = None,
+                 scale: float | None = None) -> list[tuple[Path, str]]:
+    """``(scene, error)`` for each of ``scenes`` that cannot be loaded: its meta.json, its mesh file
+    (missing, unreadable, empty, non-finite) and its size (:func:`nbp.scenes.scene.check_size`), before
+    any episode. The free space is not computed here (that is the workers' work, and cached): a scene
+    without room for the agent fails its episodes instead."""
+    from nbp.scenes.mesh import load_mesh
+    from nbp.scenes.scene import check_size, read_meta
+
+    broken = []
+    for path in scenes:
+        try:
+            mesh_path = find_mesh(Path(path))
+            meta = read_meta(mesh_path)
+            mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"),
+                             scale=float(meta.get("scale", 1.0)) if scale is None else scale)
+            check_size(mesh, sim.coverage, str(path))
+        except NbpError as exc:
+            broken.append((Path(path), str(exc)))
+    return broken
+
+
 def check_run(policies: list[str], trajectories: int, workers: int | None = None,
               policy_kwargs: dict | None = None, sim: SimConfig | None = None) -> None:
     """Refuse a benchmark that cannot run, before anything is written or any worker starts: bad
@@ -310,6 +355,9 @@ def check_run(policies: list[str], trajectories: int, workers: int | None = None
 
     if trajectories <= 0:
         raise NbpError(f"--trajectories must be positive, got {trajectories}")
+    if trajectories > MAX_TRAJECTORIES:  # the task list alone would fill the memory before any episode ran
+        raise NbpError(f"--trajectories {trajectories} is more start poses a scene than a benchmark runs (at most "
+                       f"{MAX_TRAJECTORIES})")
     if workers is not None and workers < 0:
         raise NbpError(f"--workers must be >= 0 (0: one per core), got {workers}")
     twice = sorted({p for p in policies if policies.count(p) > 1})
@@ -357,7 +405,7 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
 
     modules = tuple(dict.fromkeys(USER_POLICIES[p].spec for p in policies if p in USER_POLICIES))
     errors = []
-    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="episodes", unit="ep", disable=not progress)
+    bar = progress_bar(total=len(tasks), initial=len(tasks) - len(todo), desc="episodes", unit="ep", disable=not progress)
     if todo:
         if workers == 1:
             _init_worker(sim.to_dict(), policy_kwargs, mesh_options, modules)
@@ -380,7 +428,7 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
                 iterator.close()  # stops the workers now, also on Ctrl-C
     bar.close()
     if errors:
-        raise NbpError(f"{len(errors)} episode(s) failed; first: {errors[0]}")
+        raise EpisodesFailed(f"{len(errors)} episode(s) failed; first: {errors[0]}", results)
     other = sum(r.get("nbp_source") != source_tag() for r in results)
     if other:
         warnings.warn(f"{out}: {other} of the {len(results)} episodes were made by another version of nbp's source "

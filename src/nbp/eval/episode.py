@@ -6,12 +6,12 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
 from nbp.errors import NbpError
 from nbp.eval.metrics import coverage_auc, final_coverage
 from nbp.mapping.coverage import completeness
 from nbp.policies.base import EpisodeContext, Policy
+from nbp.progress import progress_bar
 from nbp.pose import Pose
 from nbp.sim.env import ExplorationEnv
 
@@ -58,7 +58,7 @@ def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, tra
     policy.reset(EpisodeContext(config=env.config, start=env.pose, seed=seed, reconstruction=env.reconstruction,
                                 scene=env.scene if policy.oracle else None))
     blocked = 0
-    bar = tqdm(total=env.config.max_steps, desc=f"{policy.name} {env.scene.name}", disable=not progress,
+    bar = progress_bar(total=env.config.max_steps, desc=f"{policy.name} {env.scene.name}", disable=not progress,
                unit="step", leave=False)
     truncated = False
     while not truncated:

@@ -49,6 +49,8 @@ class FreeSpace:
         """Whether the body can sweep in a straight line from ``a`` to ``b`` (world x, z)."""
         a = np.asarray(a_xz, dtype=np.float64)
         b = np.asarray(b_xz, dtype=np.float64)
+        if not self.is_free(np.stack([a, b])).all():  # first: a move far off the grid costs no samples
+            return False
         n = int(np.ceil(np.linalg.norm(b - a) / (0.5 * self.frame.cell))) + 1
         t = np.linspace(0.0, 1.0, n)[:, None]
         return bool(np.all(self.is_free(a + t * (b - a))))
@@ -89,7 +91,10 @@ def slab_obstacles(mesh: trimesh.Trimesh, y_lo: float, y_hi: float, frame: GridF
     """
     occ = np.zeros(frame.shape, dtype=bool)
     step = 0.5 * frame.cell
-    heights = np.arange(y_lo, y_hi + 1e-9, step)
+    # Sections beyond the mesh's own heights meet nothing: a slab reaching far above or below it (a
+    # body of 1e20 m) costs no more than one spanning the mesh. Kept on the grid of heights from y_lo.
+    skip = max(0.0, np.floor((mesh.bounds[0][1] - y_lo) / step))
+    heights = y_lo + step * np.arange(skip, np.floor((min(y_hi, mesh.bounds[1][1] + step) - y_lo) / step + 1e-9) + 1)
     if len(heights) == 0 or heights[-1] < y_hi - 1e-9:
         heights = np.append(heights, y_hi)
     tri = mesh.triangles  # (F, 3, 3)
@@ -150,7 +155,8 @@ def grid_frame_for(mesh: trimesh.Trimesh, cell: float, margin: float = 1.0) -> G
     nx = int(np.ceil((hi[0] + margin - x0) / cell))
     nz = int(np.ceil((hi[2] + margin - z0) / cell))
     if nx * nz > 400_000_000:
-        raise NbpError(f"free-space grid of {nz}x{nx} cells is too large; raise agent.grid_cell")
+        raise NbpError(f"free-space grid of {nz:.3g}x{nx:.3g} cells (the mesh's extent and {margin:.3g} m around it, "
+                       f"at agent.grid_cell = {cell:g} m) is too large; raise agent.grid_cell")
     return GridFrame(float(x0), float(z0), float(cell), (nz, nx))
 
 

@@ -276,7 +276,7 @@ def check_size(mesh: trimesh.Trimesh, coverage: CoverageConfig, name: str) -> No
         raise NbpError(f"scene {name}: the mesh reaches {reach:.0f} m from the origin, beyond the +-{limit:.0f} m "
                        f"the reconstruction indexes at coverage.recon_voxel = {coverage.recon_voxel} m: move it "
                        "near the origin first (e.g. trimesh's mesh.apply_translation(-mesh.bounds.mean(axis=0)))")
-    count = mesh.area / coverage.gt_spacing**2
+    count = mesh.area / coverage.gt_spacing / coverage.gt_spacing  # not spacing**2: 1e300 squared overflows
     if coverage.gt_max_points is not None:
         count = min(count, coverage.gt_max_points)
     if count > MAX_GT_POINTS:
@@ -288,7 +288,7 @@ def check_size(mesh: trimesh.Trimesh, coverage: CoverageConfig, name: str) -> No
 
 def sample_surface_points(mesh: trimesh.Trimesh, spacing: float, max_points: int | None, seed: int) -> np.ndarray:
     """Area-weighted surface samples, one per ``spacing``^2 of area: ``(N, 3)`` float32."""
-    count = max(1, int(round(mesh.area / spacing**2)))
+    count = max(1, int(round(mesh.area / spacing / spacing)))
     if max_points is not None:
         count = min(count, int(max_points))
     points, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import math
 import os
@@ -33,15 +34,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from nbp.config import SimConfig, parse_overrides
 from nbp.errors import NbpError
 from nbp.model.checkpoint import resolve_device, save_checkpoint
-from nbp.io import atomic_write_bytes, read_json_object
+from nbp.io import atomic_write_bytes, atomic_write_text, atomic_write_torch, read_json_object
 from nbp.model.config import ModelConfig, TrainConfig, replace
 from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
+from nbp.progress import progress_bar
 from nbp.train import collect
 from nbp.train.augment import N_TRANSFORMS, augment_batch, heading_permutation
 from nbp.train.labels import dense_value_target
@@ -76,9 +77,7 @@ def read_init_checkpoint(path: str | Path, mcfg: ModelConfig) -> tuple[dict, dic
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1))  # a full disk: one line naming the file, no temporary left
 
 
 def _read_json(path: Path) -> dict:
@@ -87,11 +86,14 @@ def _read_json(path: Path) -> dict:
 
 def _append_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
     new = not path.exists()
-    with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
-        if new:
-            w.writeheader()
-        w.writerows(rows)
+    try:  # a torn last row is trimmed on resume (_step_done)
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerows(rows)
+    except OSError as exc:
+        raise NbpError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _trim_csv(path: Path, keep) -> None:
@@ -102,12 +104,11 @@ def _trim_csv(path: Path, keep) -> None:
         columns, rows = reader.fieldnames, list(reader)
     kept = [r for r in rows if keep(r)]
     if len(kept) != len(rows):
-        tmp = path.with_name(f".{path.name}.tmp")
-        with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=columns)
-            w.writeheader()
-            w.writerows(kept)
-        os.replace(tmp, path)
+        text = io.StringIO(newline="")
+        w = csv.DictWriter(text, fieldnames=columns)
+        w.writeheader()
+        w.writerows(kept)
+        atomic_write_text(path, text.getvalue())
 
 
 def _step_done(row: dict, state: dict) -> bool:
@@ -336,10 +337,9 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
         # on resume; rows of a save that happened are never lost.
         _append_csv(out / "steps.csv", STEP_COLUMNS, pending_steps)
         pending_steps.clear()
-        tmp = ckpt_state.with_name(".train_state.pt.tmp")
-        torch.save({"model": model.state_dict(), "loss": loss_fn.state_dict(), "opt": opt.state_dict(),
-                    "sched": sched.state_dict(), "state": json.dumps(state)}, tmp)
-        os.replace(tmp, ckpt_state)
+        atomic_write_torch(ckpt_state, {"model": model.state_dict(), "loss": loss_fn.state_dict(),
+                                        "opt": opt.state_dict(), "sched": sched.state_dict(),
+                                        "state": json.dumps(state)})
         _write_json(state_path, state)
 
     done_now = 0
@@ -363,7 +363,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                                       "seed": int(np.random.SeedSequence([tcfg.seed, n, si, s]).generate_state(1)[0]),
                                       "iteration": n, "trajectory": s, "tcfg": tcfg.to_dict(), "sim": sim.to_dict()})
             min_step = tcfg.easy_skip_steps if easy else 0
-            bar = tqdm(total=len(tasks), desc=f"iter {n} collect", unit="traj", disable=not progress)
+            bar = progress_bar(total=len(tasks), desc=f"iter {n} collect", unit="traj", disable=not progress)
             with contextlib.closing(_run_tasks(tasks, tcfg.workers, sim)) as results:  # closed: workers stop now
                 for result in results:
                     t = result["task"]
@@ -405,7 +405,7 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
             if state["epoch"] == 0 and state["opt_step"] == 0 or "train_sums" not in state:
                 state["train_sums"] = {"loss": 0.0, "mse": 0.0, "bce": 0.0, "k": 0}
             sums = state["train_sums"]
-            bar = tqdm(total=steps_per_epoch * tcfg.epochs, initial=state["epoch"] * steps_per_epoch + state["opt_step"],
+            bar = progress_bar(total=steps_per_epoch * tcfg.epochs, initial=state["epoch"] * steps_per_epoch + state["opt_step"],
                        desc=f"iter {n} train", unit="step", disable=not progress)
             model.train()
             while state["epoch"] < tcfg.epochs:

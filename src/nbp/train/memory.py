@@ -30,6 +30,7 @@ listed in the index (a run killed while writing) is ignored and rewritten.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -38,15 +39,14 @@ from pathlib import Path
 import numpy as np
 
 from nbp.errors import NbpError
+from nbp.io import atomic_write_bytes, atomic_write_text
 
 FORMAT = "nbp-replay"
 VERSION = 1
 
 
 def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1))  # a full disk: one line naming the file, no temporary left
 
 
 def pack_samples(inputs: np.ndarray, obstacles: np.ndarray, labels: list[tuple[np.ndarray, np.ndarray]],
@@ -77,7 +77,7 @@ class ReplayMemory:
     def __init__(self, root: str | Path, sizes: dict):
         self.root = Path(root)
         (self.root / "shards").mkdir(parents=True, exist_ok=True)
-        for tmp in (self.root / "shards").glob(".*.tmp.npz"):  # a shard write killed half-way
+        for tmp in (self.root / "shards").glob(".*.tmp*"):  # a shard write killed half-way
             tmp.unlink(missing_ok=True)
         self.sizes = dict(sizes)
         path = self.root / "index.json"
@@ -111,9 +111,9 @@ class ReplayMemory:
         n = len(arrays["step"])
         arrays = dict(arrays)
         arrays["uid"] = sid * (1 << 20) + np.arange(n, dtype=np.int64)
-        tmp = self.root / "shards" / f".{name}.{os.getpid()}.tmp.npz"
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, self.root / "shards" / f"{name}.npz")
+        data = io.BytesIO()  # written whole or not at all, like the index
+        np.savez_compressed(data, **arrays)
+        atomic_write_bytes(self.root / "shards" / f"{name}.npz", data.getbuffer())
         entry = {"name": name, "id": sid, "n": n, "iteration": iteration, "scene": scene, "trajectory": trajectory,
                  "min_step": min_step, **(extra or {})}
         self.index["shards"].append(entry)

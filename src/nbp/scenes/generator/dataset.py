@@ -91,12 +91,19 @@ def write_map(job: MapJob) -> dict:
     tmp = folder.parent / f".{folder.name}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
-    tmp.mkdir()
-    (tmp / "mesh.obj").write_text(m.obj_text())
-    (tmp / "meta.json").write_text(json.dumps(m.meta, indent=1) + "\n")
-    if folder.exists():  # an incomplete earlier attempt
-        shutil.rmtree(folder)
-    os.replace(tmp, folder)
+    try:
+        tmp.mkdir()
+        (tmp / "mesh.obj").write_text(m.obj_text())
+        (tmp / "meta.json").write_text(json.dumps(m.meta, indent=1) + "\n")
+        if folder.exists():  # an incomplete earlier attempt
+            shutil.rmtree(folder)
+        os.replace(tmp, folder)
+    except OSError as exc:  # a full disk: no half-written map is left, and the error names the map
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise NbpError(f"cannot write {folder}: {exc.strerror or exc}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return {"name": folder.name, "floor_space": m.meta["floor_space"],
             "navigation_complexity": m.meta["navigation_complexity"], "triangles": m.meta["triangles"]}
 
@@ -138,9 +145,9 @@ def generate_dataset(jobs: list[MapJob], workers: int | None = None, progress: b
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo)))
     bar = None
     if progress:
-        from tqdm import tqdm
+        from nbp.progress import progress_bar
 
-        bar = tqdm(total=len(todo), desc=f"generating {jobs[0].level}", unit="map")
+        bar = progress_bar(total=len(todo), desc=f"generating {jobs[0].level}", unit="map")
     done = 0
     try:
         if workers == 1:

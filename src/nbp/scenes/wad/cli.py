@@ -34,9 +34,8 @@ def register(dataset_subparsers) -> argparse.ArgumentParser:
 
 def run_import_wad(args) -> int:
     """Handler: 0 when every selected map imported, 1 when some failed, 2 for a file-level error."""
-    from tqdm import tqdm
-
     from nbp.io import output_folder
+    from nbp.progress import progress_bar
 
     maps = [m.strip() for m in args.maps.split(",") if m.strip()] if args.maps is not None else None
     bar = None
@@ -68,7 +67,7 @@ def run_import_wad(args) -> int:
 
         wad = open_wad(args.wad)
         total = len(select_maps(wad, maps))
-        bar = tqdm(total=total, unit="map", desc="import-wad", file=sys.stderr, disable=None)
+        bar = progress_bar(total=total, unit="map", desc="import-wad", file=sys.stderr)
         results = import_wad(wad, args.out, maps=maps, units_per_metre=args.units_per_metre,
                              analyse_free_space=not args.no_analysis, grid_cell=args.grid_cell,
                              extra_textures=args.textures_from, progress=progress)

@@ -60,6 +60,9 @@ class WadFile:
     sha256: str
 
     def read(self, lump: Lump) -> bytes:
+        if lump.size < 0 or lump.offset < 0:
+            raise NbpError(f"lump {lump.name} has a negative {'size' if lump.size < 0 else 'offset'} "
+                           f"(offset {lump.offset}, {lump.size} bytes): the WAD's directory is damaged")
         if not lump.ok:
             raise NbpError(f"lump {lump.name} (offset {lump.offset}, {lump.size} bytes) lies past the end of "
                            f"the file ({len(self.data)} bytes)")
@@ -131,16 +134,17 @@ def parse_wad_bytes(data: bytes, path: Path | str = "<bytes>") -> WadFile:
     magic = data[:4]
     if magic not in (b"IWAD", b"PWAD"):
         raise NbpError(f"{path.name} is not a WAD file (starts with {magic!r}, expected IWAD or PWAD)")
-    count, dir_ofs = struct.unpack_from("<II", data, 4)
-    if count > MAX_LUMPS:
+    # signed, as Doom reads them: a damaged field shows as the negative number it is, not as 4294967291
+    count, dir_ofs = struct.unpack_from("<ii", data, 4)
+    if not 0 <= count <= MAX_LUMPS:
         raise NbpError(f"{path.name}: the header claims {count} lumps, which is not plausible")
-    if dir_ofs + 16 * count > len(data):
+    if dir_ofs < 0 or dir_ofs + 16 * count > len(data):
         raise NbpError(f"{path.name} is truncated or damaged: its lump directory ({count} entries at offset "
                        f"{dir_ofs}) runs past the end of the file ({len(data)} bytes)")
     lumps = []
     for i in range(count):
-        ofs, size, raw = struct.unpack_from("<II8s", data, dir_ofs + 16 * i)
-        lumps.append(Lump(_name(raw), ofs, size, ofs + size <= len(data)))
+        ofs, size, raw = struct.unpack_from("<ii8s", data, dir_ofs + 16 * i)
+        lumps.append(Lump(_name(raw), ofs, size, ofs >= 0 and size >= 0 and ofs + size <= len(data)))
     return WadFile(path=path, data=data, kind=magic.decode(), lumps=lumps, maps=find_maps(lumps),
                    sha256=hashlib.sha256(data).hexdigest())
 
