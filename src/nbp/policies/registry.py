@@ -15,6 +15,7 @@ from nbp.errors import NbpError
 POLICIES = {
     "random": "nbp.policies.random_walk:RandomPolicy",
     "fbe": "nbp.policies.fbe:FrontierPolicy",
+    "nbv-ig": "nbp.policies.nbv:NBVPolicy",
     "nbp": "nbp.policies.nbp:NBPPolicy",
     "nbp-frontier": "nbp.policies.nbp:NBPFrontierPolicy",
     "nbp-rate": "nbp.policies.nbp:NBPRatePolicy",
