@@ -157,14 +157,14 @@ def _integrate(state, corner, voxel, camera, ends, stride, hits):
         ex = int(math.floor((ends[k, 0] - corner[0]) / voxel))
         ey = int(math.floor((ends[k, 1] - corner[1]) / voxel))
         ez = int(math.floor((ends[k, 2] - corner[2]) / voxel))
-        inside = 0 <= ex < nx and 0 <= ey < ny and 0 <= ez < nz
-        end = (ey * nz + ez) * nx + ex if inside else -1
+        inside = hits and 0 <= ex < nx and 0 <= ey < ny and 0 <= ez < nz
+        end = (ey * nz + ez) * nx + ex if inside else -1  # the voxel to occupy; a ray without a return has none
         n = _traverse(state, p, d, 1.0, False, out)
         for i in range(n):
             j = out[i]
             if j != end and flat[j] == 0:
                 flat[j] = 1
-        if hits and inside:
+        if inside:
             flat[end] = 2
 
 
