@@ -308,3 +308,65 @@ def test_progress_in_a_log_is_a_line_now_and_then(small_scene_dir, tmp_path, cap
                  "--preset", "tiny", "--steps", "40"]) == 0
     err = capsys.readouterr().err
     assert "\r" not in err and len(err.splitlines()) <= 3, err
+
+
+# -- every --set key, any value: a result or one error line ----------------------------------------
+def _setting_keys() -> list[str]:
+    d = sim_preset("tiny").to_dict()
+    return [f"{k}.{sub}" if isinstance(v, dict) else k for k, v in d.items()
+            for sub in (v if isinstance(v, dict) else [None])]
+
+
+#: Values tried with every key besides the drawn ones: JSON's infinities and NaN, empty and non-numbers,
+#: numbers beyond any float or 64-bit integer, signs, zero, the extremes of floats.
+_SPECIAL = ["Infinity", "-Infinity", "NaN", "", "null", "true", "abc", "[1]", "{}", "1e400", "9" * 25, "-1", "0",
+            "-0.0", "1e300", "1e-300"]
+
+
+def _values():
+    from hypothesis import strategies as st
+
+    return st.one_of(
+        st.sampled_from(_SPECIAL),
+        st.floats(allow_nan=True, allow_infinity=True).map(json.dumps),  # JSON's Infinity / NaN too
+        st.floats(min_value=0.01, max_value=100.0).map(json.dumps),  # plausible values, which run an episode
+        st.integers(min_value=-(10**30), max_value=10**30).map(str),
+        st.integers(min_value=0, max_value=100).map(str),
+        st.text(max_size=6),
+    )
+
+
+@pytest.fixture(scope="module")
+def property_scene(tmp_path_factory):
+    return _write_small_scene(tmp_path_factory.mktemp("property") / "small")
+
+
+@pytest.mark.parametrize("key", _setting_keys())
+def test_every_setting_with_any_value_gives_a_result_or_one_error_line(key, property_scene, tmp_path, monkeypatch):
+    """``nbp explore --set KEY=VALUE`` (the random policy, one step): exit status 0, or 2 with one
+    ``error:`` line. The top-down picture, nine tenths of a run's time and no reader of settings
+    beyond the episode's own arrays, is left out."""
+    import contextlib
+    import io
+
+    from hypothesis import HealthCheck, example, given, settings
+
+    monkeypatch.setattr("nbp.viz.topdown.episode_picture", lambda *a, **k: None)
+
+    @settings(max_examples=12, deadline=None, derandomize=True, database=None,
+              suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+    @given(value=_values())
+    def check(value):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rc = main(["explore", "--scene", str(property_scene), "--policy", "random", "--out", str(tmp_path / "x"),
+                       "--preset", "tiny", "--steps", "1", "--no-progress", "--set", f"{key}={value}"])
+        assert rc in (0, 2), (value, rc, err.getvalue())
+        if rc == 2:
+            line = _one_error_line(err.getvalue())
+            assert "\n" not in line and len(line) < 600, line
+
+    for value in _SPECIAL:  # every key meets each of these, whatever hypothesis draws
+        check = example(value=value)(check)
+    check()

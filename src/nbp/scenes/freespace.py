@@ -94,7 +94,8 @@ def slab_obstacles(mesh: trimesh.Trimesh, y_lo: float, y_hi: float, frame: GridF
     # Sections beyond the mesh's own heights meet nothing: a slab reaching far above or below it (a
     # body of 1e20 m) costs no more than one spanning the mesh. Kept on the grid of heights from y_lo.
     skip = max(0.0, np.floor((mesh.bounds[0][1] - y_lo) / step))
-    heights = y_lo + step * np.arange(skip, np.floor((min(y_hi, mesh.bounds[1][1] + step) - y_lo) / step + 1e-9) + 1)
+    last = np.floor((min(y_hi, mesh.bounds[1][1] + step) - y_lo) / step + 1e-9)
+    heights = y_lo + step * np.arange(skip, last + 1) if last >= skip else np.zeros(0)
     if len(heights) == 0 or heights[-1] < y_hi - 1e-9:
         heights = np.append(heights, y_hi)
     tri = mesh.triangles  # (F, 3, 3)

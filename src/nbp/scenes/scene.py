@@ -78,11 +78,16 @@ class Scene:
         if len(cells) == 0:
             raise NbpError(f"scene {self.name} has no reachable free space")
         order = rng.permutation(len(cells))
+        # A move whose end is off the free space is never free: one vectorised look at the four ends of
+        # every cell spares the segment checks of most cells when moves are long (or longer than the scene).
+        world = self.free.frame.to_world(cells)
+        steps = np.array([[move_step, 0], [-move_step, 0], [0, move_step], [0, -move_step]])
+        some_end_free = self.free.is_free(world[:, None, :] + steps[None]).any(axis=1)
         for i in order:
             if len(poses) >= n:
                 break
             xz = self.free.frame.to_world(cells[i])
-            if self.has_room(xz, move_step):
+            if some_end_free[i] and self.has_room(xz, move_step):
                 poses.append(Pose(float(xz[0]), self.camera_y, float(xz[1]), int(rng.integers(n_headings)), n_headings))
         if not poses:
             raise NbpError(f"scene {self.name}: no start pose with room to move found")
