@@ -111,3 +111,15 @@ def test_value_window_layout(scene, sim):
     for h in range(8):
         assert target[h * 256 + iz * 16 + ix] == pytest.approx(10.0 * pg.gains[node, h], rel=1e-5)
     assert np.all(value >= 0)
+
+
+def test_view_sets_are_kept_on_disk_for_the_same_settings_only(scene, sim, tmp_path):
+    views = LatticeViews(scene, sim, (4.5, 5.0), stride=4, max_points=len(scene.gt_points))
+    keys = np.array([[0, 0], [1, 0], [-2, 0]])
+    bits = views.bits(keys)
+    views.save(tmp_path / "v.npz")
+    again = LatticeViews(scene, sim, (4.5, 5.0), stride=4, max_points=len(scene.gt_points))
+    assert again.load(tmp_path / "v.npz")
+    assert np.array_equal(again.bits(keys), bits) and again.rendered == 0  # nothing rendered again
+    other = LatticeViews(scene, sim, (4.5, 5.0), stride=2, max_points=len(scene.gt_points))
+    assert not other.load(tmp_path / "v.npz") and not other.load(tmp_path / "missing.npz")

@@ -494,3 +494,25 @@ def test_greedy_collection_decides_as_inference_does(monkeypatch):
         replace(tcfg, collect_greedy=1.5)
     with pytest.raises(NbpError, match="collect_rate_offset"):
         replace(tcfg, collect_rate_offset=0.0)
+
+
+def test_oracle_labels_label_every_reachable_point_and_keep_view_sets(tmp_path, tiny_scenes):
+    """value_labels=oracle: every reachable window point and heading of a sample is labelled with
+    its true value (never negative), and each scene's view sets are kept on disk in the run."""
+    import json as _json
+
+    from nbp.train.loop import train
+
+    sim = sim_preset("tiny")
+    mcfg, tcfg = _tiny_cfg(iterations=2)
+    run = tmp_path / "run"
+    train(tiny_scenes, run, mcfg, replace(tcfg, value_labels="oracle", oracle_stride=2), sim, device="cpu",
+          progress=False)
+    caches = sorted((run / "views").glob("*.npz"))
+    assert len(caches) == len(tiny_scenes)
+    index = _json.loads((run / "memory" / "index.json").read_text())
+    shard = np.load(run / "memory" / "shards" / f"{index['shards'][0]['name']}.npz")
+    per_sample = np.diff(shard["label_ptr"])
+    assert per_sample.min() >= mcfg.n_headings and per_sample.mean() > 8 * mcfg.n_headings
+    assert (shard["label_value"] >= 0).all() and shard["label_value"].max() > 0
+    assert (per_sample % mcfg.n_headings == 0).all()  # every heading of each labelled point

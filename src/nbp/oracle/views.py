@@ -20,6 +20,9 @@ and kept: the lattice is the one through ``anchor_xz`` (every start of one latti
 
 from __future__ import annotations
 
+import io
+from pathlib import Path
+
 import numpy as np
 
 from nbp.config import SimConfig
@@ -122,6 +125,53 @@ class LatticeViews:
         sub = self._sub_of[np.asarray(ids, dtype=np.int64)]
         return pack_ids(sub[sub >= 0], self.n_points)
 
+    # -- keeping them --------------------------------------------------------------------------
+    def _identity(self) -> dict:
+        """What the sets depend on besides the scene: a stored copy is used only when all agree."""
+        cfg = self.config
+        return {"anchor": [round(float(v), 6) for v in self.anchor], "step": self.step, "n_headings": self.n_headings,
+                "stride": self.stride, "n_points": self.n_points, "camera": repr(cfg.camera),
+                "epsilon": cfg.coverage.epsilon, "voxel": cfg.coverage.recon_voxel, "camera_y": self.camera_y}
+
+    def save(self, path: str | Path) -> None:
+        """Write the sets rendered so far to ``path`` (``.npz``, replaced atomically)."""
+        import json
+
+        from nbp.io import atomic_write_bytes
+
+        keys = np.array(list(self._row), dtype=np.int64).reshape(-1, 2)
+        rows = np.fromiter(self._row.values(), dtype=np.int64, count=len(self._row))
+        buf = io.BytesIO()
+        np.savez_compressed(buf, keys=keys, bits=self._bits[rows], identity=json.dumps(self._identity()))
+        atomic_write_bytes(Path(path), buf.getvalue())
+
+    def load(self, path: str | Path) -> bool:
+        """Add the sets stored in ``path`` by :meth:`save` for these settings; ``False`` (nothing
+        added) when the file is missing, unreadable or of other settings."""
+        import json
+
+        try:
+            with np.load(Path(path)) as d:
+                if json.loads(str(d["identity"])) != self._identity():
+                    return False
+                keys, bits = d["keys"], d["bits"]
+        except (OSError, ValueError, KeyError):
+            return False
+        new = [i for i, k in enumerate(map(tuple, keys.tolist())) if k not in self._row]
+        if new:
+            self._store([tuple(k) for k in keys[new].tolist()], bits[new])
+        return True
+
+    def _store(self, keys: list[tuple[int, int]], bits: np.ndarray) -> None:
+        base = len(self._row)
+        if base + len(keys) > len(self._bits):  # grow by doubling: a map's worth of rows is copied a few times
+            grown = np.zeros((2 * (base + len(keys)),) + self._bits.shape[1:], dtype=np.uint64)
+            grown[:base] = self._bits[:base]
+            self._bits = grown
+        self._bits[base:base + len(keys)] = bits
+        for i, k in enumerate(keys):
+            self._row[k] = base + i
+
     def _render(self, keys: list[tuple[int, int]]) -> None:
         xz = self.world(np.array(keys))
         h = self.n_headings
@@ -146,12 +196,5 @@ class LatticeViews:
             voxels.add(hits[v][ok[v]].astype(np.float32))
             ids = tracker.update(voxels.points)
             new[v // h, v % h] = pack_ids(ids, self.n_points)
-        base = len(self._row)
-        if base + len(keys) > len(self._bits):  # grow by doubling: a map's worth of rows is copied a few times
-            grown = np.zeros((2 * (base + len(keys)),) + self._bits.shape[1:], dtype=np.uint64)
-            grown[:base] = self._bits[:base]
-            self._bits = grown
-        self._bits[base:base + len(keys)] = new
-        for i, k in enumerate(keys):
-            self._row[k] = base + i
+        self._store(keys, new)
         self.rendered += len(keys) * h

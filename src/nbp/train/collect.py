@@ -215,13 +215,20 @@ def run_task(task: dict) -> dict:
         if views is None:  # every start of one scene lies on one lattice: its view sets are kept
             from nbp.oracle.views import LatticeViews
 
-            views = LatticeViews(env.scene, sim, start.xz, stride=tcfg.oracle_stride,
-                                 max_points=max(len(env.scene.gt_points), 1), raycaster=env.raycaster)
+            views = LatticeViews(env.scene, sim, lattice_start(env.scene, np.random.default_rng(0), agent.n_headings,
+                                                               agent.move_step).xz,
+                                 stride=tcfg.oracle_stride, max_points=max(len(env.scene.gt_points), 1),
+                                 raycaster=env.raycaster)
+            if task.get("views_cache"):
+                views.load(task["views_cache"])
             _state["views"] = views
     else:
         start = env.scene.start_poses(len(env.scene.recorded_starts) + 1, int(rng.integers(2**31)),
                                       agent.n_headings, agent.move_step)[-1]
+    rendered = views.rendered if views is not None else 0
     samples, stats = collect_trajectory(env, model, model.cfg, tcfg, start, rng, "cpu", views)
+    if views is not None and task.get("views_cache") and views.rendered > rendered:
+        views.save(task["views_cache"])  # the next iteration's workers render only what is new
     meta = {"scene": task["scene"], "iteration": task["iteration"], "trajectory": task["trajectory"],
             "seed": task["seed"], "start": start.to_dict(), "final_coverage": stats["final_coverage"]}
     arrays = pack_samples(samples["inputs"], samples["obstacles"], samples["labels"], samples["steps"], meta)

@@ -361,7 +361,12 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
                     if not memory.has(name):
                         tasks.append({"name": name, "scene": str(scene), "checkpoint": str(out / f"model_iter{n - 1}.pt"),
                                       "seed": int(np.random.SeedSequence([tcfg.seed, n, si, s]).generate_state(1)[0]),
-                                      "iteration": n, "trajectory": s, "tcfg": tcfg.to_dict(), "sim": sim.to_dict()})
+                                      "iteration": n, "trajectory": s, "tcfg": tcfg.to_dict(), "sim": sim.to_dict(),
+                                      # the scene's oracle view sets, rendered once for the whole run
+                                      "views_cache": str(out / "views" / f"sc{si:04d}.npz")
+                                      if tcfg.value_labels == "oracle" else None})
+            if tcfg.value_labels == "oracle":
+                (out / "views").mkdir(exist_ok=True)
             min_step = tcfg.easy_skip_steps if easy else 0
             bar = progress_bar(total=len(tasks), desc=f"iter {n} collect", unit="traj", disable=not progress)
             with contextlib.closing(_run_tasks(tasks, tcfg.workers, sim)) as results:  # closed: workers stop now
