@@ -135,35 +135,6 @@ def test_bf16_autocast_training_pass_matches_float32():
     assert losses[1] == pytest.approx(losses[0], rel=0.05)
 
 
-def test_obstacle_focus_weights_only_unseen_cells_near_the_agent():
-    import torch.nn.functional as F
-
-    from nbp.model import UncertaintyLoss
-    from nbp.train.loop import obstacle_weights
-
-    mcfg, tcfg = preset("tiny")  # 32 x 32 cells over 20 m
-    x = torch.zeros(2, mcfg.in_channels, mcfg.input_size, mcfg.input_size)
-    x[0, 1, 16, 16] = 3.0  # an observed point at the agent's cell of sample 0
-    x[:, mcfg.n_slices] = 1.0  # visit counts are not observations
-    assert obstacle_weights(x, mcfg, tcfg) is None  # focus 1: plain BCE
-    w = obstacle_weights(x, mcfg, replace(tcfg, obstacle_focus=4.0, obstacle_focus_radius=5.0))
-    assert w.shape == (2, 32, 32)
-    assert w[0, 16, 16] == 1.0 and w[1, 16, 16] == 4.0  # seen vs unseen, at the centre
-    assert w[1, 16, 23] == 4.0 and w[1, 16, 24] == 1.0  # 4.7 m vs 5.3 m from the agent (0.625 m cells)
-    assert w[1, 0, 0] == 1.0
-    with pytest.raises(NbpError, match="obstacle_focus"):
-        replace(tcfg, obstacle_focus=0.0)
-    # The weighted BCE is the weighted mean; weights of 1 give the plain one.
-    logits, target = torch.randn(2, 1, 32, 32), (torch.rand(2, 32, 32) < 0.5).float()
-    v = torch.zeros(2, mcfg.n_headings, mcfg.value_size, mcfg.value_size)
-    loss = UncertaintyLoss()
-    plain = loss(v, logits, v, v > 1, target)[1]["bce"]
-    assert loss(v, logits, v, v > 1, target, torch.ones(2, 32, 32))[1]["bce"] == pytest.approx(plain, rel=1e-6)
-    per_cell = F.binary_cross_entropy_with_logits(logits[:, 0], target, reduction="none")
-    expect = float((per_cell * w).sum() / w.sum())
-    assert loss(v, logits, v, v > 1, target, w)[1]["bce"] == pytest.approx(expect, rel=1e-5)
-
-
 def test_training_can_start_from_a_checkpoint(tmp_path, tiny_scenes):
     from nbp.model import NbpNet, UncertaintyLoss, save_checkpoint
     from nbp.model.checkpoint import load_checkpoint
@@ -316,7 +287,7 @@ def test_nbp_policies_run_an_episode_and_decide_fast_enough(tmp_path):
 
 
 def test_log_rows_after_the_last_save_are_dropped_on_resume(tmp_path):
-    from nbp.train.loop import STEP_COLUMNS, _append_csv, _step_done, _trim_csv
+    from nbp.train.run import STEP_COLUMNS, _append_csv, _step_done, _trim_csv
 
     rows = [{"iteration": i, "epoch": e, "opt_step": s, "loss": 1, "mse": 1, "bce": 1, "lr": 1}
             for i in (1, 2) for e in (0, 1) for s in (1, 2, 3)]
@@ -328,23 +299,6 @@ def test_log_rows_after_the_last_save_are_dropped_on_resume(tmp_path):
     assert len(kept) == 6 + 3 + 1 and tuple(kept[-1])[:3] == (2, 1, 1)
     assert _step_done({"iteration": 2, "epoch": 0, "opt_step": 3}, {"iteration": 2, "phase": "validate"})
     assert not _step_done({"iteration": 2, "epoch": 0, "opt_step": 1}, {"iteration": 2, "phase": "collect"})
-
-
-def test_dihedral_augmentation_trains_and_is_a_function_of_the_step(tmp_path, tiny_scenes):
-    from nbp.train.loop import train
-
-    sim = sim_preset("tiny")
-    mcfg, tcfg = _tiny_cfg(iterations=1)
-    with pytest.raises(NbpError, match="augment"):
-        replace(tcfg, augment="rotate")
-    runs = {}
-    for name, aug in (("plain", "none"), ("aug", "dihedral"), ("aug2", "dihedral")):
-        train(tiny_scenes, tmp_path / name, mcfg, replace(tcfg, augment=aug), sim, device="cpu", progress=False)
-        runs[name] = torch.load(tmp_path / name / "model_iter1.pt", weights_only=True)["state_dict"]
-    keys = [k for k in runs["aug"] if runs["aug"][k].is_floating_point()]
-    assert all(torch.allclose(runs["aug"][k], runs["aug2"][k], atol=5e-3) for k in keys)
-    assert max(float((runs["aug"][k] - runs["plain"][k]).abs().max()) for k in keys) > 1e-2
-    assert json.loads((tmp_path / "aug" / "config.json").read_text())["train"]["augment"] == "dihedral"
 
 
 def test_checkpoints_chosen_by_exploration_on_selection_scenes(tmp_path, tiny_scenes):
@@ -448,54 +402,6 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
     assert "has no train split" in capsys.readouterr().err
 
 
-def test_greedy_collection_decides_as_inference_does(monkeypatch):
-    """``collect_greedy``: that share of the trajectories takes the inference rule's goals (the
-    observed penalty, per-move ranking, never a point already stood on) on the true free space."""
-    import nbp.train.collect as collect
-    from nbp.model import NbpNet
-    from nbp.scenes.scene import build_scene
-    from nbp.sim.env import ExplorationEnv
-
-    sim = sim_preset("tiny")
-    mesh, meta = rooms_mesh("small")
-    scene = build_scene(mesh, sim.agent, sim.coverage, meta)
-    mcfg, tcfg = preset("tiny")
-    torch.manual_seed(0)
-    model = NbpNet(mcfg).eval()
-    start = scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
-    calls = []
-    plan_greedy = collect.plan_greedy
-
-    def recording(lat, graph, value, extent, heading, penalty, exclude, rate_offset):
-        plan = plan_greedy(lat, graph, value, extent, heading, penalty, exclude=exclude, rate_offset=rate_offset)
-        calls.append((lat.xz[exclude], penalty, rate_offset, plan.positions[-1]))
-        return plan
-
-    monkeypatch.setattr(collect, "plan_greedy", recording)
-
-    def run(share, seed=0, steps=10):
-        t = replace(tcfg, collect_greedy=share, episode_steps=steps)
-        env = ExplorationEnv(scene, sim.replace(max_steps=t.episode_steps))
-        return collect.collect_trajectory(env, model, mcfg, t, start, np.random.default_rng(seed))
-
-    samples, stats = run(1.0)
-    assert stats["greedy"] and len(calls) == stats["decisions"] and stats["steps"] == 10
-    assert len(samples["labels"]) == 11 and sum(len(f) for f, _ in samples["labels"]) > 0
-    for stood_on, penalty, rate_offset, goal in calls:
-        assert rate_offset == tcfg.collect_rate_offset == 3.0
-        assert penalty is not None and penalty.max() == mcfg.observed_penalty  # points were observed
-        assert len(stood_on) >= 1 and np.linalg.norm(stood_on - goal, axis=1).min() > 0.5  # a new point
-    calls.clear()
-    _, stats = run(0.0)  # the paper's collection: Boltzmann goals only
-    assert not stats["greedy"] and not calls
-    kinds = [run(0.5, seed, steps=1)[1]["greedy"] for seed in range(8)]
-    assert 0 < sum(kinds) < 8 and kinds == [run(0.5, seed, steps=1)[1]["greedy"] for seed in range(8)]
-    with pytest.raises(NbpError, match="collect_greedy"):
-        replace(tcfg, collect_greedy=1.5)
-    with pytest.raises(NbpError, match="collect_rate_offset"):
-        replace(tcfg, collect_rate_offset=0.0)
-
-
 def test_oracle_labels_label_every_reachable_point_and_keep_view_sets(tmp_path, tiny_scenes):
     """value_labels=oracle: every reachable window point and heading of a sample is labelled with
     its true value (never negative), and each scene's view sets are kept on disk in the run."""
@@ -516,3 +422,12 @@ def test_oracle_labels_label_every_reachable_point_and_keep_view_sets(tmp_path, 
     assert per_sample.min() >= mcfg.n_headings and per_sample.mean() > 8 * mcfg.n_headings
     assert (shard["label_value"] >= 0).all() and shard["label_value"].max() > 0
     assert (per_sample % mcfg.n_headings == 0).all()  # every heading of each labelled point
+
+
+def test_a_run_config_of_before_the_removed_settings_still_loads():
+    from nbp.model.config import REMOVED_TRAIN_SETTINGS, TrainConfig
+
+    old = {**TrainConfig().to_dict(), **REMOVED_TRAIN_SETTINGS}
+    assert TrainConfig.from_dict(old) == TrainConfig()
+    with pytest.raises(NbpError, match="augment"):  # a run made with a removed setting on is not this code's
+        TrainConfig.from_dict({**old, "augment": "dihedral"})

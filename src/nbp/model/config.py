@@ -123,6 +123,11 @@ class ModelConfig:
         return cls(**d)
 
 
+#: Training settings measured and removed, with the default at which a saved run config may hold them.
+REMOVED_TRAIN_SETTINGS = {"collect_greedy": 0.0, "collect_rate_offset": 3.0, "obstacle_focus": 1.0,
+                          "obstacle_focus_radius": 12.0, "augment": "none"}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Online training (Algorithm 1 of the paper) and the collection policy (section 4.3).
@@ -160,13 +165,6 @@ class TrainConfig:
     max_train_samples: int | None = None  # cap on new samples per iteration (None = all)
     beta: float = 0.5  # Boltzmann temperature over the value map (label units)
     heading_random: float = 0.6  # share of path headings drawn uniformly instead of from the value map
-    # Share of the collection trajectories that decide as the inference policy does instead of by
-    # Boltzmann exploration (0 = the paper): the goal of highest score (predicted gain minus the
-    # observed penalty), ranked per move with collect_rate_offset (None = by score alone, the
-    # paper's inference rule), never a point already stood on, every path point's best heading;
-    # still on the ground-truth free space: states like the ones the policy meets. Measured, not kept:
-    # fine-tuning the shipped model with 0.5 explored worse (docs/nbp.md).
-    collect_greedy: float = 0.0
     # Value labels: "paths" (the paper's: along each executed path, every sub-path's coverage gain at
     # its end point and heading) or "oracle" (every reachable lattice point of the window and every
     # heading labelled with the true gain of walking there, nbp.oracle.value, from view sets rendered on
@@ -174,7 +172,6 @@ class TrainConfig:
     # lattice through the scene's first start, so that one scene's trajectories share its view sets.
     value_labels: str = "paths"
     oracle_stride: int = 4
-    collect_rate_offset: float | None = 3.0
     workers: int = 2  # collection processes (0 = in the main process)
     # Simulator settings for collection only ("section.key=value", see nbp.config.parse_overrides).
     sim_overrides: tuple[str, ...] = ()
@@ -187,14 +184,6 @@ class TrainConfig:
     # Weights (and loss weights) to start from instead of random ones: a checkpoint of the same
     # model config, e.g. the shipped one, to fine-tune. None = train from scratch (the paper).
     init_checkpoint: str | None = None
-    # Weight of the obstacle BCE on the cells that matter when planning: no observed point in the
-    # input and within obstacle_focus_radius metres of the agent (1 = plain BCE over every cell, the
-    # paper). Elsewhere the weight is 1; the BCE is the weighted mean.
-    obstacle_focus: float = 1.0
-    obstacle_focus_radius: float = 12.0
-    # "dihedral": each training sample is turned by a random quarter turn and/or mirrored, with
-    # its value-map headings permuted to match (nbp.train.augment); "none": as collected (the paper).
-    augment: str = "none"
     # Checkpoint choice by exploration: after each iteration its model explores these validation
     # scenes (paths; never the benchmark's test split) in inference mode from select_trajectories
     # start poses each (seed select_seed), and the iteration of highest mean final coverage becomes
@@ -212,20 +201,12 @@ class TrainConfig:
             raise NbpError("train: heading_random must be in [0, 1]")
         if self.beta <= 0:
             raise NbpError("train: beta must be positive")
-        if not 0 <= self.collect_greedy <= 1:
-            raise NbpError(f"train: collect_greedy must be in [0, 1], got {self.collect_greedy}")
-        if self.collect_rate_offset is not None and not self.collect_rate_offset > 0:
-            raise NbpError(f"train: collect_rate_offset must be positive or None, got {self.collect_rate_offset}")
-        if self.obstacle_focus <= 0 or self.obstacle_focus_radius < 0:
-            raise NbpError("train: obstacle_focus must be positive and obstacle_focus_radius >= 0")
         if self.autocast not in ("auto", "bf16", "off"):
             raise NbpError(f"train: autocast must be 'auto', 'bf16' or 'off', got {self.autocast!r}")
         if self.select_trajectories < 1 or self.select_seed < 0:
             raise NbpError("train: select_trajectories must be >= 1 and select_seed >= 0")
         if self.value_labels not in ("paths", "oracle"):
             raise NbpError(f"train: value_labels must be 'paths' or 'oracle', got {self.value_labels!r}")
-        if self.augment not in ("none", "dihedral"):
-            raise NbpError(f"train: augment must be 'none' or 'dihedral', got {self.augment!r}")
         at_least = {"iterations": 1, "epochs": 1, "trajectories_first": 1, "trajectories": 1, "episode_steps": 1, "val_samples": 1,
                     "save_every": 1, "early_stop_patience": 1, "seed": 0, "easy_iterations": 0,
                     "easy_skip_steps": 0, "lr_patience": 0, "workers": 0, "threads": 0, "oracle_stride": 1}
@@ -263,9 +244,15 @@ class TrainConfig:
             if key in d:
                 d[key] = tuple(d[key])
         known = {f.name for f in dataclasses.fields(cls)}
+        # settings measured and removed (docs/experiments.md): a run made before that, at their
+        # defaults, is what this code does; with another value it is not
+        for key, default in REMOVED_TRAIN_SETTINGS.items():
+            if key in d and d[key] == default:
+                d.pop(key)
         unknown = set(d) - known
         if unknown:
-            raise NbpError(f"train config: unknown keys {sorted(unknown)}")
+            raise NbpError(f"train config: unknown keys {sorted(unknown)} (removed settings at other values than "
+                           "their defaults, or a newer nbp's)")
         return cls(**d)
 
 

@@ -4,9 +4,8 @@ in explore mode and every visited pose becomes a training sample.
 Explore mode (section 4.3, training phase): at each decision the goal is drawn by Boltzmann
 exploration over the predicted value map, the path to it is the shortest one on the ground-truth
 free space (scipy Dijkstra on the lattice), the headings along it are drawn from the value map.
-The path is followed to its end, then the next decision is taken. Labels: :mod:`nbp.train.labels`.
-With ``TrainConfig.collect_greedy`` > 0 that share of the trajectories decides as the inference
-policy does instead (still on the ground-truth free space): our addition, off in the paper's recipe.
+The path is followed to its end, then the next decision is taken. Labels: :mod:`nbp.train.labels`
+(the paper's) or the oracle's true value map (``TrainConfig.value_labels``).
 """
 
 from __future__ import annotations
@@ -19,8 +18,7 @@ import torch
 
 from nbp.mapping.projection import SubVoxels, encode_env
 from nbp.model.config import ModelConfig, TrainConfig
-from nbp.model.planning import (freespace_graph, observed_penalty_map, plan_boltzmann, plan_greedy,
-                                window_lattice)
+from nbp.model.planning import freespace_graph, plan_boltzmann, window_lattice
 from nbp.sim.motion import move_between
 from nbp.train.labels import first_cover_counts, obstacle_label, pair_gains, value_labels
 from nbp.train.memory import pack_samples
@@ -63,19 +61,13 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
     pos, head = [env.pose.xz], [env.pose.heading]
     paths, decisions, blocked, t, done = [], 0, 0, 0, False
     t_model = 0.0
-    # Drawn only when asked for, so that the paper's collection keeps its random stream.
-    greedy = tcfg.collect_greedy > 0 and bool(rng.random() < tcfg.collect_greedy)
     while not done:
         tm = time.perf_counter()
         value = predict_value(model, inputs[-1], device)
         t_model += time.perf_counter() - tm
         lat = window_lattice(env.pose.xz, step, mcfg.extent)
         graph = freespace_graph(lat, scene.free)
-        if greedy:
-            plan = _plan_as_inference(env, lat, graph, value, mcfg, tcfg, voxels, np.array(pos), step)
-        else:
-            plan = plan_boltzmann(lat, graph, value, mcfg.extent, tcfg.beta, tcfg.heading_random, rng,
-                                  env.pose.heading)
+        plan = plan_boltzmann(lat, graph, value, mcfg.extent, tcfg.beta, tcfg.heading_random, rng, env.pose.heading)
         decisions += 1
         path = [t]
         for k in range(1, len(plan.positions)):
@@ -103,7 +95,7 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
         labels = path_labels(news, paths, np.array(pos), np.array(head), len(scene.gt_points), mcfg)
     stats = {"coverage": [float(c) for c in env.coverage_curve], "final_coverage": float(env.coverage.fraction),
              "steps": t, "decisions": decisions, "blocked": blocked, "seconds": time.perf_counter() - t0,
-             "model_seconds": t_model, "greedy": greedy, "label_seconds": oracle.seconds if oracle else 0.0}
+             "model_seconds": t_model, "label_seconds": oracle.seconds if oracle else 0.0}
     samples = {"inputs": np.stack(inputs), "obstacles": np.stack(obstacles), "labels": labels,
                "steps": np.arange(len(pos))}
     return samples, stats
@@ -159,19 +151,6 @@ def lattice_start(scene, rng: np.random.Generator, n_headings: int, step: float)
     nodes = [p for p in nodes[reached] if scene.has_room(p, step)] or [first.xz]
     x, z = nodes[int(rng.integers(len(nodes)))]
     return Pose(float(x), scene.camera_y, float(z), int(rng.integers(n_headings)), n_headings)
-
-
-def _plan_as_inference(env, lat, graph, value: np.ndarray, mcfg: ModelConfig, tcfg: TrainConfig, voxels,
-                       stood_on: np.ndarray, step: float):
-    """The inference decision (:class:`nbp.policies.nbp.NBPPolicy` with ``rate_offset`` =
-    ``tcfg.collect_rate_offset``) on the ground-truth free space: the observed penalty on the
-    points the model's input holds, no goal on a point already stood on (``stood_on`` ``(n, 2)``
-    world x, z)."""
-    points = voxels.points() if voxels is not None else env.reconstruction.points
-    penalty = observed_penalty_map(points, env.pose.xz, mcfg.extent, mcfg.value_size, mcfg.observed_penalty)
-    gap = np.linalg.norm(lat.xz[:, None, :] - stood_on[None, :, :], axis=2).min(axis=1)
-    return plan_greedy(lat, graph, value, mcfg.extent, env.pose.heading, penalty, exclude=gap < step / 2,
-                       rate_offset=tcfg.collect_rate_offset)
 
 
 # -- worker processes ---------------------------------------------------------------------------
