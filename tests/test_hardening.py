@@ -190,11 +190,16 @@ def test_evaluate_fails_closed_without_config_json_or_with_a_damaged_policies_js
     assert "holds episodes but no config.json" in _one_error_line(capsys.readouterr().err)
     assert json.loads(next((out / "episodes").rglob("*.json")).read_text())["steps"] == 3  # kept, not mixed
     assert not (out / "config.json").exists()
+    # a damaged policies.json vouches for nothing: its episodes are run again, never mixed with this run's
     other = tmp_path / "res2"
     assert main(base + ["--out", str(other), "--steps", "3"]) == 0
+    episode = next((other / "episodes").rglob("*.json"))
+    episode.write_text(json.dumps({**json.loads(episode.read_text()), "final_coverage": 0.999}))  # another run's
     (other / "policies.json").write_text("{damaged")
-    assert main(base + ["--out", str(other), "--steps", "3"]) == 2
-    assert "policies.json is damaged" in _one_error_line(capsys.readouterr().err)
+    with pytest.warns(NbpWarning, match="policies.json is damaged.*run again"):
+        assert main(base + ["--out", str(other), "--steps", "3"]) == 0
+    assert json.loads(episode.read_text())["final_coverage"] != 0.999
+    assert json.loads((other / "policies.json").read_text())["random"] == {}
 
 
 # -- 4. Infinity is no setting ---------------------------------------------------------------------

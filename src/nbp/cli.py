@@ -166,7 +166,7 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None, help="model checkpoint for the nbp policies "
                    "(default: the shipped one)")
     p.add_argument("--policy-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="option of the nbp policies, e.g. redecide_every_step=true or obstacle_threshold=0.3")
+                   help="option of the nbp policies, e.g. goal=rate, headings=uniform or obstacle_threshold=0.3 (docs/nbp.md)")
 
 
 # -- commands --------------------------------------------------------------------------------

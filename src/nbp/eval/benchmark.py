@@ -251,12 +251,11 @@ def changed_policies(out: Path, policies: list[str], policy_kwargs: dict,
 
 
 def check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, fingerprints: dict | None = None) -> None:
-    """Refuse (``NbpError``) a run whose policies' episodes in ``out`` were made otherwise."""
+    """Refuse (``NbpError``) a run whose policies' episodes in ``out`` were made otherwise. With a
+    damaged policies.json nothing is known to refuse: :func:`evaluate` runs those episodes again."""
+    if _stored_fingerprints(out) is None:
+        return
     changed = changed_policies(out, policies, policy_kwargs, fingerprints)
-    if changed and _stored_fingerprints(out) is None:
-        raise NbpError(f"{out / 'policies.json'} is damaged: what made the folder's {', '.join(changed)} episodes "
-                       "(options, checkpoint) is unknown; choose another --out (or delete the file if they were made as this run "
-                       "makes them)")
     if changed:
         raise NbpError(f"{out} holds {', '.join(changed)} episodes made with other options, another checkpoint or "
                        "another version of the policy's file; choose another --out")
@@ -266,6 +265,10 @@ def _check_fingerprints(out: Path, policies: list[str], policy_kwargs: dict, on_
     fingerprints = {n: policy_fingerprint(n, policy_kwargs.get(n, {})) for n in policies}
     if on_change == "error":
         check_fingerprints(out, policies, policy_kwargs, fingerprints)
+    unknown = _stored_fingerprints(out) is None and changed_policies(out, policies, policy_kwargs, fingerprints)
+    if unknown:  # kept, they could mix with this run's (another checkpoint): run again, not trusted
+        warnings.warn(f"{out / 'policies.json'} is damaged: what made the episodes of {', '.join(unknown)} (options, "
+                      "checkpoint) is unknown, so they are run again", NbpWarning, stacklevel=3)
     for name in changed_policies(out, policies, policy_kwargs, fingerprints):
         for f in out.glob(f"episodes/*/{name}__*.json"):
             f.unlink()
@@ -331,18 +334,25 @@ def check_scenes(scenes: list[Path], sim: SimConfig, up: str | None = None,
     any episode. The free space is not computed here (that is the workers' work, and cached): a scene
     without room for the agent fails its episodes instead."""
     from nbp.scenes.mesh import load_mesh
-    from nbp.scenes.scene import check_size, read_meta
+    from nbp.scenes.scene import _warn_if_z_up, check_size, read_meta
 
     broken = []
     for path in scenes:
-        try:
-            mesh_path = find_mesh(Path(path))
-            meta = read_meta(mesh_path)
-            mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"),
-                             scale=float(meta.get("scale", 1.0)) if scale is None else scale)
-            check_size(mesh, sim.coverage, str(path))
-        except NbpError as exc:
-            broken.append((Path(path), str(exc)))
+        with warnings.catch_warnings(record=True) as hints:
+            warnings.simplefilter("always")
+            try:
+                mesh_path = find_mesh(Path(path))
+                meta = read_meta(mesh_path)
+                mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"),
+                                 scale=float(meta.get("scale", 1.0)) if scale is None else scale)
+                if up is None and "up" not in meta:
+                    _warn_if_z_up(mesh, mesh_path)
+                check_size(mesh, sim.coverage, str(path))
+            except NbpError as exc:
+                broken.append((Path(path), str(exc)))
+        if broken and broken[-1][0] == Path(path):  # a hint on why (a Z-up mesh read Y up); else the workers give it
+            for hint in hints:
+                warnings.warn(hint.message, stacklevel=2)
     return broken
 
 
