@@ -130,3 +130,23 @@ def test_options_are_config_fields_and_mistakes_are_one_line_errors():
         with pytest.raises(NbpError, match=words) as err:
             make_policy("nbv-ig", **options)
         assert "\n" not in str(err.value)
+
+
+def test_it_drives_a_robot_through_the_planner(tiny_sim):
+    """Frames from outside the simulator (nbp.planner.Planner): depth images, then world points."""
+    from nbp.planner import Planner
+    from nbp.pose import camera_to_world
+
+    sim = tiny_sim
+    planner = Planner("nbv-ig", sim, horizon=1)
+    start = Pose(0.0, sim.agent.camera_height, 0.0, 0, sim.agent.n_headings)
+    planner.reset(start)
+    depth = np.full((sim.camera.height, sim.camera.width), 6.0, dtype=np.float32)  # a wall 6 m ahead
+    depth[:, :8] = np.nan  # nothing within range on the left
+    planner.observe(depth, camera_to_world(start.position, start.yaw))
+    target = planner.next_pose()
+    assert isinstance(target, Pose) and np.abs(target.xz - start.xz).sum() <= sim.agent.move_step + 1e-9
+    planner.observe(points=np.array([[0.0, 1.0, 5.0], [1.0, 1.5, -4.0]]),
+                    cam_to_world=camera_to_world(target.position, target.yaw))
+    assert isinstance(planner.next_pose(allowed_moves=[True, False, False, False, False]), Pose)
+    assert planner.policy.stats["decisions"] == 2

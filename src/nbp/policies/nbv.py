@@ -59,7 +59,7 @@ class NBVConfig:
     band_below: float = 1.0  # the map spans from this far below the floor under the start ...
     band_above: float = 4.0  # ... to this far above it
     rays_per_frame: int = 12000  # depth rays integrated a frame (every n-th pixel), as FBE
-    gain_rays: int = 600  # rays cast per candidate view: a regular subgrid of the camera's pixels
+    gain_rays: int = 600  # about this many rays cast per candidate view: a regular subgrid of the camera's pixels
     gain_range: float = 10.0  # z-depth up to which a candidate ray counts unknown voxels (<= camera.max_range)
     horizon: int = 2  # candidates: lattice points within this many moves
     score: str = "discounted"  # "discounted": gain x exp(-distance_weight x metres); "rate": gain per move
@@ -282,8 +282,9 @@ class NBVPolicy(Policy):
         self._miss_rays = rays[self._miss_pixels]
         self._max_range = cam.max_range
         self.view_rays = view_rays(rays.reshape(cam.height, cam.width, 3), cfg.gain_rays)
-        self.directions = np.stack([self.view_rays @ camera_to_world(np.zeros(3), 2 * np.pi * h / self.n_headings)[:3, :3].T
-                                    for h in range(self.n_headings)])
+        # (n_headings, R, 3) world directions of the view rays for each heading
+        turns = [camera_to_world(np.zeros(3), 2 * np.pi * h / self.n_headings)[:3, :3] for h in range(self.n_headings)]
+        self.directions = np.stack([self.view_rays @ r.T for r in turns])
         self.gain_range = min(cfg.gain_range, cam.max_range)
         self.path: list[int] = []
         self.fallback = False
@@ -381,7 +382,7 @@ class NBVPolicy(Policy):
 
 
 def view_rays(rays: np.ndarray, count: int) -> np.ndarray:
-    """``(R, 3)`` camera-frame directions (z = 1) of a regular subgrid of at most about ``count`` of the
+    """``(R, 3)`` camera-frame directions (z = 1) of a regular subgrid of about ``count`` of the
     camera's pixels ``rays`` ``(H, W, 3)`` (:func:`nbp.render.camera.pixel_rays` reshaped): every
     ``s``-th row and column, centred in the image, ``s`` the same on both axes (square pixels)."""
     h, w = rays.shape[:2]
