@@ -184,6 +184,9 @@ def test_bad_use_is_one_line_errors(tiny_sim):
         p.observe("depth.png", m)
     with pytest.raises(NbpError, match="report"):
         p.report(reached=False)
+    with pytest.raises(NbpError, match="observe"):
+        p.next_pose()
+    p.observe(np.full(shape, 2.0, np.float32), m)
     with pytest.raises(NbpError, match="5 booleans"):
         p.next_pose(np.ones(4, bool))
     allowed = np.array([False, True, True, True, True])
@@ -224,7 +227,11 @@ def test_fbe_clears_the_rays_that_saw_nothing_within_range(tiny_sim, clear):
     start = Pose(0.0, 1.65, 0.0, 0)
     p = Planner("fbe", sim, clear_no_return=clear)
     p.reset(start)
-    p.observe(np.full((sim.camera.height, sim.camera.width), np.nan, np.float32), camera_to_world(start.position, 0.0))
+    from nbp.errors import NbpWarning
+
+    with pytest.warns(NbpWarning, match="open space"):
+        p.observe(np.full((sim.camera.height, sim.camera.width), np.nan, np.float32),
+                  camera_to_world(start.position, 0.0))
     p.next_pose()
     grid = p.policy.grid
     iz, ix = np.nonzero(grid.state == FREE)
@@ -299,3 +306,55 @@ def test_fbe_is_done_once_the_scene_is_explored_and_stays_put(small_scene, tiny_
     assert env.coverage.fraction > 0.95
     assert len(set(done_poses)) == 1  # done: it stays where it is, facing one way
     assert not Planner("nbp", sim).done
+
+
+def test_frames_are_checked_against_the_reset_pose_from_the_first_moves(tiny_sim):
+    """A world-to-camera matrix a move away from the origin puts the camera where the agent is not;
+    a frame looking another way than the agent turns is refused too."""
+    cam = tiny_sim.camera
+    depth = np.full((cam.height, cam.width), 2.0, np.float32)
+    start = Pose(0.0, 1.65, 0.0, 0)
+    p = Planner("fbe", tiny_sim)
+    p.reset(start)
+    p.observe(depth, camera_to_world(start.position, start.yaw))
+    target = p.next_pose(np.array([True, True, False, False, False]))  # only +X: a move of 1.5 m
+    assert target.x == pytest.approx(tiny_sim.agent.move_step)
+    good = camera_to_world(target.position, target.yaw)
+    with pytest.raises(NbpError, match="world-to-camera"):
+        p.observe(depth, np.linalg.inv(good))
+    p.observe(depth, good)
+    # at the origin a level camera's matrix is its own inverse (harmless); a yaw counted the other
+    # way round (a Z-up robot's yaw taken as is) looks where the agent does not
+    turned = Pose(0.0, 1.65, 0.0, 1)
+    assert np.allclose(np.linalg.inv(camera_to_world(turned.position, turned.yaw)),
+                       camera_to_world(turned.position, turned.yaw))
+    q = Planner("fbe", tiny_sim)
+    q.reset(turned)
+    with pytest.raises(NbpError, match="looks along yaw -45 deg"):
+        q.observe(depth, camera_to_world(turned.position, -turned.yaw))
+
+
+def test_a_frame_without_depth_in_range_warns(tiny_sim):
+    from nbp.errors import NbpWarning
+
+    cam = tiny_sim.camera
+    start = Pose(0.0, 1.65, 0.0, 0)
+    p = Planner("fbe", tiny_sim)
+    p.reset(start)
+    with pytest.warns(NbpWarning, match="no pixel of the depth image within camera.max_range"):
+        p.observe(np.full((cam.height, cam.width), 2500.0, np.float32), camera_to_world(start.position, start.yaw))
+    with pytest.warns(NbpWarning, match="no finite point"):
+        p.observe(points=np.full((3, 3), np.nan), cam_to_world=camera_to_world(start.position, start.yaw))
+
+
+def test_allowed_moves_of_a_z_up_robot_convert():
+    from nbp.pose import allowed_moves_from_z_up
+
+    # the Z-up robot can go +y (north) only; north is -Z in the Y-up world (Z_UP_TO_Y_UP)
+    converted = allowed_moves_from_z_up([True, False, False, True, False])
+    assert converted.tolist() == [True, False, False, False, True]
+    north = np.array([0.0, 1.0, 0.0]) @ Z_UP_TO_Y_UP.T
+    from nbp.sim.motion import MOVES
+    assert np.allclose(MOVES[4], north[[0, 2]])
+    with pytest.raises(ValueError, match="5 booleans"):
+        allowed_moves_from_z_up([True, False])

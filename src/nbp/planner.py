@@ -25,7 +25,11 @@ OpenCV's (x right, y down, z forward), z-depth. Positions live on a lattice of
 ``config.agent.move_step`` metres anchored at the start; headings are ``config.agent.n_headings``
 yaw angles, heading ``k`` looking along ``(cos 2 pi k / n, 0, sin 2 pi k / n)``. A robot whose world
 is Z up (ROS) converts with :func:`nbp.pose.from_z_up` (its matrices and points),
-:func:`nbp.pose.pose_from_z_up` (its start) and :func:`nbp.pose.pose_to_z_up` (each target). Set
+:func:`nbp.pose.pose_from_z_up` (its start), :func:`nbp.pose.pose_to_z_up` (each target) and
+:func:`nbp.pose.allowed_moves_from_z_up` (the moves its body can make). Each frame is checked
+against the pose: its camera on the way from the pose to the target and looking between their
+headings (a world-to-camera matrix, millimetres or a Z-up world fail from the first moves on);
+a frame without depth within range warns; :meth:`Planner.next_pose` needs a frame first. Set
 ``config.agent`` to the robot: ``camera_height`` above the floor, the body's ``body_radius`` /
 ``body_below`` / ``body_above`` around the camera, ``move_step``. Fed the simulator's own frames,
 the planner makes the decisions :func:`nbp.eval.episode.run_episode` makes (``tests/test_planner.py``).
@@ -44,10 +48,12 @@ learnt; FBE has no such limit.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from nbp.config import SimConfig
-from nbp.errors import NbpError
+from nbp.errors import NbpError, NbpWarning
 from nbp.mapping.reconstruction import VoxelReconstruction
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.pose import Pose
@@ -91,6 +97,7 @@ class Planner:
         self.steps = 0
         self._frames: list[Frame] = []
         self._blocked = False
+        self._observed = False
 
     def reset(self, start: Pose) -> None:
         """Start an episode at ``start`` (world metres; ``y`` the camera's height, kept for the
@@ -114,6 +121,7 @@ class Planner:
         self.steps = 0
         self._frames = []
         self._blocked = False
+        self._observed = False
         self.reconstruction.reset()
         self.policy.reset(EpisodeContext(config=self.config, start=self.pose, seed=self.seed,
                                          reconstruction=self.reconstruction))
@@ -154,8 +162,15 @@ class Planner:
             if p.ndim != 2 or p.shape[1] != 3:
                 raise NbpError(f"points must be (M, 3) world coordinates, got shape {p.shape}")
             p = np.ascontiguousarray(p[np.all(np.isfinite(p), axis=1)])
+        if not len(p):
+            what = (f"no pixel of the depth image within camera.max_range = {self.config.camera.max_range:g} m "
+                    "(depth in millimetres? the sensor's code for invalid?)") if depth is not None \
+                else "no finite point"
+            warnings.warn(f"observe(): the frame has {what}: the map gets no surface from it (FBE takes its rays for "
+                          "open space); fine only where the camera faced open space", NbpWarning, stacklevel=2)
         self.reconstruction.add(p)
         self._frames.append(Frame(d, m, p))
+        self._observed = True
 
     def _checked_matrix(self, cam_to_world, camera_axes: bool) -> np.ndarray:
         """``cam_to_world`` as a float64 (4, 4), refusing what cannot be a camera-to-world matrix of
@@ -176,13 +191,29 @@ class Planner:
             raise NbpError("cam_to_world's camera y axis does not point down in the world: nbp's world is Y up and "
                            "its camera axes are OpenCV's (x right, y down, z forward); an OpenGL camera or a Z-up "
                            "world? (nbp.pose.from_z_up converts the latter)")
-        offset = m[:3, 3] - self.pose.position
-        reach = 2 * self.config.agent.move_step + 1.0
-        if np.hypot(offset[0], offset[2]) > reach or abs(offset[1]) > 1.0:
+        # Where and which way the frame can be: on the way from the pose to the target (at the start,
+        # the reset pose), facing between their headings. A world-to-camera matrix, millimetres or a
+        # Z-up world fail one of the two from the first frame on, near the origin too.
+        a, b = self.pose, self.target or self.pose
+        slack = 0.5 * self.config.agent.move_step + 0.25
+        if _segment_distance(m[[0, 2], 3], a.xz, b.xz) > slack or abs(m[1, 3] - a.y) > 1.0:
             raise NbpError(f"the frame's camera is at {np.round(m[:3, 3], 2).tolist()}, the agent at "
-                           f"{np.round(self.pose.position, 2).tolist()}: frames come from the current pose or the "
-                           f"way to the target (within {reach:.1f} m, and 1 m of its height); cam_to_world given "
-                           "as world-to-camera, in millimetres, or in a Z-up world?")
+                           f"{np.round(a.position, 2).tolist()}" + (f" going to {np.round(b.position, 2).tolist()}"
+                                                                   if b is not a else "")
+                           + f": frames come from the current pose or the way to the target (within {slack:.2f} m, "
+                           "and 1 m of its height); cam_to_world given as world-to-camera, in millimetres, or in a "
+                           "Z-up world?")
+        turn = (b.yaw - a.yaw + np.pi) % (2 * np.pi) - np.pi
+        if camera_axes and abs(turn) < np.pi - 1e-6:  # a half turn may go either way round
+            step = 2 * np.pi / self.config.agent.n_headings
+            yaw = np.arctan2(r[2, 2], r[0, 2])  # of the camera's forward axis; heading k looks along yaw k * step
+            off = (yaw - a.yaw + np.pi) % (2 * np.pi) - np.pi  # from the pose's yaw, towards the target's
+            beyond = max(-off, off - turn, 0.0) if turn >= 0 else max(off, turn - off, 0.0)
+            if beyond > step:
+                raise NbpError(f"the frame's camera looks along yaw {np.degrees(yaw):.0f} deg, the agent turns from "
+                               f"{np.degrees(a.yaw):.0f} to {np.degrees(b.yaw):.0f} deg (heading k at k x "
+                               f"{np.degrees(step):.0f} deg from +X towards +Z): cam_to_world given as world-to-camera, "
+                               "or the heading counted the other way (a Z-up world? nbp.pose.from_z_up)")
         return m
 
     def report(self, reached: bool) -> None:
@@ -201,6 +232,8 @@ class Planner:
         default: all, the policy learns of walls from refused moves and from its map)."""
         if self.pose is None:
             raise NbpError("call reset(start) before next_pose()")
+        if not self._observed:
+            raise NbpError("next_pose() decides from what the camera saw: observe() the frame at the start first")
         if self.target is not None:
             t = self.target
             self.pose = Pose(self.pose.x, self.pose.y, self.pose.z, t.heading, t.n_headings) if self._blocked else t
@@ -237,6 +270,13 @@ class Planner:
         reachable frontier after looking all round); ``next_pose`` then keeps the robot where it
         is. The learned policies always pick a goal and are never done: stop them on a budget."""
         return self.policy.done
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance (metres) of the point ``p`` ``(2,)`` from the segment ``a``-``b``."""
+    ab = b - a
+    t = 0.0 if not ab.any() else float(np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
 
 
 def _numeric(value, name: str) -> np.ndarray:

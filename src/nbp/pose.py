@@ -96,3 +96,13 @@ def pose_to_z_up(pose: Pose) -> tuple[float, float, float, float]:
     yaw = -pose.yaw
     yaw = math.atan2(math.sin(yaw), math.cos(yaw))
     return pose.x, -pose.z, pose.y, yaw
+
+
+def allowed_moves_from_z_up(allowed) -> np.ndarray:
+    """``(5,)`` bool: the moves a Z-up robot can make, given in its own order (stay, +x, -x, +y, -y
+    of its world), in the planner's order (stay, +X, -X, +Z, -Z of the Y-up world): +Z here is -y
+    there (:data:`Z_UP_TO_Y_UP`)."""
+    a = np.asarray(allowed, dtype=bool).reshape(-1)
+    if a.shape != (5,):
+        raise ValueError(f"allowed moves are 5 booleans (stay, +x, -x, +y, -y), got shape {np.shape(allowed)}")
+    return a[[0, 1, 2, 4, 3]].copy()
