@@ -119,7 +119,7 @@ def test_report_opens_in_a_browser_with_every_table_and_picture(results, tmp_pat
 
 
 def test_report_of_a_folder_tells_its_configuration_and_bounds_the_pictures(results, tmp_path):
-    from nbp.viz.html_report import write_report
+    from nbp.eval.html import write_report
 
     res, _ = results
     index = write_report([res], tmp_path / "report", picture_scenes=0, progress=False)

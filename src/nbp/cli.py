@@ -478,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "against [default: fbe if it is in exactly one folder, else the first]")
     p.set_defaults(handler=cmd_compare, on_interrupt="nothing was written")
 
-    from nbp.viz.html_report import register as register_report  # nbp report: the HTML page of results folders
+    from nbp.eval.html import register as register_report  # nbp report: the HTML page of results folders
     register_report(sub)
     from nbp.eval.table2 import register as register_reproduce  # nbp reproduce table2
     register_reproduce(sub)

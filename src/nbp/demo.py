@@ -7,7 +7,7 @@ and, when the shipped checkpoint is present, ``nbp``, ``nbp-rate`` (goals ranked
 ``nbp-rate-random-headings`` (the same with uniform headings along its paths) and ``nbp-frontier``
 (NBP with the frontier fallback) on them from the same start poses (100 steps,
 the paper's Simple budget), and writes the table, the coverage curves, one top-down picture per
-policy and the HTML report of them all (``report/index.html``, :mod:`nbp.viz.html_report`).
+policy and the HTML report of them all (``report/index.html``, :mod:`nbp.eval.html`).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def run_demo(out: Path, workers: int | None = None) -> int:
     from nbp.provenance import code_record
     from nbp.io import write_json
     from nbp.scenes.generator.dataset import generate_dataset, plan_dataset
-    from nbp.viz.html_report import picture_name, section_name, write_report
+    from nbp.eval.html import picture_name, section_name, write_report
     from nbp.viz.topdown import coverage_plot
 
     out.mkdir(parents=True, exist_ok=True)
