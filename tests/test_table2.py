@@ -28,7 +28,7 @@ def _dataset(root):
 def test_reproduce_two_levels_then_resume(tmp_path):
     data, out = _dataset(tmp_path / "data"), tmp_path / "table"
     args = dict(levels=("simple", "normal"), policies=("random", "fbe"), trajectories=1, workers=1, progress=False,
-                evaluate_args=["--preset", "tiny", "--steps", "4"])
+                preset="tiny", steps=4)
     reproduce(out, data, **args)
     md = (out / "table2.md").read_text()
     assert "## simple, test split" in md and "## normal, test split" in md

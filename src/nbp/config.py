@@ -167,6 +167,49 @@ def level_budget(sim: "SimConfig", levels: set, explicit: bool = False) -> "SimC
     return sim
 
 
+@dataclass(frozen=True)
+class SimOptions:
+    """The simulator settings a command is given (``nbp explore`` / ``nbp evaluate``: ``--preset``,
+    ``--level``, ``--set``, ``--backend``, ``--steps``, ``--epsilon``); ``None`` / empty: not given.
+
+    The step budget, weakest first: the preset's, the scenes' level (:meth:`for_levels`),
+    ``level``, ``sets``' ``max_steps``, ``steps``."""
+
+    preset: str = "aimdoom"
+    level: str | None = None
+    sets: tuple[str, ...] = ()
+    backend: str | None = None
+    steps: int | None = None
+    epsilon: float | None = None
+
+    def config(self) -> "SimConfig":
+        """The resolved config (before the scenes' level is known); one-line errors."""
+        cfg = sim_preset(self.preset)
+        if self.level:
+            if self.level not in STEP_BUDGETS:
+                raise NbpError(f"unknown level {self.level!r} (choose from {', '.join(STEP_BUDGETS)})")
+            cfg = cfg.replace(max_steps=STEP_BUDGETS[self.level])
+        if self.sets:
+            cfg = parse_overrides(cfg, list(self.sets))
+        if self.backend:
+            cfg = cfg.replace(backend=self.backend)
+        if self.steps is not None:
+            if self.steps <= 0:
+                raise NbpError(f"--steps must be positive, got {self.steps}")
+            cfg = cfg.replace(max_steps=self.steps)
+        if self.epsilon is not None:
+            if self.epsilon <= 0:
+                raise NbpError(f"--epsilon must be positive, got {self.epsilon}")
+            cfg = cfg.replace(coverage=dataclasses.replace(cfg.coverage, epsilon=self.epsilon))
+        return cfg
+
+    def for_levels(self, sim: "SimConfig", levels: set) -> "SimConfig":
+        """``sim`` with the budget of the scenes' ``levels`` when they share one and no budget was
+        given (:func:`level_budget`)."""
+        explicit = self.steps is not None or self.level is not None or sets_key(list(self.sets), "max_steps")
+        return level_budget(sim, levels, explicit)
+
+
 def _aimdoom() -> SimConfig:
     return SimConfig(name="aimdoom")
 

@@ -3,8 +3,8 @@
 One results folder refuses a changed checkpoint or option (its tables would mix runs), so two
 checkpoints, two option values or two versions of a policy are evaluated into two folders;
 :func:`merge_folders` puts their episodes side by side, checked to be comparable (the same
-simulator settings, the same start pose for every episode they pair), and ``nbp compare`` writes
-the usual tables (:func:`nbp.eval.report.write_reports`) for them.
+simulator settings, the same start pose for every episode they pair), and :func:`run_compare`
+(``nbp compare``) writes the usual tables (:func:`nbp.eval.report.write_reports`) for them.
 """
 
 from __future__ import annotations
@@ -132,3 +132,33 @@ def _oracles(folder: Path, policies: list[str]) -> list[str]:
         rows = []
     marked = {r.get("policy") for r in rows if isinstance(r, dict) and r.get("oracle") is True}
     return [p for p in policies if (is_oracle(p) if p in POLICIES else p in marked)]
+
+
+def run_compare(folders: list[str | Path], out: str | Path, reference: str | None = None) -> Path:
+    """``nbp compare``: the tables of the merged episodes of ``folders`` (:func:`merge_folders`)
+    written into the new folder ``out`` (summary.md/csv/json, paired.csv, episodes.csv/json,
+    coverage.png/pdf, config.json naming the folders compared); ``reference``: the policy label the
+    others are paired against. Returns ``out``."""
+    from nbp.eval.report import write_coverage_plot, write_reports
+    from nbp.io import output_folder, write_json
+    from nbp.provenance import code_record
+
+    out = Path(out)
+    if any(Path(f).resolve() == out.resolve() for f in folders):
+        raise NbpError("--out must be a new folder, not one of the results folders compared")
+    if (out / "episodes").exists() or ((out / "config.json").is_file()
+                                       and "compared" not in read_json_object(out / "config.json", "choose another --out")):
+        raise NbpError(f"{out} is a results folder of nbp evaluate: its tables would be replaced; choose another --out")
+    results, policies, sim, oracles = merge_folders(folders)
+    if reference is not None and reference not in policies:
+        raise NbpError(f"--reference {reference} is not one of the policies ({', '.join(policies)})")
+    out = output_folder(out)
+    epsilon, budget = sim["coverage"]["epsilon"], sim["max_steps"]
+    table = write_reports(out, results, policies, epsilon, budget, reference=reference, oracles=oracles)
+    write_coverage_plot(out, results, policies, budget,
+                        title=f"{len({r['scene'] for r in results})} scene(s), {budget} steps, epsilon {epsilon:g} m")
+    write_json(out / "config.json", {"compared": [str(Path(f).resolve()) for f in folders],
+                                     "policies": policies, "sim": sim, "nbp": code_record()})
+    print(table)
+    print(f"results in {out}/ (summary.md/csv/json, paired.csv, episodes.csv/json, coverage.png/pdf)")
+    return out

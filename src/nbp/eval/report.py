@@ -180,3 +180,12 @@ def write_reports(out: Path, results: list[dict], policies: list[str], epsilon: 
         table += "\n" + paired_markdown(paired)
     atomic_write_text(out / "summary.md", table)
     return table
+
+
+def write_coverage_plot(out: Path, results: list[dict], policies: list[str], budget: int, title: str) -> None:
+    """``out/coverage.png`` (and ``.pdf``): each policy's mean coverage over the ``budget`` steps."""
+    from nbp.eval.metrics import padded_curve
+    from nbp.viz.topdown import coverage_plot
+
+    curves = {p: [padded_curve(r["coverage_curve"], budget) for r in results if r["policy"] == p] for p in policies}
+    coverage_plot({k: v for k, v in curves.items() if v}, out / "coverage.png", title=title)

@@ -55,14 +55,17 @@ def folder(out: Path, level: str, split: str) -> Path:
 
 def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT_POLICIES, trajectories: int = 5,
               seen: bool = False, seen_trajectories: int = 1, workers: int | None = None, checkpoints: dict | None = None,
-              progress: bool = True, evaluate_args: list[str] | None = None) -> Path:
+              progress: bool = True, preset: str | None = None, steps: int | None = None, sets=()) -> Path:
     """Evaluate ``policies`` on every level's test split (and train split with ``seen``) of the dataset
     ``data`` (``<data>/<level>/{train,test}``; a level without maps is generated: 100 maps from seed
     0, 70 train and 30 test), then write the tables (:func:`write_table`). ``checkpoints``: level ->
     checkpoint path of the learned policies (default: the level's shipped checkpoint; a level
-    without one is an error when a learned policy is asked for). ``evaluate_args``: more arguments
-    of ``nbp evaluate`` (e.g. ``["--preset", "tiny", "--steps", "5"]``). Returns ``out``."""
-    from nbp.cli import main as cli_main
+    without one is an error when a learned policy is asked for). ``preset``, ``steps``, ``sets``
+    (``key=value`` strings): the simulator settings of every evaluation, as ``nbp evaluate``'s
+    ``--preset``, ``--steps``, ``--set`` (default: the aimdoom preset, each level's budget). Each
+    level's folder is :func:`nbp.eval.run.run_evaluate`'s. Returns ``out``."""
+    from nbp.config import SimOptions
+    from nbp.eval.run import run_evaluate
     from nbp.model.checkpoint import shipped_checkpoint
     from nbp.policies.registry import policy_class
 
@@ -71,6 +74,7 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
     if unknown:
         raise NbpError(f"unknown level(s) {', '.join(unknown)} (choose from {', '.join(LEVELS)})")
     learned = [p for p in policies if getattr(policy_class(p), "needs_checkpoint", False)]
+    sim = SimOptions(preset=preset or "aimdoom", steps=steps, sets=tuple(sets))
     for level in levels:
         ckpt = (checkpoints or {}).get(level) or (shipped_checkpoint(level, fallback=False) if learned else None)
         if learned and ckpt is None:
@@ -84,11 +88,15 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
             argv += ["--checkpoint", str(ckpt)] if learned else []
             argv += ["--workers", str(workers)] if workers is not None else []
             argv += [] if progress else ["--no-progress"]
-            argv += list(evaluate_args or [])
-            print(f"== {level} {split}: {' '.join(argv)}")
-            status = cli_main(argv)
-            if status:
-                raise NbpError(f"nbp evaluate failed on {level} {split} (exit {status})")
+            argv += ["--steps", str(steps)] if steps is not None else []
+            argv += ["--preset", preset] if preset is not None else []
+            argv += [a for item in sets for a in ("--set", item)]
+            print(f"== {level} {split}: {' '.join(argv)}")  # the run as an nbp command
+            try:
+                run_evaluate(data / level, folder(out, level, split), list(policies), sim, split=split, trajectories=n,
+                             seed=0, workers=workers, checkpoint=str(ckpt) if learned else None, progress=progress)
+            except NbpError as exc:
+                raise NbpError(f"nbp evaluate failed on {level} {split}: {exc}") from None
     write_table(out, [lv for lv in LEVELS if lv in levels])
     return out
 
@@ -270,10 +278,8 @@ def _cmd_table2(args) -> int:
             raise NbpError(f"--checkpoint {item!r}: no such file")
         checkpoints[level.strip()] = path
     out = reproduce(args.out, args.data, levels, policies, args.trajectories, args.seen, args.seen_trajectories,
-                    args.workers, checkpoints, progress=not args.no_progress,
-                    evaluate_args=([] if args.steps is None else ["--steps", str(args.steps)])
-                    + ([] if args.preset is None else ["--preset", args.preset])
-                    + [a for item in args.set for a in ("--set", item)])
+                    args.workers, checkpoints, progress=not args.no_progress, preset=args.preset, steps=args.steps,
+                    sets=args.set)
     if args.docs:
         preamble = Path(args.preamble).read_text() if args.preamble else ""
         print(f"results document {write_docs(out, args.docs, levels, preamble)}")
