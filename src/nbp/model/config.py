@@ -7,8 +7,11 @@ Presets:
 
 - ``paper``: the sizes of the paper (section 5.1): input 256 x 256 over 40 m, channels
   64-128-256-512-1024 (bottleneck 16 x 16 x 1024), value map 64 x 64 x 8, obstacle map 256 x 256.
-- ``cpu``: sized so that the Simple training split trains on 2 CPU cores in about 2 hours and a
-  decision takes well under 100 ms on one CPU core (see docs/nbp.md for the measured figures).
+- ``cpu``: the recipe of the shipped models, sized for 2 CPU cores: input 128 x 128, channels
+  8-16-32-64-128 with group norm, value map 32 x 32 x 8, obstacle map 128 x 128, trained on
+  value labels from the oracle (every reachable window point and heading), one 32-sample pass an
+  optimiser step at lr 5e-4; about 17 minutes an iteration on the Simple training maps
+  (docs/nbp.md for the measured figures).
 """
 
 from __future__ import annotations
@@ -41,8 +44,8 @@ class ModelConfig:
     slice_hi: float = 4.0
     density_sub: int = 2  # > 0: count occupied sub-voxels (sub x sub per cell, density_dy high), 0: raw point counts
     density_dy: float = 0.25
-    # The cpu preset's: the brief's example sizes, trained with bf16 passes (docs/nbp.md). The first two
-    # shipped models used (8, 16, 32, 64, 128), which explored the validation maps less.
+    # The brief's example sizes (the model shipped until 2026-12-23, trained on the paper's path labels
+    # with bf16 passes); the cpu preset sets its own (below).
     channels: tuple[int, ...] = (16, 32, 64, 128, 256)
     value_size: int = 32
     obstacle_size: int = 128
@@ -53,7 +56,8 @@ class ModelConfig:
     obstacle_threshold: float = 0.13  # predicted obstacle probability above which a cell blocks
     # Inference: goal score -= this where the goal's value-map cell already holds observed points (the
     # published code's rule). 10 label units (0.10 coverage) is above the values the model predicts,
-    # so never-observed cells come first; chosen on the validation maps (docs/nbp.md).
+    # so never-observed cells come first; chosen on the validation maps (docs/nbp.md) for models of the
+    # paper's labels. Oracle labels already count what is covered: the cpu preset sets 0.
     observed_penalty: float = 10.0
 
     def __post_init__(self):
@@ -263,12 +267,13 @@ def _paper() -> tuple[ModelConfig, TrainConfig]:
 
 
 def _cpu() -> tuple[ModelConfig, TrainConfig]:
-    return (ModelConfig(preset="cpu"),
-            # 14 iterations: the run of the shipped model (bf16 passes, 107 min on the 2-core Intel
-            # machine of 2026-12-16); the checkpoint shipped is the iteration that explored the
-            # validation maps best (9), not the lowest validation loss (docs/nbp.md).
-            TrainConfig(iterations=14, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=4,
-                        val_samples=600, max_train_samples=3000,
+    # The recipe of the shipped Simple model (docs/experiments.md, "Value labels from the oracle"):
+    # dense oracle labels need many small optimiser steps to learn (~100 before the value head
+    # moves), group norm keeps those steps smooth, and with the true value map the goals are
+    # already the ones worth visiting, so no penalty on observed cells.
+    return (ModelConfig(preset="cpu", channels=(8, 16, 32, 64, 128), norm="group", observed_penalty=0.0),
+            TrainConfig(iterations=8, trajectories_first=1, trajectories=1, batch_size=32, accum_steps=1,
+                        lr=5e-4, val_samples=600, max_train_samples=3000, value_labels="oracle",
                         # The published code's 5% of pixels and 50k GT points; a quarter-size image
                         # keeps the same points per frame at a quarter of the rays.
                         sim_overrides=("camera.width=228", "camera.height=128", "coverage.pixel_stride=5",

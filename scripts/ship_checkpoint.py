@@ -1,0 +1,75 @@
+"""Ship one iteration of a training run as the package's checkpoint of a level.
+
+    python scripts/ship_checkpoint.py RUN ITERATION LEVEL --selection "why this iteration" [--cores 2]
+
+Copies ``RUN/model_iter<ITERATION>.pt`` to ``src/nbp/checkpoints/nbp_cpu_<LEVEL>.pt`` with, in its
+meta, the selection note and the compute it took (wall seconds of collection, training and
+selection up to that iteration, from the run's ``state.json`` and ``log.csv``; CPU-hours = wall
+hours x ``--cores``, an upper bound: the run's processes shared that many cores), and writes the
+run's settings, log and curve beside it (``.config.json``, ``.log.csv``, ``.steps.csv``,
+``.training.png``). The checkpoint is refused above 20 MB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+LIMIT = 20 * 2**20
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path)
+    p.add_argument("iteration", type=int)
+    p.add_argument("level")
+    p.add_argument("--selection", required=True, help="how the iteration was chosen (stored in the meta)")
+    p.add_argument("--cores", type=int, default=2, help="cores the run had (CPU-hours = wall hours x cores)")
+    p.add_argument("--machine", default="", help="the machine, in words (stored in the meta)")
+    args = p.parse_args(argv)
+    run, n = args.run, args.iteration
+    payload = torch.load(run / f"model_iter{n}.pt", map_location="cpu", weights_only=True)
+    timing = json.loads((run / "state.json").read_text()).get("timing", {})
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    kept = [r for r in rows if int(r["iteration"]) <= n]
+    select = sum(float(r.get("select_seconds") or 0.0) for r in kept)
+    work = sum(v for k, v in timing.items() if int(k.rsplit("_", 1)[1]) <= n)
+    hours = (work + select) / 3600
+    payload["meta"].update({
+        "selection": args.selection,
+        "wall_hours": round(hours, 2),
+        "cpu_hours": round(hours * args.cores, 2),
+        "gpu_hours": 0.0,
+        "machine": args.machine or f"{args.cores} CPU cores",
+        "run_iterations": len(rows),
+    })
+    dest = ROOT / "src" / "nbp" / "checkpoints" / f"nbp_cpu_{args.level}.pt"
+    torch.save(payload, dest)
+    if dest.stat().st_size > LIMIT:
+        dest.unlink()
+        sys.exit(f"error: {dest.name} is {dest.stat().st_size / 2**20:.1f} MB, above the 20 MB of a shipped checkpoint")
+    stem = dest.with_suffix("")
+    shutil.copyfile(run / "config.json", f"{stem}.config.json")
+    with open(f"{stem}.log.csv", "w", newline="") as f:  # the iterations up to the shipped one
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(kept)
+    with open(run / "steps.csv") as src, open(f"{stem}.steps.csv", "w") as out:
+        lines = src.readlines()
+        out.write(lines[0])
+        out.writelines(line for line in lines[1:] if int(line.split(",", 1)[0]) <= n)
+    shutil.copyfile(run / "training.png", f"{stem}.training.png")
+    print(f"{dest.relative_to(ROOT)}: iteration {n} of {run}, {dest.stat().st_size / 2**20:.1f} MB, "
+          f"{hours:.2f} h wall, {hours * args.cores:.2f} CPU-hours")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
