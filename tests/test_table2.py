@@ -93,9 +93,11 @@ def test_shipped_simple_checkpoint_beats_random_on_a_fixed_scene():
     sim = sim_preset("aimdoom").replace(max_steps=30, camera=sim_preset("tiny").camera)
     mesh, meta = rooms_mesh("demo")
     scene = build_scene(mesh, sim.agent, sim.coverage, meta=meta, name="demo")
+    # the policy chosen for the shipped model: its value map's heading channels carry no information
+    # (docs/nbp.md), so its paths look uniformly around; `nbp` itself is about random here
     cov = {}
-    for name in ("random", "nbp"):
+    for name in ("random", "nbp-rate-random-headings"):
         runs = [run_episode(ExplorationEnv(scene, sim), make_policy(name), start, seed=k).final_coverage
                 for k, start in enumerate(scene.start_poses(2, 0))]
         cov[name] = float(np.mean(runs))
-    assert cov["nbp"] > cov["random"] + 0.05
+    assert cov["nbp-rate-random-headings"] > cov["random"] + 0.1
