@@ -1,8 +1,8 @@
 """A ``gymnasium.Env`` over one scene or a set of scenes, around :class:`nbp.sim.env.ExplorationEnv`.
 
 Scenes: a mesh file, a scene folder, a folder of scenes or a dataset (``<level>/<split>/<map>/``), found as
-``nbp evaluate --scenes`` finds them (:func:`nbp.eval.benchmark.discover_scenes`, ``split`` keeps one split) and
-named as it names them (:func:`nbp.eval.benchmark.scene_key`); or a list of such paths and loaded
+``nbp evaluate --scenes`` finds them (:func:`nbp.scenes.discovery.discover_scenes`, ``split`` keeps one split) and
+named as it names them (:func:`nbp.scenes.discovery.scene_key`); or a list of such paths and loaded
 :class:`nbp.scenes.scene.Scene` s; or a dict ``{name: scene}``. Each :meth:`GymExplorationEnv.reset` draws a
 scene with the env's random generator (same seed, same scene and start) unless ``options={"scene": i}``
 chooses it (an index into :attr:`GymExplorationEnv.scene_names` or a name). A scene is loaded the first time it
@@ -86,7 +86,7 @@ def scene_sources(scenes, split: str | None = None) -> tuple[list[str], list[Sce
     :class:`Scene`, a list of those, or a dict ``{name: scene}``. A folder of scenes gives each scene its
     ``nbp evaluate`` name below it; two scenes of a list of the same name are named by their paths below the
     folder the list shares. One-line :class:`NbpError` s for anything else, an empty set, a name given twice."""
-    from nbp.eval.benchmark import discover_scenes, scene_key
+    from nbp.scenes.discovery import discover_scenes, scene_key
 
     if isinstance(scenes, Mapping):
         names, sources = [], []

@@ -113,7 +113,7 @@ DEFAULTS = {"level": "simple", "scenes": "data/aimdoom", "preset": "cpu", "sim_p
 def _training_scenes(args) -> list[str]:
     """The scenes ``--scenes``/``--level``/``--split``/``--max-scenes`` select (absolute paths)."""
     from nbp.config import STEP_BUDGETS
-    from nbp.eval.benchmark import discover_scenes
+    from nbp.scenes.discovery import discover_scenes
 
     if args.max_scenes is not None and args.max_scenes < 1:
         raise NbpError(f"--max-scenes must be at least 1, got {args.max_scenes}")
@@ -164,7 +164,7 @@ def _check_resume_arguments(args, explicit: set, saved: dict) -> None:
 
 def run_train(args) -> int:
     from nbp.config import sim_preset
-    from nbp.eval.benchmark import discover_scenes
+    from nbp.scenes.discovery import discover_scenes
     from nbp.io import output_folder
     from nbp.model.config import ModelConfig, preset, replace
     from nbp.train.loop import train
