@@ -56,11 +56,12 @@ def test_planner_takes_world_points_instead_of_depth(small_scene, tiny_sim):
 
 def test_refused_moves_without_a_bump_sensor_are_learnt_from_reports(small_scene, tiny_sim):
     """No allowed_moves given: NBP asks for some moves into walls, the robot reports them refused,
-    the policy keeps them blocked, and the agent still explores the scene."""
+    the policy keeps them blocked, and the agent still explores the scene (with the shipped model's
+    chosen policy: its value-map headings carry no information, docs/nbp.md)."""
     sim = tiny_sim.replace(max_steps=40)
     env = ExplorationEnv(small_scene, sim)
     start = small_scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
-    planner = Planner("nbp", sim)
+    planner = Planner("nbp-rate-random-headings", sim)
     trajectory = _drive(env, planner, start, give_allowed=False)
     refused = sum(np.allclose(a[:2], b[:2]) for a, b in zip(trajectory, trajectory[1:]))
     assert refused >= 1 and len(planner.policy.known.blocked) >= refused
