@@ -257,7 +257,7 @@ def test_points_take_the_sensor_position_whatever_its_axes(tiny_sim):
         p.observe(np.full((tiny_sim.camera.height, tiny_sim.camera.width), 2.0, np.float32), lidar)
 
 
-@pytest.mark.parametrize("name", ["fbe", "nbp"])
+@pytest.mark.parametrize("name", ["fbe", "nbp-rate-random-headings"])  # the shipped model's chosen policy
 def test_planned_path_starts_at_the_target_and_is_followed(small_scene, tiny_sim, name):
     sim = tiny_sim.replace(max_steps=60)
     env = ExplorationEnv(small_scene, sim)
