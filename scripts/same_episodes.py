@@ -2,11 +2,14 @@
 proof that a refactoring changed no decision.
 
     .venv/bin/python scripts/same_episodes.py --record before.json [--scenes A,B] [--steps 100]
-    .venv/bin/python scripts/same_episodes.py --check before.json
+    .venv/bin/python scripts/same_episodes.py --check before.json [--reuse]
 
 Each policy runs from the first recorded start of each scene (seed 0) with the shipped checkpoint
 and the aimdoom simulator; the record holds every pose and the coverage curve. --check runs the
-policies of the record again and exits 1 naming the first episode that differs.
+policies of the record again and exits 1 naming the first episode that differs. Each episode has
+a policy object of its own, unless --reuse: then a policy that declares itself ``reusable`` is made
+once and runs every scene in turn, reset per episode, as a benchmark worker runs it (checked
+against a record made without --reuse, this shows that reusing changes no episode).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ POLICIES = ("random", "fbe", "nbp", "nbp-frontier", "nbp-rate", "nbp-rate-random
             "nbp-oracle-no-false-free", "nbp-oracle-no-missed-free")
 
 
-def run(scenes: list[str], policies, steps: int) -> dict:
+def run(scenes: list[str], policies, steps: int, reuse: bool = False) -> dict:
     from nbp.config import sim_preset
     from nbp.eval.episode import run_episode
     from nbp.policies.registry import make_policy
@@ -29,13 +32,16 @@ def run(scenes: list[str], policies, steps: int) -> dict:
     from nbp.sim.env import ExplorationEnv
 
     sim = sim_preset("aimdoom").replace(max_steps=steps)
-    out = {}
+    out, made = {}, {}
     for path in scenes:
         scene = load_scene(path, sim.agent, sim.coverage)
         env = ExplorationEnv(scene, sim)
         start = scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
         for name in policies:
-            r = run_episode(env, make_policy(name), start, seed=0)
+            policy = made[name] if name in made else make_policy(name)
+            if reuse and policy.reusable:
+                made[name] = policy
+            r = run_episode(env, policy, start, seed=0)
             out[f"{scene.name}/{name}"] = {"poses": [[round(float(v), 6) for v in p] for p in r.trajectory],
                                            "coverage": [round(c, 9) for c in r.coverage_curve]}
             print(f"{scene.name} {name}: {r.final_coverage:.4f}", flush=True)
@@ -48,16 +54,17 @@ def main(argv=None) -> int:
     ap.add_argument("--check", default=None)
     ap.add_argument("--scenes", default=DEFAULT_SCENES)
     ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--reuse", action="store_true", help="one object per reusable policy for all episodes")
     a = ap.parse_args(argv)
     if bool(a.record) == bool(a.check):
         ap.error("give exactly one of --record and --check")
     if a.record:
-        episodes = run(a.scenes.split(","), POLICIES, a.steps)
+        episodes = run(a.scenes.split(","), POLICIES, a.steps, a.reuse)
         Path(a.record).write_text(json.dumps({"scenes": a.scenes.split(","), "steps": a.steps, "episodes": episodes}))
         return 0
     record = json.loads(Path(a.check).read_text())
     policies = list(dict.fromkeys(k.split("/", 1)[1] for k in record["episodes"]))
-    now = run(record["scenes"], policies, record["steps"])
+    now = run(record["scenes"], policies, record["steps"], a.reuse)
     for key, old in record["episodes"].items():
         if now.get(key) != old:
             first = next((i for i, (p, q) in enumerate(zip(old["poses"], now[key]["poses"])) if p != q), None)

@@ -137,3 +137,50 @@ def test_fbe_does_not_plan_a_move_the_bump_sensor_refuses(small_scene, tiny_sim,
         blocked += int(info["blocked"])
     assert refused == blocked  # the bump sensor and the simulator agree
     assert (refused == 0) if use else (refused > 0)
+
+
+def _reusable_builtins() -> list[str]:
+    from nbp.policies.registry import POLICIES, policy_class
+
+    return [name for name in POLICIES if policy_class(name).reusable]
+
+
+def test_the_builtin_policies_are_reusable():
+    from nbp.policies.registry import POLICIES
+
+    assert _reusable_builtins() == list(POLICIES)
+
+
+@pytest.mark.parametrize("name", _reusable_builtins())
+def test_a_reusable_policy_replays_an_episode_after_another(name, small_scene, tiny_sim):
+    """One object, reset per episode, gives the episodes that a new object each time gives (the
+    benchmark's workers run it so)."""
+    env = ExplorationEnv(small_scene, tiny_sim)
+    starts = small_scene.start_poses(2, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)
+    fresh = run_episode(env, make_policy(name), starts[0], seed=3)
+    policy = make_policy(name)
+    run_episode(env, policy, starts[1], seed=4)
+    again = run_episode(env, policy, starts[0], seed=3)
+    assert again.trajectory == fresh.trajectory and again.coverage_curve == fresh.coverage_curve
+    assert again.policy_stats == fresh.policy_stats
+
+
+def test_a_benchmark_worker_makes_a_reusable_policy_once(small_scene_dir, tiny_sim, tmp_path, monkeypatch):
+    from nbp.eval.benchmark import evaluate
+    from nbp.policies import registry
+    from nbp.policies.random_walk import RandomPolicy
+
+    class Fresh(RandomPolicy):  # the default of a policy of one's own: made for each episode
+        name = "fresh-random"
+        reusable = False
+
+    monkeypatch.setitem(registry.USER_POLICIES, "fresh-random", registry.UserPolicy(Fresh, __file__, __file__))
+    made, real = [], registry.make_policy
+    monkeypatch.setattr(registry, "make_policy", lambda name, **kw: made.append(name) or real(name, **kw))
+    results = evaluate([small_scene_dir], small_scene_dir.parent, ["random", "fresh-random"], 3, 0, tmp_path / "res",
+                       tiny_sim.replace(max_steps=3), workers=1, progress=False)
+    assert len(results) == 6
+    assert made.count("random") == 2  # checked before the run, then once by the worker
+    assert made.count("fresh-random") == 1 + 3
+    by = {(r["policy"], r["trajectory_index"]): r["trajectory"] for r in results}
+    assert all(by["random", k] == by["fresh-random", k] for k in range(3))  # the same seeds, the same walk

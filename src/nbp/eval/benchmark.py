@@ -52,6 +52,8 @@ def episode_file(out: Path, task: Task) -> Path:
 
 
 # -- worker side ------------------------------------------------------------------------------
+#: A worker's settings (:func:`_init_worker`), the environment of its current scene and its
+#: reusable policies, kept between its episodes.
 _worker_state: dict = {}
 
 
@@ -90,16 +92,29 @@ def episode_seed(seed: int, trajectory_index: int) -> int:
     return seed * 1000 + trajectory_index
 
 
+def _policy_for(name: str):
+    """The worker's policy ``name`` with the run's options: made once and kept for the worker's
+    later episodes when it is :attr:`~nbp.policies.base.Policy.reusable` (each episode resets it;
+    a learned policy loads its checkpoint once a worker), else made for each episode."""
+    from nbp.policies.registry import make_policy
+
+    kept = _worker_state.setdefault("policies", {})
+    if name in kept:
+        return kept[name]
+    policy = make_policy(name, **_worker_state["policy_kwargs"].get(name, {}))
+    if getattr(policy, "reusable", False):
+        kept[name] = policy
+    return policy
+
+
 def run_task(task: Task, out: str) -> dict:
     """Run one episode and write its JSON; returns the result as a dict."""
     from nbp.eval.episode import run_episode
-    from nbp.policies.registry import make_policy
 
     env = _env_for(task.scene_path)
     sim = _worker_state["sim"]
     starts = env.scene.start_poses(task.trajectory_index + 1, task.seed, sim.agent.n_headings, sim.agent.move_step)
-    kwargs = _worker_state["policy_kwargs"].get(task.policy, {})
-    policy = make_policy(task.policy, **kwargs)
+    policy = _policy_for(task.policy)
     result = run_episode(env, policy, starts[task.trajectory_index], seed=episode_seed(task.seed, task.trajectory_index),
                          trajectory_index=task.trajectory_index)
     result.scene = task.scene_name

@@ -35,6 +35,12 @@ class Policy:
     oracle = False
     #: Whether the policy runs a learned model, so that it takes a ``checkpoint`` (``--checkpoint``).
     needs_checkpoint = False
+    #: Whether :meth:`reset` starts every episode afresh (all that an episode changes is set there),
+    #: so that one object runs episode after episode with the same results as a new object each time:
+    #: a benchmark worker then makes the policy once (a learned one loads its checkpoint once) and
+    #: resets it per episode. ``False`` (a new object per episode) suits a policy that keeps, from
+    #: its constructor, state that its episodes change.
+    reusable = False
 
     def check_config(self, config: SimConfig) -> None:
         """Raise ``NbpError`` when the policy cannot run with ``config`` (called before any episode

@@ -55,6 +55,7 @@ class FBEConfig:
 
 class FrontierPolicy(Policy):
     name = "fbe"
+    reusable = True
 
     def __init__(self, config: FBEConfig | None = None, **options):
         """``config``, or single :class:`FBEConfig` fields as keywords (``goal_radius=2.0``)."""

@@ -257,6 +257,7 @@ class NBVPolicy(Policy):
     """``nbv-ig``: the module docstring; ``config`` or single :class:`NBVConfig` fields as keywords."""
 
     name = "nbv-ig"
+    reusable = True
 
     def __init__(self, config: NBVConfig | None = None, **options):
         self.cfg = with_options(config or NBVConfig(), options, self.name)

@@ -9,6 +9,7 @@ from nbp.policies.base import EpisodeContext, Policy
 
 class RandomPolicy(Policy):
     name = "random"
+    reusable = True
 
     def reset(self, context: EpisodeContext) -> None:
         super().reset(context)

@@ -49,6 +49,7 @@ class NBPPolicy(Policy):
     name = "nbp"
     oracle = False
     needs_checkpoint = True
+    reusable = True  # reset() makes all that an episode changes; the model is loaded once
     config = POLICY_CONFIGS["nbp"]
 
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None, device: str | None = None,
