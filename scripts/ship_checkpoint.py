@@ -52,9 +52,10 @@ def main(argv=None) -> int:
     })
     dest = ROOT / "src" / "nbp" / "checkpoints" / f"nbp_cpu_{args.level}.pt"
     torch.save(payload, dest)
-    if dest.stat().st_size > LIMIT:
+    size = dest.stat().st_size
+    if size > LIMIT:
         dest.unlink()
-        sys.exit(f"error: {dest.name} is {dest.stat().st_size / 2**20:.1f} MB, above the 20 MB of a shipped checkpoint")
+        sys.exit(f"error: {dest.name} is {size / 2**20:.1f} MB, above the 20 MB of a shipped checkpoint")
     stem = dest.with_suffix("")
     shutil.copyfile(run / "config.json", f"{stem}.config.json")
     with open(f"{stem}.log.csv", "w", newline="") as f:  # the iterations up to the shipped one
@@ -66,7 +67,7 @@ def main(argv=None) -> int:
         out.write(lines[0])
         out.writelines(line for line in lines[1:] if int(line.split(",", 1)[0]) <= n)
     shutil.copyfile(run / "training.png", f"{stem}.training.png")
-    print(f"{dest.relative_to(ROOT)}: iteration {n} of {run}, {dest.stat().st_size / 2**20:.1f} MB, "
+    print(f"{dest.relative_to(ROOT)}: iteration {n} of {run}, {size / 2**20:.1f} MB, "
           f"{hours:.2f} h wall, {hours * args.cores:.2f} CPU-hours")
     return 0
 

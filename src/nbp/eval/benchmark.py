@@ -268,6 +268,22 @@ def valid_episode(d) -> bool:
             and isinstance(start, dict) and all(number(start.get(k)) for k in ("x", "z", "heading")))
 
 
+def read_episodes(folder: Path) -> tuple[list[dict], int]:
+    """The finished episodes of a results folder (``episodes/<scene>/<policy>__<k>.json``, sorted)
+    and the number of files there that are none (damaged, foreign: a later run redoes them)."""
+    rows, damaged = [], 0
+    for f in sorted((Path(folder) / "episodes").glob("*/*.json")):
+        try:
+            d = json.loads(f.read_text())
+        except (OSError, ValueError):
+            d = None
+        if valid_episode(d):
+            rows.append(d)
+        else:
+            damaged += 1
+    return rows, damaged
+
+
 #: Start poses a scene at most (:func:`check_run`): days of episodes a scene, far more than a map has
 #: distinct starts on its lattice.
 MAX_TRAJECTORIES = 10_000
@@ -288,21 +304,14 @@ def check_scenes(scenes: list[Path], sim: SimConfig, up: str | None = None,
     (missing, unreadable, empty, non-finite) and its size (:func:`nbp.scenes.scene.check_size`), before
     any episode. The free space is not computed here (that is the workers' work, and cached): a scene
     without room for the agent fails its episodes instead."""
-    from nbp.scenes.mesh import load_mesh
-    from nbp.scenes.scene import _warn_if_z_up, check_size, read_meta
+    from nbp.scenes.scene import check_size, read_scene_mesh
 
     broken = []
     for path in scenes:
         with warnings.catch_warnings(record=True) as hints:
             warnings.simplefilter("always")
             try:
-                mesh_path = find_mesh(Path(path))
-                meta = read_meta(mesh_path)
-                mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"),
-                                 scale=float(meta.get("scale", 1.0)) if scale is None else scale)
-                if up is None and "up" not in meta:
-                    _warn_if_z_up(mesh, mesh_path)
-                check_size(mesh, sim.coverage, str(path))
+                check_size(read_scene_mesh(path, up, scale)[2], sim.coverage, str(path))
             except NbpError as exc:
                 broken.append((Path(path), str(exc)))
         if broken and broken[-1][0] == Path(path):  # a hint on why (a Z-up mesh read Y up); else the workers give it

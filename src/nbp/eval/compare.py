@@ -14,23 +14,14 @@ import warnings
 from pathlib import Path
 
 from nbp.errors import NbpError, NbpWarning
-from nbp.eval.benchmark import valid_episode
+from nbp.eval.benchmark import read_episodes
 from nbp.io import read_json_object, setting_changes
 
 
 def _episodes(folder: Path) -> list[dict]:
     """The finished episodes of a results folder; a damaged file is left out, with a warning (a
     later ``nbp evaluate`` on the folder runs it again)."""
-    rows, damaged = [], 0
-    for f in sorted((folder / "episodes").glob("*/*.json")):
-        try:
-            d = json.loads(f.read_text())
-        except (OSError, ValueError):
-            d = None
-        if valid_episode(d):
-            rows.append(d)
-        else:
-            damaged += 1
+    rows, damaged = read_episodes(folder)
     if damaged:
         warnings.warn(f"{folder}: {damaged} damaged episode file(s) left out (nbp evaluate on the folder runs them "
                       "again)", NbpWarning, stacklevel=2)

@@ -154,14 +154,22 @@ def load_scene(path: str | Path, agent: AgentConfig | None = None, coverage: Cov
     """Load a scene from a mesh file or scene folder; derived data is cached next to the mesh."""
     agent = agent or AgentConfig()
     coverage = coverage or CoverageConfig()
+    mesh_path, meta, mesh = read_scene_mesh(path, up, scale)
+    return build_scene(mesh, agent, coverage, meta=meta, name=mesh_path.parent.name if mesh_path.stem == "mesh"
+                       else mesh_path.stem, cache_dir=_cache_dir(mesh_path) if use_cache else None, path=mesh_path)
+
+
+def read_scene_mesh(path: str | Path, up: str | None = None,
+                    scale: float | None = None) -> tuple[Path, dict, trimesh.Trimesh]:
+    """``(mesh file, meta.json, mesh)`` of a mesh file or scene folder, with the up axis and scale
+    of its meta.json unless given; warns when a mesh read Y up looks Z up."""
     mesh_path = find_mesh(Path(path))
     meta = read_meta(mesh_path)
     mesh = load_mesh(mesh_path, up=up or meta.get("up", "y"),
                      scale=float(meta.get("scale", 1.0)) if scale is None else scale)
     if up is None and "up" not in meta:
         _warn_if_z_up(mesh, mesh_path)
-    return build_scene(mesh, agent, coverage, meta=meta, name=mesh_path.parent.name if mesh_path.stem == "mesh"
-                       else mesh_path.stem, cache_dir=_cache_dir(mesh_path) if use_cache else None, path=mesh_path)
+    return mesh_path, meta, mesh
 
 
 def _warn_if_z_up(mesh: trimesh.Trimesh, path: Path) -> None:

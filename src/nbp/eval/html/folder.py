@@ -28,6 +28,7 @@ class ResultsFolder:
 def read_folder(path: Path) -> ResultsFolder:
     """Read a results folder of ``nbp evaluate`` or ``nbp compare``; a one-line ``NbpError`` when it
     is none (missing, a file, no config.json, no finished episode) or cannot be read."""
+    from nbp.eval.benchmark import read_episodes
     from nbp.io import read_json_object
 
     if not path.exists():
@@ -39,29 +40,11 @@ def read_folder(path: Path) -> ResultsFolder:
     config = read_json_object(path / "config.json", "is it a results folder of nbp evaluate?")
     if not isinstance(config.get("sim"), dict) or not isinstance(config["sim"].get("max_steps"), int):
         raise NbpError(f"{path / 'config.json'} holds no simulator settings: is it a results folder of nbp evaluate?")
-    episodes, damaged = _episodes(path)
+    episodes, damaged = read_episodes(path)
     summary = _summary(path, config, episodes)
     if not summary["policies"]:
         raise NbpError(f"{path} holds no finished episode")
     return ResultsFolder(path, config, episodes, summary, damaged)
-
-
-def _episodes(path: Path) -> tuple[list[dict], int]:
-    """The finished episodes in ``path/episodes/<scene>/<policy>__<k>.json`` and the number of
-    files there that are none (damaged, foreign)."""
-    from nbp.eval.benchmark import valid_episode
-
-    rows, damaged = [], 0
-    for f in sorted((path / "episodes").glob("*/*.json")):
-        try:
-            d = json.loads(f.read_text())
-        except (OSError, ValueError):
-            d = None
-        if valid_episode(d):
-            rows.append(d)
-        else:
-            damaged += 1
-    return rows, damaged
 
 
 def _summary(path: Path, config: dict, episodes: list[dict]) -> dict:
