@@ -35,7 +35,6 @@ from nbp.io import atomic_write_text
 from nbp.progress import progress_bar
 from nbp.provenance import source_tag
 from nbp.scenes.discovery import discover_scenes, scene_key  # noqa: F401 (also nbp.eval.benchmark's)
-from nbp.scenes.scene import find_mesh
 
 
 @dataclass(frozen=True)
