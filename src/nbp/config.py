@@ -87,10 +87,15 @@ class AgentConfig:
                            f"camera_height ({self.camera_height} m): the body would reach below the floor")
 
 
+#: The settings of ``coverage.gt_visible``.
+GT_VISIBLE = ("auto", "on", "off")
+
+
 @dataclass(frozen=True)
 class CoverageConfig:
     """Surface coverage: a ground-truth point is covered when a reconstructed point lies within
-    ``epsilon``. Ground truth is sampled area-weighted at one point per ``gt_spacing``^2."""
+    ``epsilon``. Ground truth is sampled area-weighted at one point per ``gt_spacing``^2, and with
+    ``gt_visible`` on kept only where the reachable free space sees it (docs/metrics.md)."""
 
     epsilon: float = 0.5
     gt_spacing: float = 0.05
@@ -99,6 +104,13 @@ class CoverageConfig:
     recon_voxel: float = 0.05  # reconstruction keeps one point per voxel of this size; coverage counts those points
     pixel_stride: int = 1  # use every n-th pixel of each frame (1 = all)
     completeness: bool = False  # also report the MP3D pair Comp.(%) / Comp.(cm) per episode (costs a k-d tree query)
+    # Ground truth restricted to what the reachable free space sees (nbp.scenes.visibility): "on", "off", or
+    # "auto" (on, except for generated and imported WAD maps, recognised by their meta.json's "source").
+    gt_visible: str = "auto"
+    gt_visible_spacing: float = 0.5  # metres between the viewpoints on the reachable moving plane
+    gt_visible_nearest: int = 8  # rays a point from its nearest viewpoints
+    gt_visible_random: int = 24  # then at most this many from random viewpoints, for points not yet seen
+    gt_visible_tol: float = 0.02  # metres: a ray stopped at most this much before the point still sees it
 
     def __post_init__(self):
         if not all(0 < v < math.inf for v in (self.epsilon, self.gt_spacing, self.recon_voxel)):  # also refuses NaN
@@ -110,6 +122,15 @@ class CoverageConfig:
             raise NbpError(f"coverage: gt_seed must be >= 0, got {self.gt_seed}")
         if self.gt_max_points is not None and self.gt_max_points < 1:
             raise NbpError(f"coverage: gt_max_points must be >= 1 or null, got {self.gt_max_points}")
+        if self.gt_visible not in GT_VISIBLE:
+            raise NbpError(f"coverage: gt_visible must be one of {', '.join(GT_VISIBLE)}, got {self.gt_visible!r}")
+        if not all(0 < v < math.inf for v in (self.gt_visible_spacing, self.gt_visible_tol)):
+            raise NbpError("coverage: gt_visible_spacing and gt_visible_tol must be positive and finite, got "
+                           f"{self.gt_visible_spacing} and {self.gt_visible_tol}")
+        if not (0 <= self.gt_visible_nearest <= 1000 and 0 <= self.gt_visible_random <= 1000
+                and self.gt_visible_nearest + self.gt_visible_random >= 1):
+            raise NbpError("coverage: gt_visible_nearest and gt_visible_random must be in [0, 1000], at least one "
+                           f"of them positive, got {self.gt_visible_nearest} and {self.gt_visible_random}")
 
 
 @dataclass(frozen=True)

@@ -113,6 +113,8 @@ def run_explore(scene_path: str | Path, out: str | Path, policy_name: str = "fbe
     if start_index < 0:
         raise NbpError(f"--start-index must be >= 0, got {start_index}")
     scene = load_scene(scene_path, sim.agent, sim.coverage, up=up, scale=scale)
+    print(f"{scene.name}: floor at y = {scene.floor_y:.2f} m, camera at {scene.camera_y:.2f} m; "
+          f"{scene.describe_ground_truth()}")
     checkpoint = level_checkpoint(checkpoint, [policy_name], {scene.meta.get("level")})
     policy = make_policy(policy_name, **policy_kwargs([policy_name], policy_options, checkpoint).get(policy_name, {}))
     out = output_folder(out)

@@ -23,9 +23,11 @@ import trimesh
 from nbp.config import AgentConfig, CoverageConfig
 from nbp.errors import NbpError, NbpWarning
 from nbp.pose import Pose
+from nbp.render.raycast import RayCaster
 from nbp.grid import GridFrame
 from nbp.scenes.freespace import FreeSpace, compute_free_space
 from nbp.scenes.mesh import MESH_SUFFIXES, load_mesh, mesh_digest
+from nbp.scenes.visibility import viewpoints, visible_points, walkable_floor
 
 CACHE_VERSION = 1
 
@@ -46,6 +48,21 @@ class Scene:
     path: Path | None = None
     # the agent settings the free space and camera height were derived for (AgentConfig field -> value)
     agent_shape: dict = field(default_factory=dict)
+    # points sampled on the whole mesh when ``gt_points`` keeps only the visible ones (coverage.gt_visible), else None
+    gt_sampled: int | None = None
+
+    @property
+    def gt_visible_share(self) -> float | None:
+        """The share of the mesh's sampled ground-truth points that ``gt_points`` keeps (those the
+        reachable free space sees), or None when the ground truth is the whole mesh's."""
+        return None if self.gt_sampled is None else len(self.gt_points) / max(self.gt_sampled, 1)
+
+    def describe_ground_truth(self) -> str:
+        """One line on the ground truth, e.g. for ``nbp explore``: its points and what they cover."""
+        if self.gt_sampled is None:
+            return f"ground truth: {len(self.gt_points):,} points on the whole mesh"
+        return (f"ground truth: {len(self.gt_points):,} points, the {100 * self.gt_visible_share:.1f} % of the "
+                f"mesh's {self.gt_sampled:,} that the reachable free space sees (coverage.gt_visible)")
 
     def check_agent(self, agent: AgentConfig) -> None:
         """Raise ``NbpError`` when ``agent``'s body or camera height differ from those the scene
@@ -195,25 +212,34 @@ Z_UP_MIN_HEIGHT = 4.0
 
 def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageConfig, meta: dict | None = None,
                 name: str = "scene", cache_dir: Path | None = None, path: Path | None = None) -> Scene:
-    """Derive ground truth and free space for an in-memory mesh (cached in ``cache_dir`` if given)."""
+    """Derive ground truth and free space for an in-memory mesh (cached in ``cache_dir`` if given).
+
+    The floor is ``meta``'s ``start`` floor, else the mesh's walkable floor (:func:`floor_height`);
+    the ground truth is the mesh's surface samples, only those the reachable free space sees when
+    :func:`gt_visible_on` (``coverage.gt_visible``)."""
     meta = dict(meta or {})
     start = meta.get("start")
+    if start is not None and not _numbers(start, 3):
+        raise NbpError(f"scene {name}: meta 'start' must be [x, floor_y, z]")
+    check_size(mesh, coverage, name)
+    caster = _LazyCaster(mesh)
     if start is not None:
-        if not _numbers(start, 3):
-            raise NbpError(f"scene {name}: meta 'start' must be [x, floor_y, z]")
         floor_y = float(start[1])
         start_xz = np.array([start[0], start[2]], dtype=np.float64)
     else:
-        floor_y = floor_height(mesh)
+        floor_y = floor_height(mesh, agent.camera_height + agent.body_above, caster)
         start_xz = None
-    check_size(mesh, coverage, name)
     camera_y = floor_y + agent.camera_height
+    visible = gt_visible_on(coverage, meta)
     settings = {
         "v": CACHE_VERSION, "mesh": mesh_digest(mesh), "gt_spacing": coverage.gt_spacing,
         "gt_max_points": coverage.gt_max_points, "gt_seed": coverage.gt_seed, "camera_y": camera_y,
         "start": None if start_xz is None else start_xz.tolist(), "radius": agent.body_radius,
         "below": agent.body_below, "above": agent.body_above, "cell": agent.grid_cell,
     }
+    if visible:  # only then: the entries of whole-mesh ground truth keep the keys they had before the filter
+        settings["gt_visible"] = [coverage.gt_visible_spacing, coverage.gt_visible_nearest,
+                                  coverage.gt_visible_random, coverage.gt_visible_tol]
     key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:24]
     cached = _read_cache(cache_dir, key) if cache_dir else None
     if cached is None:
@@ -224,16 +250,64 @@ def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageCon
         except NbpError as exc:
             if start_xz is not None:
                 raise
-            raise NbpError(f"{exc} (floor taken at y = {floor_y:.2f} m, the mesh's lowest surface; a 'start' "
+            raise NbpError(f"{exc} (floor taken at y = {floor_y:.2f} m, the mesh's walkable floor; a 'start' "
                            "[x, floor_y, z] in meta.json sets it)") from None
+        gt_sampled = None
+        if visible:
+            gt_sampled = len(gt_points)
+            gt_points = visible_ground_truth(gt_points, free, coverage, caster.get())
         if cache_dir:
-            _write_cache(cache_dir, key, gt_points, free)
+            _write_cache(cache_dir, key, gt_points, free, gt_sampled)
     else:
-        gt_points, free = cached
+        gt_points, free, gt_sampled = cached
     recorded = [_snap_start(free, (float(s[0]), float(s[1])), int(s[2])) for s in meta.get("start_poses", [])]
     return Scene(name=name, mesh=mesh, gt_points=gt_points, free=free, floor_y=floor_y, camera_y=camera_y,
                  recorded_starts=recorded, reference_start=None if start_xz is None else tuple(start_xz),
-                 meta=meta, path=path, agent_shape={k: float(getattr(agent, k)) for k in AGENT_SHAPE})
+                 meta=meta, path=path, agent_shape={k: float(getattr(agent, k)) for k in AGENT_SHAPE},
+                 gt_sampled=gt_sampled)
+
+
+class _LazyCaster:
+    """A :class:`RayCaster` of ``mesh``, built on first use (a cached scene with a recorded start
+    casts no ray)."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        self._mesh, self._caster = mesh, None
+
+    def get(self) -> RayCaster:
+        if self._caster is None:
+            self._caster = RayCaster(self._mesh.vertices, self._mesh.faces)
+        return self._caster
+
+
+def is_generated_or_imported(meta: dict) -> bool:
+    """Whether ``meta`` (a scene's meta.json) is that of a map nbp made: generated (``source``
+    ``"nbp-generator-v..."``), built in (``"builtin:..."``) or imported from a WAD
+    (``source`` ``{"wad": ...}``)."""
+    source = meta.get("source")
+    if isinstance(source, str):
+        return source.startswith(("nbp-generator", "builtin:"))
+    return isinstance(source, dict) and "wad" in source
+
+
+def gt_visible_on(coverage: CoverageConfig, meta: dict) -> bool:
+    """Whether the ground truth keeps only the visible surface: ``coverage.gt_visible`` "on", or
+    "auto" for a scene that is not a generated, built-in or imported map (:func:`is_generated_or_imported`:
+    those keep the numbers they were published with; their outer faces are few and far from the agent)."""
+    if coverage.gt_visible == "auto":
+        return not is_generated_or_imported(meta)
+    return coverage.gt_visible == "on"
+
+
+def visible_ground_truth(gt_points: np.ndarray, free: FreeSpace, coverage: CoverageConfig,
+                         caster: RayCaster) -> np.ndarray:
+    """The points of ``gt_points`` ``(N, 3)`` float32 metres that the reachable free space of
+    ``free`` sees (:mod:`nbp.scenes.visibility`, with ``coverage``'s ``gt_visible_*`` settings),
+    in their order: ``(M, 3)`` float32, ``M <= N``."""
+    views = viewpoints(free, coverage.gt_visible_spacing)
+    keep = visible_points(caster, gt_points, views, coverage.gt_visible_nearest, coverage.gt_visible_random,
+                          coverage.gt_visible_tol, coverage.gt_seed)
+    return np.ascontiguousarray(gt_points[keep])
 
 
 #: The AgentConfig fields a scene's free space and camera plane are derived from.
@@ -255,18 +329,27 @@ def _snap_start(free: FreeSpace, xz: tuple[float, float], heading: int) -> tuple
     return (float(snapped[0]), float(snapped[1]), heading)
 
 
-#: The floor of a mesh without a recorded start: the lowest height below which at least this share
-#: of the surface area lies (each triangle counted at its lowest corner), so that a speck of scan
-#: noise under the floor does not put the agent below the scene. Small enough to keep the lowest
-#: real floor: of 116 generated and Freedoom maps, one moves (by 0.25 m, a pit of 0.01 % of the area).
+#: The floor of a mesh without a recorded start and without a horizontal surface with headroom: the
+#: lowest height below which at least this share of the surface area lies (each triangle counted at
+#: its lowest corner), so that a speck of scan noise under the floor does not put the agent below the scene.
 FLOOR_AREA_SHARE = 1e-4
 
 #: More ground-truth points than this is a mistake (a mesh in millimetres read as metres), not a scene.
 MAX_GT_POINTS = 50_000_000
 
 
-def floor_height(mesh: trimesh.Trimesh) -> float:
-    """The floor height (metres, world y) of a mesh without a recorded start (``FLOOR_AREA_SHARE``)."""
+def floor_height(mesh: trimesh.Trimesh, headroom: float = 1.95, caster: RayCaster | _LazyCaster | None = None) -> float:
+    """The floor height (metres, world y) of a mesh without a recorded start: the walkable floor,
+    the lowest large horizontal surface with ``headroom`` metres free above it (the top of a floor
+    slab, not its underside; :func:`nbp.scenes.visibility.walkable_floor`, ray cast with ``caster``,
+    by default one built here); for a mesh without one, the lowest height (``FLOOR_AREA_SHARE``)."""
+    if isinstance(caster, _LazyCaster):
+        caster = caster.get()
+    if caster is None:
+        caster = RayCaster(mesh.vertices, mesh.faces)
+    walkable = walkable_floor(caster, mesh.vertices, mesh.faces, headroom)
+    if walkable is not None:
+        return walkable
     low = mesh.vertices[:, 1][mesh.faces].min(axis=1)
     order = np.argsort(low, kind="stable")
     area = np.cumsum(mesh.area_faces[order])
@@ -335,6 +418,7 @@ def _cache_folders(cache_dir: Path) -> list[Path]:
 
 
 def _read_cache(cache_dir: Path, key: str):
+    """``(gt_points, free space, gt_sampled)`` of a cache entry, or None."""
     for folder in _cache_folders(cache_dir):
         f = folder / f"{key}.npz"
         if not f.exists():
@@ -345,13 +429,14 @@ def _read_cache(cache_dir: Path, key: str):
                                   tuple(int(s) for s in d["reachable"].shape))
                 free = FreeSpace(frame=frame, plane_y=float(d["plane_y"]), geometry_free=d["geometry_free"],
                                  reachable=d["reachable"], obstacles=d["obstacles"])
-                return d["gt_points"], free
+                return d["gt_points"], free, (int(d["gt_sampled"]) if "gt_sampled" in d else None)
         except Exception:  # a damaged cache is simply rebuilt
             continue
     return None
 
 
-def _write_cache(cache_dir: Path, key: str, gt_points: np.ndarray, free: FreeSpace) -> None:
+def _write_cache(cache_dir: Path, key: str, gt_points: np.ndarray, free: FreeSpace,
+                 gt_sampled: int | None = None) -> None:
     """Cache a scene's derived data in ``cache_dir``; where that fails (a full disk, a folder made
     read-only), in the user's cache folder; where that fails too, nowhere, with a warning: a cache
     that cannot be written never stops the work, and leaves no temporary file behind."""
@@ -360,9 +445,10 @@ def _write_cache(cache_dir: Path, key: str, gt_points: np.ndarray, free: FreeSpa
         tmp = folder / f"{key}.{os.getpid()}.tmp.npz"
         try:
             folder.mkdir(parents=True, exist_ok=True)
+            extra = {} if gt_sampled is None else {"gt_sampled": gt_sampled}
             np.savez_compressed(tmp, gt_points=gt_points, x0=free.frame.x0, z0=free.frame.z0, cell=free.frame.cell,
                                 plane_y=free.plane_y, geometry_free=free.geometry_free, reachable=free.reachable,
-                                obstacles=free.obstacles)
+                                obstacles=free.obstacles, **extra)
             os.replace(tmp, folder / f"{key}.npz")
             return
         except OSError as exc:

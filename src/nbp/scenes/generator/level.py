@@ -88,7 +88,9 @@ def generate_map(level: str, seed: int, overrides: dict | None = None, stats: bo
         meta = {"start": [float(start[0]), 0.0, float(start[1])]}
         mesh = mesh_from_arrays(vertices, faces, name=f"{level}-{seed}")
         try:
-            scene = build_scene(mesh, CHECK_AGENT, CoverageConfig(gt_spacing=1.0, gt_max_points=1000), meta)
+            # the check reads the free space only: its ground truth needs no visibility filter
+            scene = build_scene(mesh, CHECK_AGENT, CoverageConfig(gt_spacing=1.0, gt_max_points=1000,
+                                                                  gt_visible="off"), meta)
         except NbpError as exc:
             last = str(exc)
             continue
