@@ -7,7 +7,8 @@ import torch
 from nbp.errors import NbpError
 from nbp.mapping.projection import encode_inputs, window_centres, window_index
 from nbp.model import ModelConfig, NbpNet, UncertaintyLoss, load_checkpoint, preset, save_checkpoint
-from nbp.model.config import replace
+from nbp.model.config import TrainConfig, replace
+from nbp.model.loss import heading_contrast_mse
 from nbp.model.planning import clear_segments, map_graph, path_is_clear, plan_boltzmann, plan_greedy, window_lattice
 
 
@@ -71,6 +72,16 @@ def test_bad_configs_raise():
         preset("nope")
 
 
+def test_train_config_refuses_a_bad_contrast_weight_or_selection_policy():
+    assert TrainConfig(heading_contrast=100.0, select_policy="nbp-rate").heading_contrast == 100.0
+    with pytest.raises(NbpError, match="heading_contrast"):
+        TrainConfig(heading_contrast=-1.0)
+    with pytest.raises(NbpError, match="select_policy"):
+        TrainConfig(select_policy="fbe")  # explores without the checkpoint
+    with pytest.raises(NbpError, match="select_policy"):
+        TrainConfig(select_policy="nbp-oracle-obstacles")  # sees the ground truth
+
+
 def test_loss_masked_mse_and_bce_by_hand():
     loss = UncertaintyLoss()
     v = torch.zeros(1, 2, 2, 2)
@@ -92,6 +103,28 @@ def test_loss_masked_mse_and_bce_by_hand():
     total, _ = loss(v, logits, target, mask, obst)
     expect = 9.0 / (2 * 4.0) + np.log(2.0) / 0.25 + np.log(2.0) + np.log(0.5)
     assert float(total.detach()) == pytest.approx(expect, rel=1e-5)
+
+
+def test_heading_contrast_term_by_hand():
+    # cell (0, 0): labelled for both headings, target (1, 3), prediction (5, 5): contrast error
+    # (0 - (-1))^2 + (0 - 1)^2 over 2 headings = 1; cell (1, 1): one heading only, not counted.
+    v = torch.zeros(1, 2, 2, 2)
+    v[0, :, 0, 0] = 5.0
+    target = torch.zeros_like(v)
+    target[0, 0, 0, 0], target[0, 1, 0, 0] = 1.0, 3.0
+    target[0, 0, 1, 1] = 40.0
+    mask = torch.zeros_like(v, dtype=torch.bool)
+    mask[0, :, 0, 0] = True
+    mask[0, 0, 1, 1] = True
+    assert float(heading_contrast_mse(v, target, mask)) == pytest.approx(1.0)
+    shifted = target + 7.0  # a per-cell offset is not a heading contrast
+    assert float(heading_contrast_mse(shifted, target, mask)) == pytest.approx(0.0, abs=1e-6)
+    logits, obst = torch.zeros(1, 1, 2, 2), torch.ones(1, 1, 2, 2)
+    plain, parts = UncertaintyLoss()(v, logits, target, mask, obst)
+    weighted, _ = UncertaintyLoss(heading_contrast=10.0)(v, logits, target, mask, obst)
+    assert parts["contrast"] == pytest.approx(1.0)
+    assert float(weighted - plain) == pytest.approx(0.5 * 10.0 * 1.0, abs=1e-3)  # inside the 1 / (2 sigma_1^2)
+    assert float(heading_contrast_mse(v, target, torch.zeros_like(mask))) == 0.0
 
 
 def test_loss_without_labels_and_gradients_reach_sigmas():

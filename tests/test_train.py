@@ -312,14 +312,14 @@ def test_checkpoints_chosen_by_exploration_on_selection_scenes(tmp_path, tiny_sc
         train(train_on, tmp_path / "bad", mcfg, replace(tcfg, select_scenes=tuple(train_on)), sim, device="cpu",
               progress=False)
     run = tmp_path / "run"
-    state = train(train_on, run, mcfg, replace(tcfg, select_scenes=tuple(select_on), select_trajectories=2), sim,
-                  device="cpu", progress=False)
+    state = train(train_on, run, mcfg, replace(tcfg, select_scenes=tuple(select_on), select_trajectories=2,
+                                               select_policy="nbp-rate"), sim, device="cpu", progress=False)
     log = np.genfromtxt(run / "log.csv", delimiter=",", names=True)
     assert np.all((log["select_coverage"] > 0) & (log["select_coverage"] <= 1))
     assert np.all((log["select_auc"] > 0) & (log["select_auc"] <= log["select_coverage"]))
     best = state["best_select"]
     assert best["iteration"] == int(log["iteration"][np.argmax(log["select_coverage"])]) and best["episodes"] == 2
-    assert len(list((run / "select" / "it001" / "episodes").glob("*/nbp__*.json"))) == 2
+    assert len(list((run / "select" / "it001" / "episodes").glob("*/nbp-rate__*.json"))) == 2  # the policy asked for
     assert (run / "final.pt").read_bytes() == (run / "best_explore.pt").read_bytes()
     meta = read_checkpoint(run / "final.pt")["meta"]
     assert meta["iteration"] == best["iteration"] and meta["select"]["coverage"] == pytest.approx(best["coverage"])
@@ -404,7 +404,8 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
 
 def test_oracle_labels_label_every_reachable_point_and_keep_view_sets(tmp_path, tiny_scenes):
     """value_labels=oracle: every reachable window point and heading of a sample is labelled with
-    its true value (never negative), and each scene's view sets are kept on disk in the run."""
+    its true value (never negative), and each scene's view sets are kept on disk in the run; with
+    the heading-contrast term and the symmetry augmentation on, the log carries the contrast."""
     import json as _json
 
     from nbp.train.loop import train
@@ -412,8 +413,10 @@ def test_oracle_labels_label_every_reachable_point_and_keep_view_sets(tmp_path, 
     sim = sim_preset("tiny")
     mcfg, tcfg = _tiny_cfg(iterations=2)
     run = tmp_path / "run"
-    train(tiny_scenes, run, mcfg, replace(tcfg, value_labels="oracle", oracle_stride=2), sim, device="cpu",
-          progress=False)
+    train(tiny_scenes, run, mcfg, replace(tcfg, value_labels="oracle", oracle_stride=2, heading_contrast=50.0,
+                                          augment_symmetries=True), sim, device="cpu", progress=False)
+    log = np.genfromtxt(run / "log.csv", delimiter=",", names=True)
+    assert np.all(np.isfinite(log["val_contrast"]) & (log["val_contrast"] > 0))
     caches = sorted((run / "views").glob("*.npz"))
     assert len(caches) == len(tiny_scenes)
     index = _json.loads((run / "memory" / "index.json").read_text())

@@ -176,6 +176,13 @@ class TrainConfig:
     # lattice through the scene's first start, so that one scene's trajectories share its view sets.
     value_labels: str = "paths"
     oracle_stride: int = 4
+    # Weight of the heading-contrast term of the value loss (nbp.model.loss; 0 = the paper's loss):
+    # with "oracle" labels it makes the value map rank a point's headings, which the plain MSE
+    # leaves at chance. It has no effect with "paths" labels (one heading per labelled cell).
+    heading_contrast: float = 0.0
+    # Train on each sample turned or mirrored by one of the window's 8 symmetries, drawn per sample
+    # and step (nbp.train.augment): our addition, the levels have no preferred direction.
+    augment_symmetries: bool = False
     workers: int = 2  # collection processes (0 = in the main process)
     # Simulator settings for collection only ("section.key=value", see nbp.config.parse_overrides).
     sim_overrides: tuple[str, ...] = ()
@@ -194,6 +201,7 @@ class TrainConfig:
     # best_explore.pt and final.pt. The validation loss does not rank checkpoints by how well they
     # explore (docs/nbp.md). Empty = off (final.pt is best.pt, lowest validation loss).
     select_scenes: tuple[str, ...] = ()
+    select_policy: str = "nbp"  # the learned policy that explores them (nbp.policies.registry)
     select_trajectories: int = 1
     select_seed: int = 0
     seed: int = 0
@@ -209,6 +217,13 @@ class TrainConfig:
             raise NbpError(f"train: autocast must be 'auto', 'bf16' or 'off', got {self.autocast!r}")
         if self.select_trajectories < 1 or self.select_seed < 0:
             raise NbpError("train: select_trajectories must be >= 1 and select_seed >= 0")
+        if not (self.heading_contrast >= 0 and math.isfinite(self.heading_contrast)):
+            raise NbpError(f"train: heading_contrast must be finite and >= 0, got {self.heading_contrast}")
+        from nbp.policies.registry import learned_policy_names
+
+        if self.select_policy not in learned_policy_names():
+            raise NbpError(f"train: select_policy must be one of {', '.join(learned_policy_names())}, "
+                           f"got {self.select_policy!r}")
         if self.value_labels not in ("paths", "oracle"):
             raise NbpError(f"train: value_labels must be 'paths' or 'oracle', got {self.value_labels!r}")
         at_least = {"iterations": 1, "epochs": 1, "trajectories_first": 1, "trajectories": 1, "episode_steps": 1, "val_samples": 1,

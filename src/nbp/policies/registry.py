@@ -46,6 +46,11 @@ def policy_names() -> list[str]:
     return list(POLICIES) + list(USER_POLICIES)
 
 
+def learned_policy_names() -> list[str]:
+    """The built-in policies that explore with an NBP checkpoint and nothing of the ground truth."""
+    return [n for n in POLICIES if n.startswith("nbp") and "oracle" not in n]
+
+
 def load_policy_module(spec: str) -> list[str]:
     """Import ``spec``, a Python file (``my_policy.py``) or an importable module
     (``package.module``), and register every :class:`nbp.policies.base.Policy` subclass it defines

@@ -42,20 +42,25 @@ from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
 from nbp.progress import progress_bar
 from nbp.train import collect as collection
+from nbp.train.augment import N_TRANSFORMS, transform_sample
 from nbp.train.labels import dense_value_target
 from nbp.train.memory import ReplayMemory
 from nbp.train.run import Run, open_run
 
 
-def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device) -> tuple[torch.Tensor, ...]:
+def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device,
+             transforms: np.ndarray | None = None) -> tuple[torch.Tensor, ...]:
     """Tensors of samples ``idx`` of gathered memory ``data``: inputs ``(B, K+1, S, S)``, value
-    target and mask ``(B, N_c, V, V)``, obstacle target ``(B, O, O)``."""
-    x = torch.from_numpy(data["inputs"][idx].astype(np.float32))
+    target and mask ``(B, N_c, V, V)``, obstacle target ``(B, O, O)``. ``transforms`` ``(B,)``
+    int: each sample turned / mirrored by :func:`nbp.train.augment.transform_sample` (None: as is)."""
+    inputs = data["inputs"][idx].astype(np.float32)
     tm = [dense_value_target(data["labels"][i], cfg.n_headings, cfg.value_size) for i in idx]
-    vt = torch.from_numpy(np.stack([t for t, _ in tm]))
-    vm = torch.from_numpy(np.stack([m for _, m in tm]))
-    ot = torch.from_numpy(data["obstacle"][idx].astype(np.float32))
-    return x.to(device), vt.to(device), vm.to(device), ot.to(device)
+    vt, vm = np.stack([t for t, _ in tm]), np.stack([m for _, m in tm])
+    obstacle = data["obstacle"][idx].astype(np.float32)
+    if transforms is not None:
+        for b, t in enumerate(transforms):
+            inputs[b], vt[b], vm[b], obstacle[b] = transform_sample(inputs[b], vt[b], vm[b], obstacle[b], int(t))
+    return tuple(torch.from_numpy(a).to(device) for a in (inputs, vt, vm, obstacle))
 
 
 def use_bf16(setting: str, device: torch.device) -> bool:
@@ -76,7 +81,7 @@ def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConf
     """Mean loss parts over a gathered set (eval mode); MSE averaged over labelled cells."""
     model.eval()
     n = len(data["step"])
-    tot = se = n_lab = bce = correct = cells = 0.0
+    tot = se = n_lab = bce = correct = cells = contrast = 0.0
     with torch.no_grad():
         for a in range(0, n, batch):
             idx = np.arange(a, min(n, a + batch))
@@ -86,12 +91,13 @@ def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConf
             k = len(idx)
             tot += float(total) * k
             bce += parts["bce"] * k
+            contrast += parts["contrast"] * k
             se += parts["mse"] * parts["n_labels"]
             n_lab += parts["n_labels"]
             correct += float(((o[:, 0] > 0) == (ot > 0.5)).float().sum())
             cells += ot.numel()
     return {"loss": tot / max(n, 1), "mse": se / max(n_lab, 1), "bce": bce / max(n, 1),
-            "obstacle_acc": correct / max(cells, 1)}
+            "contrast": contrast / max(n, 1), "obstacle_acc": correct / max(cells, 1)}
 
 
 def training_rows(memory: ReplayMemory, iteration: int, tcfg: TrainConfig) -> tuple[list, list]:
@@ -135,7 +141,7 @@ def make_learner(run: Run, mcfg: ModelConfig, device) -> Learner:
     the run's ``train_state.pt``, which also restores the run's state."""
     tcfg = run.tcfg
     model = NbpNet(mcfg).to(device)
-    loss_fn = UncertaintyLoss().to(device)
+    loss_fn = UncertaintyLoss(tcfg.heading_contrast).to(device)
     groups = [{"params": list(model.parameters()) + list(loss_fn.parameters())}]
     if tcfg.loss_weight_lr is not None:  # the uncertainty weights at their own rate, without weight decay
         groups = [{"params": list(model.parameters())},
@@ -173,6 +179,9 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     early-stopped run given more iterations but no ``early_stop_patience`` above its
     ``bad_iterations`` is refused)."""
     device = resolve_device(device)
+    if tcfg.augment_symmetries and mcfg.n_headings % 4:
+        raise NbpError(f"train: augment_symmetries needs a number of headings divisible by 4, the model has "
+                       f"{mcfg.n_headings}")
     run = open_run(out, scenes, mcfg, tcfg, sim, resume, resume_changes)
     tcfg = run.tcfg
     torch.manual_seed(tcfg.seed)
@@ -292,9 +301,12 @@ def optimise(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig
             chunk = order[state["opt_step"] * eff:(state["opt_step"] + 1) * eff]
             opt.zero_grad(set_to_none=True)
             parts_sum = {"loss": 0.0, "mse": 0.0, "bce": 0.0}
+            turns = (np.random.default_rng([tcfg.seed, n, 3, state["epoch"], state["opt_step"]])
+                     .integers(N_TRANSFORMS, size=len(chunk)) if tcfg.augment_symmetries else None)
             for a in range(0, len(chunk), tcfg.batch_size):
                 idx = chunk[a:a + tcfg.batch_size]
-                x, vt, vm, ot = to_batch(data, idx, mcfg, device)
+                x, vt, vm, ot = to_batch(data, idx, mcfg, device,
+                                         None if turns is None else turns[a:a + tcfg.batch_size])
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                     v, o = model(x)
                 total, parts = loss_fn(v.float(), o.float(), vt, vm, ot)  # the loss in float32
@@ -352,7 +364,8 @@ def validate(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig
     if tcfg.select_scenes:
         t0 = time.perf_counter()
         sel = exploration_score(out / f"model_iter{n}.pt", tcfg.select_scenes, tcfg.select_trajectories,
-                                tcfg.select_seed, out / "select" / f"it{n:03d}", run.select_sim, tcfg.workers)
+                                tcfg.select_seed, out / "select" / f"it{n:03d}", run.select_sim, tcfg.workers,
+                                policy=tcfg.select_policy)
         sel["seconds"] = round(time.perf_counter() - t0, 1)
         best = state.get("best_select")
         if best is None or (sel["coverage"], sel["auc"]) > (best["coverage"], best["auc"]):
@@ -364,7 +377,7 @@ def validate(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig
         "iteration": n, "new_samples": ts.get("new"), "replay_samples": ts.get("replay"),
         "opt_steps": max(1, math.ceil((ts.get("new", 0) + ts.get("replay", 0)) / tcfg.effective_batch)) * tcfg.epochs,
         "train_loss": ts.get("loss"), "train_mse": ts.get("mse"), "train_bce": ts.get("bce"),
-        "val_loss": val["loss"], "val_mse": val["mse"], "val_bce": val["bce"],
+        "val_loss": val["loss"], "val_mse": val["mse"], "val_bce": val["bce"], "val_contrast": val["contrast"],
         "val_obstacle_acc": val["obstacle_acc"], "lr": opt.param_groups[0]["lr"],
         "sigma1": float(torch.exp(loss_fn.log_sigma1.detach())), "sigma2": float(torch.exp(loss_fn.log_sigma2.detach())),
         "collect_coverage_mean": float(np.mean(cov)) if cov else None,
@@ -376,16 +389,16 @@ def validate(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig
 
 
 def exploration_score(checkpoint: Path, scenes, trajectories: int, seed: int, out: Path, sim: SimConfig,
-                      workers: int) -> dict:
-    """Mean final coverage and AUC of the ``nbp`` policy with ``checkpoint`` over ``scenes`` x
+                      workers: int, policy: str = "nbp") -> dict:
+    """Mean final coverage and AUC of the learned ``policy`` with ``checkpoint`` over ``scenes`` x
     ``trajectories`` start poses (seed ``seed``), its episodes kept in the results folder ``out``
     (a killed selection resumes; episodes of another checkpoint content there are redone)."""
     from nbp.eval.benchmark import evaluate as run_benchmark
 
     paths = [Path(p) for p in scenes]
     root = Path(os.path.commonpath([str(p) for p in paths])) if len(paths) > 1 else paths[0].parent
-    results = run_benchmark(paths, root, ["nbp"], trajectories, seed, out, sim, workers=max(1, workers),
-                            policy_kwargs={"nbp": {"checkpoint": str(checkpoint)}}, progress=False, on_change="redo")
+    results = run_benchmark(paths, root, [policy], trajectories, seed, out, sim, workers=max(1, workers),
+                            policy_kwargs={policy: {"checkpoint": str(checkpoint)}}, progress=False, on_change="redo")
     return {"coverage": float(np.mean([r["final_coverage"] for r in results])),
             "auc": float(np.mean([r["auc"] for r in results])), "episodes": len(results)}
 

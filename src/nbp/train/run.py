@@ -25,7 +25,7 @@ from nbp.model.config import ModelConfig, TrainConfig, replace
 ITER_COLUMNS = ["iteration", "new_samples", "replay_samples", "opt_steps", "train_loss", "train_mse", "train_bce",
                 "val_loss", "val_mse", "val_bce", "val_obstacle_acc", "lr", "sigma1", "sigma2",
                 "collect_coverage_mean", "collect_coverage_std", "collect_seconds", "train_seconds", "memory_samples",
-                "memory_bytes", "select_coverage", "select_auc", "select_seconds"]
+                "memory_bytes", "select_coverage", "select_auc", "select_seconds", "val_contrast"]
 STEP_COLUMNS = ["iteration", "epoch", "opt_step", "loss", "mse", "bce", "lr"]
 
 #: Training settings a resumed run may change: they decide when it stops and how it runs, not what
@@ -59,6 +59,10 @@ def _read_json(path: Path) -> dict:
 
 def _append_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
     new = not path.exists()
+    if not new:  # a log begun before a column was added keeps its own columns
+        with path.open(newline="") as f:
+            header = next(csv.reader(f), None)
+        columns = header or columns
     try:  # a torn last row is trimmed on resume (_step_done)
         with path.open("a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
