@@ -65,6 +65,14 @@ def test_evaluate_refuses_a_different_config_in_the_same_folder(small_scene_dir,
     # the same folder of scenes written another way is the same configuration
     moved = base[:2] + [str(small_scene_dir) + "/"] + base[3:]
     assert main(moved + ["--steps", "3"]) == 0
+    # a folder written before coverage.gt_visible existed (whole-mesh ground truth) goes on with
+    # this scene, whose "auto" is the whole mesh too; asking for the visible surface is another config
+    config = json.loads((out / "config.json").read_text())
+    config["sim"]["coverage"] = {k: v for k, v in config["sim"]["coverage"].items() if not k.startswith("gt_visible")}
+    (out / "config.json").write_text(json.dumps(config))
+    assert main(base + ["--steps", "3"]) == 0
+    assert main(base + ["--steps", "3", "--set", "coverage.gt_visible=on"]) == 2
+    assert 'sim.coverage.gt_visible: "off" -> "on"' in capsys.readouterr().err
 
 
 def test_evaluate_tables_cover_every_policy_of_the_folder(small_scene_dir, tmp_path, capsys):

@@ -209,7 +209,7 @@ def run_evaluate(scenes: str | Path, out: str | Path, policies: list[str], sim_o
                       "policy_options": sorted(policy_options)}
         run_config.update({k: v for k, v in (("up", up), ("scale", scale)) if v is not None})
         run_config["nbp"] = code_record()  # of this run; each episode file records its own
-        _reconcile(out, run_config)
+        _reconcile(out, run_config, metas)
         policies = run_config["policies"]
         if user_policy_sources(policies):
             run_config["policy_modules"] = user_policy_sources(policies)
@@ -275,7 +275,7 @@ def _load_folder_policies(out: Path, policies: list[str]) -> None:
                            "--policy-module with where it is now") from None
 
 
-def _reconcile(out: Path, run_config: dict) -> None:
+def _reconcile(out: Path, run_config: dict, metas: list[dict]) -> None:
     """Check the run ``run_config`` (as config.json) against the episodes the results folder
     ``out`` holds, and widen it to them: ``NbpError`` when they were made with other settings;
     the folder's earlier policies with finished episodes join ``policies`` (their episodes are
@@ -294,10 +294,10 @@ def _reconcile(out: Path, run_config: dict) -> None:
     # depend on how many are asked for); changing anything that shapes the episodes is not.
     old = read_json_object(previous, "choose another --out")
     volatile = ("policies", "checkpoint", "trajectories", "policy_modules", "nbp")
-    differ = sorted(k for k in set(old) | set(run_config)
-                    if k not in volatile and not _same_setting(k, old.get(k), run_config.get(k)))
+    was, now = _as_run_on(old, metas), _as_run_on(run_config, metas)
+    differ = sorted(k for k in set(was) | set(now) if k not in volatile and not _same_setting(k, was.get(k), now.get(k)))
     if differ:
-        changes = [c for k in differ for c in setting_changes(k, old.get(k), run_config.get(k))]
+        changes = [c for k in differ for c in setting_changes(k, was.get(k), now.get(k))]
         shown = "; ".join(changes[:4]) + ("; ..." if len(changes) > 4 else "")
         raise NbpError(f"{out} holds results of a different configuration ({shown}); choose another --out")
     policies, checkpoint, trajectories = run_config["policies"], run_config["checkpoint"], run_config["trajectories"]
@@ -330,6 +330,27 @@ def _finished_in_folder(out: Path) -> tuple[set[str], int]:
             policies.add(name)
             trajectories = max(trajectories, int(index) + 1)
     return policies, trajectories
+
+
+def _as_run_on(config: dict, metas: list[dict]) -> dict:
+    """``config`` (a results folder's config.json) with ``coverage.gt_visible`` as what it does on
+    the scenes of ``metas``: "auto" resolved to "on" / "off" where it is the same for all of them,
+    the filter's own settings left out where it is off, and "off" for a folder written before the
+    setting existed (whole-mesh ground truth): such a folder of generated or imported maps goes on."""
+    from nbp.scenes.scene import is_generated_or_imported
+
+    sim = config.get("sim")
+    if not (isinstance(sim, dict) and isinstance(sim.get("coverage"), dict)):
+        return config
+    coverage = dict(sim["coverage"])
+    mode = coverage.get("gt_visible", "off")
+    if mode == "auto":
+        on = {not is_generated_or_imported(m) for m in metas}
+        mode = "on" if on == {True} else "off" if on == {False} else "auto"
+    coverage["gt_visible"] = mode
+    if mode == "off":
+        coverage = {k: v for k, v in coverage.items() if not k.startswith("gt_visible_")}
+    return {**config, "sim": {**sim, "coverage": coverage}}
 
 
 def _same_setting(key: str, old, new) -> bool:
