@@ -267,6 +267,39 @@ def valid_episode(d) -> bool:
             and isinstance(start, dict) and all(number(start.get(k)) for k in ("x", "z", "heading")))
 
 
+def config_as_run_on(config: dict, metas: list[dict] | None) -> dict:
+    """``config`` (a results folder's config.json) with ``coverage.gt_visible`` as what it does on
+    the scenes of ``metas``: "auto" resolved to "on" / "off" where it is the same for all of them,
+    the filter's own settings left out where it is off, and "off" for a folder written before the
+    setting existed (whole-mesh ground truth): such a folder of generated or imported maps goes on.
+    ``metas`` None (the scenes are not at hand): "auto" stays as it is."""
+    from nbp.scenes.scene import is_generated_or_imported
+
+    sim = config.get("sim")
+    if not (isinstance(sim, dict) and isinstance(sim.get("coverage"), dict)):
+        return config
+    coverage = dict(sim["coverage"])
+    mode = coverage.get("gt_visible", "off")
+    if mode == "auto" and metas:
+        on = {not is_generated_or_imported(m) for m in metas}
+        mode = "on" if on == {True} else "off" if on == {False} else "auto"
+    coverage["gt_visible"] = mode
+    if mode == "off":
+        coverage = {k: v for k, v in coverage.items() if not k.startswith("gt_visible_")}
+    return {**config, "sim": {**sim, "coverage": coverage}}
+
+
+def folder_scene_metas(config: dict) -> list[dict] | None:
+    """The meta.json of the scenes a results folder's ``config`` ran (its ``scenes`` and
+    ``split``), or ``None`` when they are no longer where it says."""
+    from nbp.scenes.scene import find_mesh, read_meta
+
+    try:
+        return [read_meta(find_mesh(p)) for p in discover_scenes(Path(config["scenes"]), config.get("split"))]
+    except (NbpError, OSError, KeyError, TypeError):
+        return None
+
+
 def read_episodes(folder: Path) -> tuple[list[dict], int]:
     """The finished episodes of a results folder (``episodes/<scene>/<policy>__<k>.json``, sorted)
     and the number of files there that are none (damaged, foreign: a later run redoes them)."""

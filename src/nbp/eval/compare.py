@@ -14,7 +14,7 @@ import warnings
 from pathlib import Path
 
 from nbp.errors import NbpError, NbpWarning
-from nbp.eval.benchmark import read_episodes
+from nbp.eval.benchmark import config_as_run_on, folder_scene_metas, read_episodes
 from nbp.io import read_json_object, setting_changes
 
 
@@ -60,7 +60,7 @@ def merge_folders(folders: list[str | Path]) -> tuple[list[dict], list[str], dic
     for f, c in zip(folders, configs):
         if not isinstance(c.get("sim"), dict):
             raise NbpError(f"{f / 'config.json'} holds no simulator settings: is it a results folder of nbp evaluate?")
-    sims = [c["sim"] for c in configs]
+    sims = [config_as_run_on(c, folder_scene_metas(c))["sim"] for c in configs]
     for f, c, sim in zip(folders[1:], configs[1:], sims[1:]):
         changes = setting_changes("sim", sims[0], sim) if sim != sims[0] else []
         changes += [change for key in ("up", "scale") if c.get(key) != configs[0].get(key)

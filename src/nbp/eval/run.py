@@ -98,7 +98,7 @@ def run_explore(scene_path: str | Path, out: str | Path, policy_name: str = "fbe
     ``start_index`` of ``nbp evaluate --seed seed``), written into ``out``: config.json,
     trajectory.json, coverage.csv, reconstruction.ply, topdown.png. Returns ``out``."""
     from nbp.eval.benchmark import episode_seed
-    from nbp.eval.episode import run_episode
+    from nbp.eval.episode import run_episode, standing_still_line
     from nbp.io import atomic_write_text, output_folder, write_json
     from nbp.policies.registry import make_policy
     from nbp.provenance import code_record
@@ -141,6 +141,8 @@ def run_explore(scene_path: str | Path, out: str | Path, policy_name: str = "fbe
     print(f"{policy_name} on {scene.name}: final coverage {result.final_coverage:.3f}, AUC {result.auc:.3f} "
           f"(epsilon {sim.coverage.epsilon:g} m, {result.steps} steps, {result.seconds:.1f} s); "
           f"{len(env.reconstruction.points)} points")
+    if standing_still_line(result):
+        print(standing_still_line(result))
     print(f"results in {out}/ (trajectory.json, coverage.csv, reconstruction.ply, topdown.png)")
     return out
 
@@ -281,6 +283,7 @@ def _reconcile(out: Path, run_config: dict, metas: list[dict]) -> None:
     the folder's earlier policies with finished episodes join ``policies`` (their episodes are
     kept, the tables cover them), with the folder's checkpoint unless another is given, and from as
     many start poses as the folder holds, so that no table loses episodes."""
+    from nbp.eval.benchmark import config_as_run_on
     from nbp.io import read_json_object, setting_changes
 
     previous = out / "config.json"
@@ -294,7 +297,7 @@ def _reconcile(out: Path, run_config: dict, metas: list[dict]) -> None:
     # depend on how many are asked for); changing anything that shapes the episodes is not.
     old = read_json_object(previous, "choose another --out")
     volatile = ("policies", "checkpoint", "trajectories", "policy_modules", "nbp")
-    was, now = _as_run_on(old, metas), _as_run_on(run_config, metas)
+    was, now = config_as_run_on(old, metas), config_as_run_on(run_config, metas)
     differ = sorted(k for k in set(was) | set(now) if k not in volatile and not _same_setting(k, was.get(k), now.get(k)))
     if differ:
         changes = [c for k in differ for c in setting_changes(k, was.get(k), now.get(k))]
@@ -330,27 +333,6 @@ def _finished_in_folder(out: Path) -> tuple[set[str], int]:
             policies.add(name)
             trajectories = max(trajectories, int(index) + 1)
     return policies, trajectories
-
-
-def _as_run_on(config: dict, metas: list[dict]) -> dict:
-    """``config`` (a results folder's config.json) with ``coverage.gt_visible`` as what it does on
-    the scenes of ``metas``: "auto" resolved to "on" / "off" where it is the same for all of them,
-    the filter's own settings left out where it is off, and "off" for a folder written before the
-    setting existed (whole-mesh ground truth): such a folder of generated or imported maps goes on."""
-    from nbp.scenes.scene import is_generated_or_imported
-
-    sim = config.get("sim")
-    if not (isinstance(sim, dict) and isinstance(sim.get("coverage"), dict)):
-        return config
-    coverage = dict(sim["coverage"])
-    mode = coverage.get("gt_visible", "off")
-    if mode == "auto":
-        on = {not is_generated_or_imported(m) for m in metas}
-        mode = "on" if on == {True} else "off" if on == {False} else "auto"
-    coverage["gt_visible"] = mode
-    if mode == "off":
-        coverage = {k: v for k, v in coverage.items() if not k.startswith("gt_visible_")}
-    return {**config, "sim": {**sim, "coverage": coverage}}
 
 
 def _same_setting(key: str, old, new) -> bool:
