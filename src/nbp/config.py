@@ -68,6 +68,9 @@ class AgentConfig:
     body_below: float = 0.6
     body_above: float = 0.3
     grid_cell: float = 0.05  # resolution of the free-space grid
+    # Warn when the lattice through the start reaches less than this share of the reachable floor (0 = never;
+    # nbp.scenes.navigation.lattice_reach). It shapes no episode, so a config.json leaves it out at its default.
+    lattice_reach_warn: float = field(default=0.8, metadata={"diagnostic": True})
 
     def __post_init__(self):
         for name in ("camera_height", "move_step", "body_radius", "grid_cell"):
@@ -85,6 +88,8 @@ class AgentConfig:
         if not self.body_below < self.camera_height:
             raise NbpError(f"agent: body_below ({self.body_below} m under the camera) must be less than "
                            f"camera_height ({self.camera_height} m): the body would reach below the floor")
+        if not 0 <= self.lattice_reach_warn <= 1:
+            raise NbpError(f"agent: lattice_reach_warn must be a share in [0, 1], got {self.lattice_reach_warn}")
 
 
 #: The settings of ``coverage.gt_visible``.
@@ -155,7 +160,16 @@ class SimConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The config as nested dicts (a run folder's ``config.json``), without the settings that only
+        decide a warning (field metadata ``diagnostic``) where they hold their default: they shape no
+        episode, so a folder or training run written before one existed still has the same config."""
+        d = dataclasses.asdict(self)
+        for name, section in d.items():
+            if isinstance(section, dict):
+                for f in dataclasses.fields(getattr(self, name)):
+                    if f.metadata.get("diagnostic") and section[f.name] == f.default:
+                        del section[f.name]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "SimConfig":
@@ -272,7 +286,7 @@ def sim_preset(name: str, **overrides: Any) -> SimConfig:
 
 def parse_overrides(cfg: SimConfig, items: list[str]) -> SimConfig:
     """Apply ``section.key=value`` strings (e.g. ``camera.width=128``, ``max_steps=50``)."""
-    d = cfg.to_dict()
+    d = dataclasses.asdict(cfg)  # every setting, those to_dict leaves out at their default too
     for item in items:
         if "=" not in item:
             raise NbpError(f"override {item!r} is not of the form key=value")

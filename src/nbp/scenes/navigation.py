@@ -29,9 +29,24 @@ sample of pairs. Our sampling rule:
 
 The result is the maximum ratio over those pairs, a lower bound of the true maximum like the
 paper's. Same free space and arguments, same number.
+
+**The floor the lattice reaches** (:func:`lattice_reach`): the agent stands only on the lattice
+nodes it reaches by moves from its start (:func:`lattice_reachable`), so a doorway or corridor that
+no lattice line crosses is a wall to it, whatever the free space says. A reachable cell counts as
+reached when a reached node lies within one move step of it in the chessboard metric (the larger of
+the x and z offsets) along a path through reachable cells, measured on the grid coarsened to
+``geo_cell`` as for the geodesic distances (:func:`geodesic_grid`). Within one step, not half: in a
+room that holds a node every point is within a step of one (the strip between the last lattice
+line and a wall included), while half a step, or the euclidean distance, leaves parts of an open
+floor the lattice fully reaches uncounted. Along a path, not straight: a room behind a wall is never
+counted, and one behind a doorway the lattice misses only as far as a step through the doorway.
+The *share* is the reached cells over the reachable ones (1 from the recorded starts of every generated
+map, whose doorways lie on their lattice).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
@@ -40,7 +55,8 @@ from scipy.sparse.csgraph import dijkstra
 
 from nbp.scenes.freespace import FreeSpace
 
-__all__ = ["floor_space", "navigation_complexity", "lattice_locations", "lattice_reachable", "geodesic_grid"]
+__all__ = ["floor_space", "navigation_complexity", "lattice_locations", "lattice_reachable", "geodesic_grid",
+           "LatticeReach", "lattice_reach"]
 
 
 def floor_space(free: FreeSpace, body_radius: float = 0.3) -> float:
@@ -187,3 +203,50 @@ def lattice_reachable(free: FreeSpace, origin: tuple[float, float], step: float 
         order = breadth_first_order(graph, int(start[0]), directed=False, return_predecessors=False)
         reached[order] = True
     return nodes, reached
+
+
+@dataclass(frozen=True)
+class LatticeReach:
+    """What the pose lattice through ``anchor`` reaches of a free space (:func:`lattice_reach`).
+
+    ``anchor`` world (x, z) metres; ``step`` the lattice spacing (metres); ``nodes`` ``(K, 2)``
+    float64 world (x, z) of the lattice nodes on reachable cells and ``reached`` ``(K,)`` bool those
+    reached by moves from the anchor; ``floor`` ``(nz, nx)`` bool on the free space's grid, the
+    reachable cells the lattice reaches; ``share`` their number over the reachable cells' (0 to 1)."""
+
+    anchor: tuple[float, float]
+    step: float
+    nodes: np.ndarray
+    reached: np.ndarray
+    floor: np.ndarray
+    share: float
+
+    def holds(self, xz: np.ndarray, step: float) -> bool:
+        """Whether the lattice of spacing ``step`` through world ``xz`` ``(2,)`` is this one and ``xz``
+        one of its reached nodes: then it reaches the same floor."""
+        if abs(step - self.step) > 1e-9 or not self.reached.any():
+            return False
+        return bool(np.any(np.all(np.abs(self.nodes[self.reached] - np.asarray(xz, dtype=np.float64)) < 1e-6,
+                                  axis=1)))
+
+
+def lattice_reach(free: FreeSpace, anchor: tuple[float, float], step: float = 1.5,
+                  geo_cell: float = 0.2) -> LatticeReach:
+    """The reachable floor of ``free`` that the lattice of spacing ``step`` (metres) through
+    ``anchor`` (world x, z) reaches, and its share (the module docstring gives the rule; ``geo_cell``
+    metres). About 10 ms on a generated Simple map: the lattice's moves, then one constrained dilation
+    of the coarse grid."""
+    nodes, reached = lattice_reachable(free, anchor, step)
+    coarse, ccell, k = geodesic_grid(free.reachable, free.frame.cell, geo_cell)
+    seeds = np.zeros_like(coarse)
+    if reached.any():
+        idx = free.frame.to_index(nodes[reached])
+        seeds[idx[:, 0] // k, idx[:, 1] // k] = True
+        # one dilation step moves one coarse cell in x, z or both: the chessboard metric
+        seeds = ndimage.binary_dilation(seeds, structure=np.ones((3, 3), dtype=bool),
+                                        iterations=max(1, int(round(step / ccell))), mask=coarse)
+    floor = np.repeat(np.repeat(seeds, k, axis=0), k, axis=1)[:free.reachable.shape[0], :free.reachable.shape[1]]
+    floor &= free.reachable
+    total = int(free.reachable.sum())
+    return LatticeReach(anchor=(float(anchor[0]), float(anchor[1])), step=float(step), nodes=nodes, reached=reached,
+                        floor=floor, share=float(floor.sum()) / total if total else 0.0)

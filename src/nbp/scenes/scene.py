@@ -27,6 +27,7 @@ from nbp.render.raycast import RayCaster
 from nbp.grid import GridFrame
 from nbp.scenes.freespace import FreeSpace, compute_free_space
 from nbp.scenes.mesh import MESH_SUFFIXES, load_mesh, mesh_digest
+from nbp.scenes.navigation import LatticeReach, lattice_reach
 from nbp.scenes.visibility import viewpoints, visible_points, walkable_floor
 
 CACHE_VERSION = 1
@@ -50,6 +51,9 @@ class Scene:
     agent_shape: dict = field(default_factory=dict)
     # points sampled on the whole mesh when ``gt_points`` keeps only the visible ones (coverage.gt_visible), else None
     gt_sampled: int | None = None
+    # lattice_reach's results of this scene, latest last, and the move steps whose low share was warned about
+    _lattice_reaches: list = field(default_factory=list, repr=False, compare=False)
+    _lattice_warned: set = field(default_factory=set, repr=False, compare=False)
 
     @property
     def gt_visible_share(self) -> float | None:
@@ -111,6 +115,45 @@ class Scene:
         if len(poses) < n:
             raise NbpError(f"scene {self.name}: only {len(poses)} start poses with room to move, {n} asked for")
         return poses
+
+    def lattice_reach(self, anchor_xz: np.ndarray, move_step: float = 1.5) -> LatticeReach:
+        """What the lattice of spacing ``move_step`` metres through world ``anchor_xz`` ``(2,)`` reaches
+        of the reachable floor (:func:`nbp.scenes.navigation.lattice_reach`), computed once for each
+        lattice and part of it: an anchor that is a reached node of an earlier result gets that one."""
+        for reach in reversed(self._lattice_reaches):
+            if reach.holds(anchor_xz, move_step):
+                return reach
+        reach = lattice_reach(self.free, (float(anchor_xz[0]), float(anchor_xz[1])), move_step)
+        self._lattice_reaches.append(reach)
+        return reach
+
+    def known_lattice_reach(self, anchor_xz: np.ndarray) -> LatticeReach | None:
+        """The latest :meth:`lattice_reach` result that holds world ``anchor_xz`` ``(2,)`` as a reached
+        node, of any move step (an episode's, for its picture), or None."""
+        return next((r for r in reversed(self._lattice_reaches) if r.holds(anchor_xz, r.step)), None)
+
+    def check_lattice_reach(self, anchor_xz: np.ndarray, agent: AgentConfig) -> float | None:
+        """Warn (``NbpWarning``, one line, once per scene and move step) when the lattice through
+        world ``anchor_xz`` ``(2,)`` (an episode's start) reaches less than ``agent.lattice_reach_warn``
+        of the reachable floor: doorways and passages that no lattice line crosses are walls to the
+        agent. Returns the share, or None when the check is off (``lattice_reach_warn`` 0)."""
+        if agent.lattice_reach_warn <= 0:
+            return None
+        reach = self.lattice_reach(anchor_xz, agent.move_step)
+        if reach.share < agent.lattice_reach_warn and agent.move_step not in self._lattice_warned:
+            self._lattice_warned.add(agent.move_step)
+            remedy = f"a smaller move step passes them (--set agent.move_step={agent.move_step / 2:g})"
+            recorded = [xz for xz in (np.array(s[:2]) for s in self.recorded_starts) if self.free.is_free(xz[None])[0]]
+            other = self.lattice_reach(recorded[0], agent.move_step) if recorded else None
+            if other is not None and other.share > reach.share:  # a generated map's doors lie on its starts' lattice
+                remedy += (f", and the lattice of the scene's recorded start ({recorded[0][0]:.2f}, "
+                           f"{recorded[0][1]:.2f}) reaches {100 * other.share:.0f} %")
+            warnings.warn(
+                f"scene {self.name}: the {agent.move_step:g} m lattice through the start ({anchor_xz[0]:.2f}, "
+                f"{anchor_xz[1]:.2f}) reaches {100 * reach.share:.0f} % of the reachable floor (below "
+                f"agent.lattice_reach_warn = {agent.lattice_reach_warn:g}): doorways or passages that no lattice "
+                f"line crosses are walls to the agent; {remedy}", NbpWarning, stacklevel=3)
+        return reach.share
 
     def has_room(self, xz: np.ndarray, move_step: float = 1.5) -> bool:
         """Whether the body at world ``xz`` ``(2,)`` can make at least one move of ``move_step`` metres."""

@@ -63,13 +63,16 @@ class ExplorationEnv:
     def reset(self, seed: int | None = None, start: Pose | None = None) -> tuple[dict, dict]:
         """Start an episode at ``start``, else at the scene's first start pose for ``seed``
         (:meth:`nbp.scenes.scene.Scene.start_poses`: its first recorded start when it has one, the
-        same for every seed, as in ``nbp evaluate``; else one sampled with ``seed``). Returns
-        ``(obs, info)`` as :meth:`step` does, with ``blocked`` False."""
+        same for every seed, as in ``nbp evaluate``; else one sampled with ``seed``). Warns when the
+        lattice through the start reaches too little of the scene's floor
+        (:meth:`nbp.scenes.scene.Scene.check_lattice_reach`). Returns ``(obs, info)`` as :meth:`step`
+        does, with ``blocked`` False."""
         agent = self.config.agent
         if start is None:
             start = self.scene.start_poses(1, 0 if seed is None else seed, agent.n_headings, agent.move_step)[0]
         if not self.scene.free.is_free(start.xz[None])[0]:
             raise NbpError(f"start pose ({start.x:.2f}, {start.z:.2f}) is inside geometry or not reachable")
+        self.scene.check_lattice_reach(start.xz, agent)  # a lattice that misses doorways walls rooms off
         start = Pose(start.x, self.scene.camera_y, start.z, start.heading % agent.n_headings, agent.n_headings)
         self.coverage.reset()
         self.reconstruction.reset()

@@ -14,27 +14,35 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 
-#: Floor-plan colours (RGB in [0, 1]) and what they mean, shared by every top-down picture.
-FLOOR_COLOURS = (((0.85, 0.90, 0.97), "reachable floor"), ((0.93, 0.93, 0.93), "free, not reachable"),
-                 ((0.25, 0.25, 0.25), "obstacle at body height"))
+#: Floor-plan colours (RGB in [0, 1]) and what they mean, shared by every top-down picture. The second
+#: is the reachable floor that the lattice of the agent's moves through the start misses (drawn only
+#: where the picture knows that lattice: :func:`_floor_plan`).
+FLOOR_COLOURS = (((0.85, 0.90, 0.97), "reachable floor"), ((0.99, 0.93, 0.82), "reachable, off the move lattice"),
+                 ((0.93, 0.93, 0.93), "free, not reachable"), ((0.25, 0.25, 0.25), "obstacle at body height"))
 
 #: Resolution of the PNG pictures; coverage plots are also written as PDF (vector) for papers.
 DPI = 150
 
 
-def _floor_plan(ax, scene) -> list:
-    """Draw the scene's free-space grid; return legend handles for its colours."""
+def _floor_plan(ax, scene, lattice_floor: np.ndarray | None = None) -> list:
+    """Draw the scene's free-space grid; return legend handles for its colours. ``lattice_floor``
+    ``(nz, nx)`` bool on the free-space grid: the reachable floor the move lattice reaches
+    (:class:`nbp.scenes.navigation.LatticeReach`); the rest of the reachable floor is drawn apart."""
     from matplotlib.patches import Patch
 
     free = scene.free
     img = np.full(free.reachable.shape + (3,), 1.0)
-    (reach, _), (unreached, _), (obstacle, _) = FLOOR_COLOURS
+    (reach, _), (missed, _), (unreached, _), (obstacle, _) = FLOOR_COLOURS
     img[free.geometry_free & ~free.reachable] = unreached
     img[free.reachable] = reach
+    off_lattice = None if lattice_floor is None else free.reachable & ~lattice_floor
+    if off_lattice is not None:
+        img[off_lattice] = missed
     img[free.obstacles] = obstacle
     ax.imshow(img, origin="upper", extent=(*free.frame.extent()[:2], free.frame.extent()[3], free.frame.extent()[2]),
               interpolation="nearest")
-    return [Patch(facecolor=c, edgecolor="0.6", label=label) for c, label in FLOOR_COLOURS]
+    shown = [entry for i, entry in enumerate(FLOOR_COLOURS) if i != 1 or off_lattice is not None and off_lattice.any()]
+    return [Patch(facecolor=c, edgecolor="0.6", label=label) for c, label in shown]
 
 
 def legend_below(ax, handles: list, ncol: int = 3) -> None:
@@ -44,13 +52,20 @@ def legend_below(ax, handles: list, ncol: int = 3) -> None:
 
 
 def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: str | Path, title: str = "",
-                    n_headings: int = 8, max_points: int = 60000) -> None:
+                    n_headings: int = 8, max_points: int = 60000, move_step: float | None = None) -> None:
     """Floor plan, trajectory coloured by move, and the ground-truth surface near the agent's
     height (from 1.2 m below to 0.6 m above the camera: the walls it sees; the floor and ceiling
     would hide them) as covered (green) / missed (red). ``trajectory``: ``[[x, z, heading], ...]``;
-    ``covered``: ``(N,)`` bool over ``scene.gt_points``."""
+    ``covered``: ``(N,)`` bool over ``scene.gt_points``. The reachable floor that the lattice of
+    ``move_step`` metres through the first pose misses has its own tint; without ``move_step``, that
+    of the lattice the scene last computed through it (:meth:`nbp.scenes.scene.Scene.known_lattice_reach`:
+    the episode's, whose start the environment checked), none if there is none."""
     fig, ax = plt.subplots(figsize=(8, 8 * scene.free.reachable.shape[0] / max(scene.free.reachable.shape[1], 1) + 1.2))
-    handles = _floor_plan(ax, scene)
+    reach = None
+    if len(trajectory):
+        start = np.asarray(trajectory[0][:2], dtype=np.float64)
+        reach = scene.known_lattice_reach(start) if move_step is None else scene.lattice_reach(start, move_step)
+    handles = _floor_plan(ax, scene, None if reach is None else reach.floor)
     if covered is not None:
         pts = scene.gt_points
         y = scene.camera_y

@@ -131,10 +131,13 @@ def draw_pictures(folder: ResultsFolder, section: Path, out: Path, picture_scene
             caption = (f"{policy}, start {k}: final coverage {ep['final_coverage']:.3f}, AUC {ep['auc']:.3f}, "
                        f"{len(ep['trajectory']) - 1} steps, {ep.get('blocked_moves', 0)} refused")
             try:
-                covered, gap = replay_episode(env, ep)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", NbpWarning)  # the start's lattice: said when the episode ran
+                    covered, gap = replay_episode(env, ep)
                 if gap > 1e-6:  # another ray-casting back-end or code than the run's: the colours are approximate
                     caption += f" (replayed coverage differs from the recorded by up to {gap:.3f})"
                 episode_picture(scene, ep["trajectory"], covered, out / rel, n_headings=sim.agent.n_headings,
+                                move_step=sim.agent.move_step,
                                 title=f"{policy} on {scene_name}, start {k}: coverage {ep['final_coverage']:.3f}")
                 drawn.setdefault(scene_name, []).append((ep, rel, caption))
             except (NbpError, ValueError, TypeError, IndexError) as exc:  # no lattice path: an edited file
