@@ -6,7 +6,7 @@ import pytest
 
 from nbp.cli import main
 
-TINY = ["--preset", "tiny", "--steps", "6"]
+TINY = ["--sim-preset", "tiny", "--steps", "6"]
 
 
 def test_version_and_help(capsys):
@@ -35,7 +35,7 @@ def test_explore_writes_its_outputs(small_scene_dir, tmp_path, capsys):
 
 def test_evaluate_tables_and_resume(small_scene_dir, tmp_path):
     out = tmp_path / "res"
-    args = ["evaluate", "--scenes", str(small_scene_dir.parent), "--policies", "random,fbe", "--trajectories", "2",
+    args = ["evaluate", "--scenes", str(small_scene_dir.parent), "--policies", "random,fbe", "--starts", "2",
             "--out", str(out), "--workers", "1"] + TINY
     assert main(args) == 0
     rows = json.loads((out / "episodes.json").read_text())
@@ -57,8 +57,8 @@ def test_evaluate_tables_and_resume(small_scene_dir, tmp_path):
 
 def test_evaluate_refuses_a_different_config_in_the_same_folder(small_scene_dir, tmp_path, capsys):
     out = tmp_path / "res"
-    base = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "1",
-            "--out", str(out), "--workers", "1", "--preset", "tiny"]
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--starts", "1",
+            "--out", str(out), "--workers", "1", "--sim-preset", "tiny"]
     assert main(base + ["--steps", "3"]) == 0
     assert main(base + ["--steps", "4"]) == 2
     assert "different configuration (sim.max_steps: 3 -> 4)" in capsys.readouterr().err
@@ -77,7 +77,7 @@ def test_evaluate_refuses_a_different_config_in_the_same_folder(small_scene_dir,
 
 def test_evaluate_tables_cover_every_policy_of_the_folder(small_scene_dir, tmp_path, capsys):
     out = tmp_path / "res"
-    base = ["evaluate", "--scenes", str(small_scene_dir), "--trajectories", "1", "--out", str(out),
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--starts", "1", "--out", str(out),
             "--workers", "1", "--no-progress"] + TINY
     assert main(base + ["--policies", "random,fbe"]) == 0
     assert (out / "paired.csv").exists()
@@ -90,7 +90,7 @@ def test_evaluate_tables_cover_every_policy_of_the_folder(small_scene_dir, tmp_p
     assert "random,fbe" in (out / "paired.csv").read_text()
     # more start poses: only the new episodes are run, the first ones are kept as they were
     first = {f: f.stat().st_mtime_ns for f in (out / "episodes").rglob("*.json")}
-    more = base[:base.index("--trajectories") + 1] + ["2"] + base[base.index("--trajectories") + 2:]
+    more = base[:base.index("--starts") + 1] + ["2"] + base[base.index("--starts") + 2:]
     assert main(more + ["--policies", "fbe"]) == 0
     rows = json.loads((out / "episodes.json").read_text())
     assert sorted((r["policy"], r["trajectory_index"]) for r in rows) == [("fbe", 0), ("fbe", 1), ("random", 0),
@@ -109,7 +109,7 @@ def test_a_policy_whose_first_run_finished_nothing_is_forgotten(small_scene_dir,
     import nbp.eval.benchmark as benchmark
 
     out = tmp_path / "res"
-    base = ["evaluate", "--scenes", str(small_scene_dir), "--trajectories", "1", "--out", str(out),
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--starts", "1", "--out", str(out),
             "--workers", "1", "--no-progress"] + TINY
     assert main(base + ["--policies", "random"]) == 0
     real = benchmark.evaluate
@@ -124,7 +124,7 @@ def test_a_policy_whose_first_run_finished_nothing_is_forgotten(small_scene_dir,
     assert main(base + ["--policies", "random"]) == 0
     assert json.loads((out / "config.json").read_text())["policies"] == ["random"]
     assert {r["policy"] for r in json.loads((out / "episodes.json").read_text())} == {"random"}
-    # nor does its --trajectories stay: the folder's start poses are those of its finished episodes
+    # nor does its --starts stay: the folder's start poses are those of its finished episodes
     monkeypatch.setattr(benchmark, "evaluate", interrupted)
     more = [a if a != "1" else "3" for a in base]
     assert main(more + ["--policies", "fbe"]) == 130
@@ -135,7 +135,7 @@ def test_a_policy_whose_first_run_finished_nothing_is_forgotten(small_scene_dir,
 
 def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, tmp_path, capsys):
     out = tmp_path / "res"
-    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "1",
+    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--starts", "1",
             "--out", str(out), "--workers", "1", "--no-progress"] + TINY
     assert main(args) == 0
     episode = next((out / "episodes").rglob("*.json"))
@@ -161,7 +161,7 @@ def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, t
     (["--scene", "/nonexistent/mesh.obj"], "not found"),
     (["--policy", "teleport"], "unknown policy"),
     (["--steps", "0"], "--steps must be positive"),
-    (["--preset", "huge"], "unknown simulator preset"),
+    (["--sim-preset", "huge"], "unknown simulator preset"),
     (["--set", "camera.nope=3"], "unknown setting"),
     (["--set", "max_step=3"], "did you mean max_steps?"),
     (["--seed", "-1"], "--seed must be non-negative"),
@@ -176,7 +176,7 @@ def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, t
     (["--out", "/proc/nbp-cannot-write-here"], "cannot create folder"),
 ])
 def test_explore_bad_input_is_one_line(small_scene_dir, tmp_path, capsys, extra, message):
-    args = ["explore", "--scene", str(small_scene_dir), "--out", str(tmp_path / "x"), "--preset", "tiny"]
+    args = ["explore", "--scene", str(small_scene_dir), "--out", str(tmp_path / "x"), "--sim-preset", "tiny"]
     # later options win in argparse, so the bad value replaces the good one
     assert main(args + extra) == 2
     err = capsys.readouterr().err.strip()
@@ -186,8 +186,8 @@ def test_explore_bad_input_is_one_line(small_scene_dir, tmp_path, capsys, extra,
 
 def test_evaluate_checks_its_arguments_before_writing_anything(small_scene_dir, tmp_path, capsys):
     out = tmp_path / "res"
-    base = ["evaluate", "--scenes", str(small_scene_dir), "--out", str(out), "--workers", "1", "--preset", "tiny"]
-    for extra, message in ((["--trajectories", "0"], "--trajectories must be positive"),
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--out", str(out), "--workers", "1", "--sim-preset", "tiny"]
+    for extra, message in ((["--starts", "0"], "--starts must be positive"),
                            (["--policies", "fbe,fbe"], "more than once"),
                            (["--policies", "fbe,teleport"], "unknown policy"),
                            (["--workers", "-2"], "--workers must be >= 0")):
@@ -195,21 +195,21 @@ def test_evaluate_checks_its_arguments_before_writing_anything(small_scene_dir, 
         assert message in capsys.readouterr().err
         assert not out.exists()  # a typo does not lock the folder to a configuration
     (tmp_path / "file").write_text("")
-    assert main(base[:3] + ["--out", str(tmp_path / "file"), "--preset", "tiny"]) == 2
+    assert main(base[:3] + ["--out", str(tmp_path / "file"), "--sim-preset", "tiny"]) == 2
     assert "not a folder" in capsys.readouterr().err
 
 
 def test_explore_replays_an_evaluate_episode_and_set_max_steps_is_the_budget(small_scene_dir, tmp_path):
     res = tmp_path / "res"
-    assert main(["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "2",
-                 "--seed", "3", "--out", str(res), "--workers", "1", "--no-progress", "--preset", "tiny",
+    assert main(["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--starts", "2",
+                 "--seed", "3", "--out", str(res), "--workers", "1", "--no-progress", "--sim-preset", "tiny",
                  "--set", "max_steps=5"]) == 0
     episode = next(json.loads(f.read_text()) for f in (res / "episodes").rglob("*.json")
                    if json.loads(f.read_text())["trajectory_index"] == 1)
     assert episode["steps"] == 5
     out = tmp_path / "x"
     assert main(["explore", "--scene", str(small_scene_dir), "--policy", "random", "--seed", "3",
-                 "--start-index", "1", "--out", str(out), "--preset", "tiny", "--set", "max_steps=5"]) == 0
+                 "--start-index", "1", "--out", str(out), "--sim-preset", "tiny", "--set", "max_steps=5"]) == 0
     replay = json.loads((out / "trajectory.json").read_text())
     assert replay["poses"] == episode["trajectory"]
     assert replay["final_coverage"] == pytest.approx(episode["final_coverage"])
@@ -225,7 +225,7 @@ def test_evaluate_reads_z_up_meshes_in_centimetres(tmp_path):
     folder.mkdir()
     scan.export(folder / "room.ply")
     out = tmp_path / "res"
-    base = ["evaluate", "--scenes", str(folder), "--policies", "fbe", "--trajectories", "1", "--workers", "1",
+    base = ["evaluate", "--scenes", str(folder), "--policies", "fbe", "--starts", "1", "--workers", "1",
             "--no-progress", "--out", str(out)] + TINY
     from nbp.errors import NbpWarning
 
@@ -294,13 +294,13 @@ def test_train_model_set_changes_the_model_of_a_new_run_only(small_scene_dir, tm
     seen = []
     monkeypatch.setattr(loop, "train", lambda scenes, out, mcfg, tcfg, sim, **kw: seen.append(mcfg) or
                         {"iteration": 1, "best_val": None})
-    base = ["train", "--preset", "tiny", "--scenes", str(tmp_path / "ds"), "--out", str(tmp_path / "run")]
-    assert main(base + ["--model-set", "channels=4,8,8", "--model-set", "norm=group"]) == 0
+    base = ["train", "--model-preset", "tiny", "--scenes", str(tmp_path / "ds"), "--out", str(tmp_path / "run")]
+    assert main(base + ["--set", "model.channels=4,8,8", "--set", "model.norm=group"]) == 0
     assert seen[-1].channels == (4, 8, 8) and seen[-1].norm == "group" and seen[-1].preset == "tiny"
-    assert main(base + ["--model-set", "channels=[4,8,16]"]) == 0 and seen[-1].channels == (4, 8, 16)
-    for bad, message in ((["--model-set", "chanels=4"], "unknown model setting 'chanels'"),
-                         (["--model-set", "channels"], "is not KEY=VALUE"),
-                         (["--model-set", "input_size=33"], "input_size 33")):
+    assert main(base + ["--set", "model.channels=[4,8,16]"]) == 0 and seen[-1].channels == (4, 8, 16)
+    for bad, message in ((["--set", "model.chanels=4"], "unknown model setting 'chanels'"),
+                         (["--set", "model.channels"], "is not KEY=VALUE"),
+                         (["--set", "model.input_size=33"], "input_size 33")):
         assert main(base + bad) != 0
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
@@ -309,7 +309,7 @@ def test_train_model_set_changes_the_model_of_a_new_run_only(small_scene_dir, tm
     (tmp_path / "run" / "state.json").write_text("{}")
     (tmp_path / "run" / "config.json").write_text(json.dumps({"model": dict(seen[0].to_dict())}))
     assert main(base + ["--resume"]) == 0 and seen[-1].channels == (4, 8, 8)
-    assert main(base + ["--resume", "--model-set", "channels=4,8,16"]) != 0
+    assert main(base + ["--resume", "--set", "model.channels=4,8,16"]) != 0
     assert "cannot change the model" in capsys.readouterr().err
 
 
@@ -318,7 +318,7 @@ def test_a_results_folder_in_use_is_refused(small_scene_dir, tmp_path, capsys):
 
     out = tmp_path / "res"
     out.mkdir()
-    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "1",
+    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--starts", "1",
             "--out", str(out), "--workers", "1", "--no-progress"] + TINY
     with folder_lock(out, "nbp evaluate"):  # as another process running on it would
         assert main(args) == 2
@@ -355,9 +355,9 @@ def test_evaluate_says_when_the_seed_cannot_change_the_starts(small_scene_dir, t
     (small_scene_dir / "meta.json").write_text(json.dumps(meta))
     base = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--workers", "1",
             "--no-progress"] + TINY
-    assert main(base + ["--trajectories", "2", "--seed", "3", "--out", str(tmp_path / "a")]) == 0
+    assert main(base + ["--starts", "2", "--seed", "3", "--out", str(tmp_path / "a")]) == 0
     assert "--seed 3 does not change them" in capsys.readouterr().out
-    assert main(base + ["--trajectories", "3", "--seed", "3", "--out", str(tmp_path / "b")]) == 0
+    assert main(base + ["--starts", "3", "--seed", "3", "--out", str(tmp_path / "b")]) == 0
     assert "does not change" not in capsys.readouterr().out  # the third start is drawn with the seed
 
 
@@ -366,7 +366,7 @@ def test_episodes_record_their_code_and_a_mixed_folder_is_warned_about(small_sce
     from nbp.provenance import source_sha256, source_tag
 
     out = tmp_path / "res"
-    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "2",
+    args = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--starts", "2",
             "--workers", "1", "--no-progress", "--out", str(out)] + TINY
     assert main(args) == 0
     assert json.loads((out / "config.json").read_text())["nbp"]["source_sha256"] == source_sha256()
@@ -385,7 +385,7 @@ def test_episodes_record_their_code_and_a_mixed_folder_is_warned_about(small_sce
 
 
 def test_compare_pairs_the_policies_of_several_folders(small_scene_dir, tmp_path, capsys):
-    base = ["evaluate", "--scenes", str(small_scene_dir), "--trajectories", "2", "--workers", "1",
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--starts", "2", "--workers", "1",
             "--no-progress"] + TINY
     assert main(base + ["--policies", "random,fbe", "--out", str(tmp_path / "a")]) == 0
     assert main(base + ["--policies", "fbe", "--out", str(tmp_path / "b")]) == 0

@@ -16,10 +16,9 @@ from nbp.policies.registry import policy_names
 
 
 def _add_mesh_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--up", choices=["y", "z"], default=None,
-                   help="gravity axis of the mesh files, over their meta.json's 'up' [default: that, else y]")
-    p.add_argument("--scale", type=float, default=None,
-                   help="multiply mesh coordinates into metres, over meta.json's 'scale' [default: that, else 1]")
+    from nbp.cli_options import add_mesh_options
+
+    add_mesh_options(p)
 
 
 def _add_policy_module_option(p: argparse.ArgumentParser) -> None:
@@ -30,16 +29,16 @@ def _add_policy_module_option(p: argparse.ArgumentParser) -> None:
 
 
 def _add_sim_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="aimdoom", help="simulator preset: aimdoom (456x256, vFOV 60), mp3d "
-                   "(256x256, hFOV 90), tiny (tests) [default: aimdoom]")
+    from nbp.cli_options import add_set, add_sim_preset
+
+    add_sim_preset(p)
     p.add_argument("--steps", type=int, default=None, help="step budget [default: the scenes' level's (simple "
                    "100, normal 200, hard 400, insane 500), else the preset's (aimdoom 100, mp3d 1000, tiny 20)]")
     p.add_argument("--level", default=None, help="take the paper's step budget of this level "
                    "(simple 100, normal 200, hard 400, insane 500)")
     p.add_argument("--epsilon", type=float, default=None, help="coverage threshold in metres "
                    "(aimdoom preset: 0.5, mp3d: 0.05)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any simulator setting, e.g. camera.width=128 or agent.move_step=1.0")
+    add_set(p, ("sim",), "coverage.epsilon=0.1 or agent.move_step=1.0")
     p.add_argument("--backend", choices=["auto", "mitsuba", "embree"], default=None, help="ray-casting backend [default: the preset's, "
                    "auto: mitsuba if it loads, else embree]")
     p.add_argument("--checkpoint", default=None, help="model checkpoint for the nbp policies "
@@ -48,10 +47,12 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
                    help="option of the nbp policies, e.g. goal=rate, headings=uniform or obstacle_threshold=0.3 (docs/nbp.md)")
 
 
-def _sim_options(args):
+def _sim_options(args, command: str):
+    from nbp.cli_options import scoped_sets
     from nbp.config import SimOptions
 
-    return SimOptions(preset=args.preset, level=args.level, sets=tuple(args.set or ()), backend=args.backend,
+    sets = scoped_sets(args.set, ("sim",), command)["sim"]
+    return SimOptions(preset=args.sim_preset, level=args.level, sets=tuple(sets), backend=args.backend,
                       steps=args.steps, epsilon=args.epsilon)
 
 
@@ -59,7 +60,7 @@ def _sim_options(args):
 def cmd_explore(args) -> int:
     from nbp.eval.run import run_explore
 
-    run_explore(args.scene, args.out, args.policy, _sim_options(args), seed=args.seed, start_index=args.start_index,
+    run_explore(args.scene, args.out, args.policy, _sim_options(args, "nbp explore"), seed=args.seed, start_index=args.start_index,
                 checkpoint=args.checkpoint, policy_options=args.policy_option, policy_modules=args.policy_module,
                 up=args.up, scale=args.scale, progress=not args.no_progress)
     return 0
@@ -68,8 +69,13 @@ def cmd_explore(args) -> int:
 def cmd_evaluate(args) -> int:
     from nbp.eval.run import run_evaluate
 
+    from nbp.cli_options import spelled
+
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
-    run_evaluate(args.scenes, args.out, policies, _sim_options(args), split=args.split, trajectories=args.trajectories,
+    if args.starts < 1:
+        raise NbpError(f"{spelled(args, 'starts', '--starts')} must be positive, got {args.starts}")
+    run_evaluate(args.scenes, args.out, policies, _sim_options(args, "nbp evaluate"), split=args.split,
+                 trajectories=args.starts,
                  seed=args.seed, reference=args.reference, workers=args.workers, checkpoint=args.checkpoint,
                  policy_options=args.policy_option, policy_modules=args.policy_module, up=args.up, scale=args.scale,
                  skip_broken=args.skip_broken, progress=not args.no_progress)
@@ -80,6 +86,13 @@ def cmd_compare(args) -> int:
     from nbp.eval.compare import run_compare
 
     run_compare(args.folders, args.out, reference=args.reference)
+    return 0
+
+
+def cmd_config_keys(args) -> int:
+    from nbp.cli_options import SCOPES, keys_text
+
+    print(keys_text(args.scope or tuple(SCOPES), args.sim_preset, args.model_preset))
     return 0
 
 
@@ -125,8 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policies", default="random,fbe",
                    help=f"comma-separated names of {', '.join(policy_names())}, and of the policies of "
                    "--policy-module [default: random,fbe]")
-    p.add_argument("--trajectories", type=int, default=5,
-                   help="start poses per scene [default: 5]; a results folder holding more keeps its number")
+    from nbp.cli_options import add_starts
+
+    add_starts(p, "--starts", "--trajectories", "starts", 5,
+               "start poses per scene [default: 5]; a results folder holding more keeps its number")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the episodes and of the start poses drawn beyond a scene's recorded ones: a "
                    "generated map records 5 (the benchmark's fixed starts, the same for every seed) [default: 0]")
@@ -154,6 +169,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", default=None, help="policy (as named in the tables) the others are paired "
                    "against [default: fbe if it is in exactly one folder, else the first]")
     p.set_defaults(handler=cmd_compare, on_interrupt="nothing was written")
+
+    from nbp.cli_options import SCOPES
+
+    p = sub.add_parser("config", help="the settings of the simulator, training and model that --set takes")
+    csub = p.add_subparsers(dest="config_command", metavar="SUBCOMMAND")
+    k = csub.add_parser("keys", help="list every key of --set with its default and what it is",
+                        description="Every setting that --set SCOPE.KEY=VALUE takes: the simulator's (sim., the "
+                        "scope of a key without one; explore, evaluate, reproduce table2), training's (train.) and "
+                        "the model's (model.; both nbp train's), with its value in a preset (by default those the "
+                        "commands use: simulator aimdoom, model cpu) and the one line the source says about it.")
+    k.add_argument("--sim-preset", default=None, metavar="NAME", help="show this simulator preset's values "
+                   "(aimdoom, mp3d, tiny) [default: aimdoom]")
+    k.add_argument("--model-preset", default=None, metavar="NAME", help="show this model preset's model and "
+                   "training values (cpu, paper, tiny) [default: cpu]")
+    k.add_argument("--scope", action="append", choices=list(SCOPES), default=None,
+                   help="only this scope's keys; repeatable [default: all]")
+    k.set_defaults(handler=cmd_config_keys, on_interrupt="stopped")
+    p.set_defaults(handler=lambda a, parser=p: (parser.print_help(), 2)[1])
 
     from nbp.eval.html import register as register_report  # nbp report: the HTML page of results folders
     register_report(sub)

@@ -61,18 +61,26 @@ def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, tra
     bar = progress_bar(total=env.config.max_steps, desc=f"{policy.name} {env.scene.name}", disable=not progress,
                unit="step", leave=False)
     truncated = False
+    still_from = None  # the step from which the policy, done, has only stayed
     while not truncated:
         action = policy.act(obs, info)
         try:
             move, heading = env.decode_action(action)
         except ValueError as exc:  # a policy's bug, reported with where it happened
             raise NbpError(f"policy {policy.name!r} returned {action!r} at step {env.step_count}: {exc}") from None
+        if move == 0 and policy.done:
+            still_from = env.step_count if still_from is None else still_from
+        else:
+            still_from = None
         obs, _, _, truncated, info = env.step((move, heading))
         blocked += int(info["blocked"])
         bar.update(1)
         bar.set_postfix(coverage=f"{info['coverage']:.3f}")
     bar.close()
     budget = env.config.max_steps
+    stats = {k: v.item() if hasattr(v, "item") else v for k, v in (getattr(policy, "stats", None) or {}).items()}
+    if still_from is not None:  # only then: a folder's mean of it counts the other episodes as 0
+        stats[STANDING_STILL] = env.step_count - still_from
     comp_ratio = comp_dist = None
     if completeness_metrics is None:
         completeness_metrics = env.config.coverage.completeness
@@ -87,6 +95,19 @@ def run_episode(env: ExplorationEnv, policy: Policy, start: Pose, seed: int, tra
         seconds=time.perf_counter() - t0, start=start.to_dict(),
         coverage_curve=[float(c) for c in env.coverage_curve],
         trajectory=[[p.x, p.z, p.heading] for p in env.trajectory],
-        policy_stats={k: v.item() if hasattr(v, "item") else v
-                      for k, v in (getattr(policy, "stats", None) or {}).items()},
+        policy_stats=stats,
     )
+
+
+#: The ``policy_stats`` key of the steps at the end of an episode that the policy spent standing
+#: still with nothing left to explore (``Policy.done``, e.g. FBE with no frontier left).
+STANDING_STILL = "standing_still_steps"
+
+
+def standing_still_line(result: EpisodeResult) -> str | None:
+    """``"fbe: nothing left to explore at step 38 of 100; standing still"`` when the policy of
+    ``result`` ended its episode so, else ``None``."""
+    still = result.policy_stats.get(STANDING_STILL)
+    if not still:
+        return None
+    return f"{result.policy}: nothing left to explore at step {result.steps - still} of {result.steps}; standing still"

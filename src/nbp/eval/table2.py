@@ -242,16 +242,17 @@ def register(sub) -> None:
     t.add_argument("--levels", default=",".join(LEVELS), help=f"comma-separated levels [default: {','.join(LEVELS)}]")
     t.add_argument("--policies", default=",".join(DEFAULT_POLICIES),
                    help=f"comma-separated policies [default: {','.join(DEFAULT_POLICIES)}; add oracle for the ceiling]")
-    t.add_argument("--trajectories", type=int, default=5, help="start poses per test map [default: 5]")
+    from nbp.cli_options import add_set, add_sim_preset, add_starts
+
+    add_starts(t, "--starts", "--trajectories", "starts", 5, "start poses per test map [default: 5]")
     t.add_argument("--seen", action="store_true", help="also the train split (the paper's seen columns)")
-    t.add_argument("--seen-trajectories", type=int, default=1, help="start poses per train map [default: 1]")
+    add_starts(t, "--seen-starts", "--seen-trajectories", "seen_starts", 1, "start poses per train map [default: 1]")
     t.add_argument("--checkpoint", action="append", default=[], metavar="LEVEL=PATH",
                    help="checkpoint of a level's learned policies [default: the level's shipped one]")
     t.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
-    t.add_argument("--preset", default=None, help="simulator preset [default: aimdoom]")
+    add_sim_preset(t, default=None)
     t.add_argument("--steps", type=int, default=None, help="step budget [default: each level's, 100/200/400/500]")
-    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="a simulator setting for every evaluation, as in nbp evaluate")
+    add_set(t, ("sim",), "coverage.epsilon=0.1 (for every evaluation, as in nbp evaluate)")
     t.add_argument("--docs", default=None, metavar="FILE.md",
                    help="also write this results document from the tables (figures copied beside it)")
     t.add_argument("--preamble", default=None, metavar="FILE",
@@ -267,8 +268,12 @@ def _cmd_table2(args) -> int:
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not levels or not policies:
         raise NbpError("--levels and --policies must name at least one each")
-    if args.trajectories < 1 or args.seen_trajectories < 1:
-        raise NbpError("--trajectories and --seen-trajectories must be >= 1")
+    from nbp.cli_options import scoped_sets, spelled
+
+    for dest, flag in (("starts", "--starts"), ("seen_starts", "--seen-starts")):
+        if getattr(args, dest) < 1:
+            raise NbpError(f"{spelled(args, dest, flag)} must be >= 1, got {getattr(args, dest)}")
+    sets = scoped_sets(args.set, ("sim",), "nbp reproduce table2")["sim"]
     checkpoints = {}
     for item in args.checkpoint:
         level, sep, path = item.partition("=")
@@ -277,9 +282,9 @@ def _cmd_table2(args) -> int:
         if not Path(path).is_file():
             raise NbpError(f"--checkpoint {item!r}: no such file")
         checkpoints[level.strip()] = path
-    out = reproduce(args.out, args.data, levels, policies, args.trajectories, args.seen, args.seen_trajectories,
-                    args.workers, checkpoints, progress=not args.no_progress, preset=args.preset, steps=args.steps,
-                    sets=args.set)
+    out = reproduce(args.out, args.data, levels, policies, args.starts, args.seen, args.seen_starts,
+                    args.workers, checkpoints, progress=not args.no_progress, preset=args.sim_preset, steps=args.steps,
+                    sets=sets)
     if args.docs:
         preamble = Path(args.preamble).read_text() if args.preamble else ""
         print(f"results document {write_docs(out, args.docs, levels, preamble)}")

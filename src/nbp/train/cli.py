@@ -27,11 +27,16 @@ def register(subparsers) -> None:
                    "[default: data/aimdoom]")
     p.add_argument("--split", default=None, help="split of the dataset [default: train, or every scene of a "
                    "folder that has no train split]")
-    p.add_argument("--preset", default=None, help="model/training preset: cpu, paper, tiny [default: cpu]")
-    p.add_argument("--sim-preset", default=None, help="simulator preset [default: aimdoom]")
+    from nbp.cli_options import add_set, add_sim_preset, add_starts, alias
+
+    p.add_argument("--model-preset", dest="model_preset", default=None, metavar="NAME",
+                   help="model and training preset: cpu, paper, tiny [default: cpu]; `nbp config keys "
+                   "--model-preset NAME` shows its settings")
+    alias(p, "--preset", "--model-preset", "model_preset")
+    add_sim_preset(p, default=None, old=None)
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue the run in --out with its saved settings; "
-                   "--iterations, --workers and --train-set early_stop_patience/threads/save_every given with it "
+                   "--iterations, --workers and --set train.early_stop_patience/threads/save_every given with it "
                    "change them (e.g. --iterations 30 extends a finished run)")
     p.add_argument("--workers", type=int, default=None, help="collection processes [default: the preset's: cpu and paper 2, tiny 0 = in the "
                    "main process]")
@@ -46,30 +51,29 @@ def register(subparsers) -> None:
                         "report on): after each iteration the model explores them, and the iteration of highest "
                         "mean final coverage becomes best_explore.pt and final.pt [default: none, final.pt is "
                         "the lowest validation loss]")
-    p.add_argument("--select-trajectories", type=int, default=None, metavar="N",
-                   help="start poses per selection scene [default: 1]")
-    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a training setting, e.g. --train-set batch_size=16 --train-set epochs=2")
-    p.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a model size of the preset for a new run, e.g. --model-set "
-                        "channels=[16,32,64,128,256] (see nbp.model.config.ModelConfig); a resumed run keeps its own")
+    add_starts(p, "--select-starts", "--select-trajectories", "select_starts", None,
+               "start poses per selection scene [default: 1]")
+    add_set(p, ("train", "model"), "train.batch_size=16 or model.channels=[16,32,64,128,256] (model settings shape "
+            "a new run; a resumed one keeps its own)")
+    alias(p, "--train-set", "--set train.KEY=VALUE", "set", scope="train")
+    alias(p, "--model-set", "--set model.KEY=VALUE", "set", scope="model")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(handler=run_train, on_interrupt="the run is saved at its last completed step; run the same "
                    "command with --resume to continue")
 
 
-def _parse_settings(cfg, items: list[str], flag: str = "--train-set") -> dict:
-    """``KEY=VALUE`` items of ``flag`` as a dict of typed settings of the dataclass ``cfg``
-    (values read as JSON where they parse, lists as tuples)."""
+def _parse_settings(cfg, items: list[str], scope: str = "train") -> dict:
+    """``KEY=VALUE`` items of ``--set SCOPE.`` (``scope`` train or model) as a dict of typed settings
+    of the dataclass ``cfg`` (values read as JSON where they parse, lists as tuples)."""
     changes = {}
     fields = {f.name: f for f in dataclasses.fields(cfg)}
     for item in items:
         if "=" not in item:
-            raise NbpError(f"{flag} {item!r} is not KEY=VALUE")
+            raise NbpError(f"--set {scope}.{item!r} is not KEY=VALUE")
         k, raw = (s.strip() for s in item.split("=", 1))
         if k not in fields:
-            kind = "training setting" if flag == "--train-set" else "model setting"
-            raise NbpError(f"unknown {kind} {k!r} (see nbp.model.config.{type(cfg).__name__})")
+            kind = "training setting" if scope == "train" else "model setting"
+            raise NbpError(f"unknown {kind} {k!r} (`nbp config keys --scope {scope}` lists them)")
         try:
             v = json.loads(raw)
         except json.JSONDecodeError:
@@ -77,7 +81,7 @@ def _parse_settings(cfg, items: list[str], flag: str = "--train-set") -> dict:
                 v = json.loads(f"[{raw}]") if "," in raw else raw
             except json.JSONDecodeError:
                 v = raw
-        changes[k] = _checked(type(cfg), k, v, f"{flag} {k}")
+        changes[k] = _checked(type(cfg), k, v, f"--set {scope}.{k}")
     return changes
 
 
@@ -107,7 +111,7 @@ def _checked(cls, name: str, value, key: str):
     return value
 
 
-DEFAULTS = {"level": "simple", "scenes": "data/aimdoom", "preset": "cpu", "sim_preset": "aimdoom"}
+DEFAULTS = {"level": "simple", "scenes": "data/aimdoom", "model_preset": "cpu", "sim_preset": "aimdoom"}
 
 
 def _training_scenes(args) -> list[str]:
@@ -145,8 +149,11 @@ def _check_resume_arguments(args, explicit: set, saved: dict) -> None:
     from nbp.model.config import TrainConfig
 
     differ = []
-    if "preset" in explicit and saved.get("model", {}).get("preset") != args.preset:
-        differ.append(f"--preset (the run's is {saved.get('model', {}).get('preset')})")
+    from nbp.cli_options import spelled
+
+    if "model_preset" in explicit and saved.get("model", {}).get("preset") != args.model_preset:
+        differ.append(f"{spelled(args, 'model_preset', '--model-preset')} (the run's is "
+                      f"{saved.get('model', {}).get('preset')})")
     if "sim_preset" in explicit and "train" in saved and "sim" in saved:
         tcfg = TrainConfig.from_dict(saved["train"])
         sim = parse_overrides(sim_preset(args.sim_preset), list(tcfg.sim_overrides)).replace(
@@ -173,31 +180,34 @@ def run_train(args) -> int:
     for k, v in DEFAULTS.items():
         if getattr(args, k) is None:
             setattr(args, k, v)
-    mcfg, tcfg = preset(args.preset)
+    from nbp.cli_options import scoped_sets
+
+    sets = scoped_sets(args.set, ("train", "model"), "nbp train")
+    mcfg, tcfg = preset(args.model_preset)
     # The settings given on the command line: they shape a new run, or change a resumed one.
     # (paths absolute, as the run stores them: the same command repeated with --resume changes nothing)
     changes = {k: v for k, v in (("iterations", args.iterations), ("workers", args.workers),
                                  ("init_checkpoint", args.init and str(Path(args.init).resolve()))) if v is not None}
-    changes.update(_parse_settings(tcfg, args.train_set))
+    changes.update(_parse_settings(tcfg, sets["train"], "train"))
     if args.select_scenes is not None:
         changes["select_scenes"] = tuple(str(p.resolve()) for p in discover_scenes(args.select_scenes))
-    if args.select_trajectories is not None:
-        changes["select_trajectories"] = args.select_trajectories
+    if args.select_starts is not None:
+        changes["select_trajectories"] = args.select_starts
     tcfg = replace(tcfg, **changes)
     if args.resume and not (Path(args.out) / "state.json").exists():
         raise NbpError(f"nothing to resume in {args.out} (no state.json)")
     saved_config = Path(args.out) / "config.json"
     if args.resume and saved_config.exists():
-        if args.model_set:
-            raise NbpError("--model-set cannot change the model of a run being resumed; start a new run with another "
-                           "--out")
+        if sets["model"]:
+            raise NbpError("--set model.KEY=VALUE cannot change the model of a run being resumed; start a new run "
+                           "with another --out")
         from nbp.io import read_json_object
 
         saved = read_json_object(saved_config, "the run cannot be resumed")
         _check_resume_arguments(args, explicit, saved)
         mcfg = ModelConfig.from_dict(saved["model"])
-    elif args.model_set:
-        mcfg = replace(mcfg, **_parse_settings(mcfg, args.model_set, "--model-set"))
+    elif sets["model"]:
+        mcfg = replace(mcfg, **_parse_settings(mcfg, sets["model"], "model"))
     resuming = args.resume and saved_config.exists()
     scenes = [] if resuming else _training_scenes(args)
     output_folder(args.out)

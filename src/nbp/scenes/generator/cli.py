@@ -30,22 +30,29 @@ def register(dataset_subparsers) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=run_generate, on_interrupt="complete maps are kept; run the same command again to resume")
 
+    from nbp.cli_options import add_mesh_options
+
     p = dataset_subparsers.add_parser(
         "stats", help="Table 1 statistics of a folder of scenes",
         description="Number of scenes, total and mean floor space, navigation complexity (max geodesic / "
-                    "euclidean distance over pose-lattice pairs, see nbp.scenes.navigation), triangles; per level.")
-    p.add_argument("dir", help="dataset folder (or one level / split / map of it)")
+                    "euclidean distance over pose-lattice pairs, see nbp.scenes.navigation), triangles; per level. "
+                    "The scenes are found as nbp evaluate --scenes finds them; those without the figures in "
+                    "their meta.json (meshes of your own) are measured from the mesh.")
+    p.add_argument("dir", help="dataset folder (or one level / split / map of it), a folder of scenes or of mesh "
+                   "files, or one mesh file")
     p.add_argument("--by-split", action="store_true", help="one row per level and split")
     p.add_argument("--recompute", action="store_true", help="recompute from the meshes instead of meta.json")
     p.add_argument("--json", default=None, help="also write the table as JSON to this file")
+    add_mesh_options(p)
     p.set_defaults(handler=run_stats)
 
     p = dataset_subparsers.add_parser(
         "show", help="top-down picture of a map",
         description="Floor heights as shading, walls, doors (orange), windows (cyan), wide openings (purple), "
                     "the reference start and the recorded start poses.")
-    p.add_argument("map", help="scene folder (mesh.obj + meta.json)")
+    p.add_argument("map", help="scene folder (mesh.* and meta.json) or mesh file")
     p.add_argument("--out", required=True, help="image file, e.g. map.png")
+    add_mesh_options(p)
     p.set_defaults(handler=run_show)
 
 
@@ -77,11 +84,11 @@ def run_stats(args: argparse.Namespace) -> int:
         output_file(args.json)
     maps = find_maps(args.dir)
     if not maps:
-        raise NbpError(f"no scenes (mesh.obj) under {args.dir}")
+        raise NbpError(f"no scenes under {args.dir}")
     rows = []
     for m in maps:
         try:
-            rows.append(map_stats(m, recompute=args.recompute))
+            rows.append(map_stats(m, recompute=args.recompute, up=args.up, scale=args.scale))
         except (OSError, json.JSONDecodeError, KeyError) as exc:
             raise NbpError(f"cannot read the statistics of {m}: {exc}") from None
     table, summary = stats_table(rows, by_split=args.by_split)
@@ -97,6 +104,6 @@ def run_show(args: argparse.Namespace) -> int:
     from nbp.io import output_file
     from nbp.scenes.generator.show import show_map
 
-    out = show_map(args.map, output_file(args.out))
+    out = show_map(args.map, output_file(args.out), up=args.up, scale=args.scale)
     print(f"wrote {out}")
     return 0

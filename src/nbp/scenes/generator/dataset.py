@@ -175,29 +175,31 @@ def generate_dataset(jobs: list[MapJob], workers: int | None = None, progress: b
 
 
 def find_maps(root: str | Path) -> list[Path]:
-    """Scene folders (holding ``mesh.obj``) under ``root``, sorted."""
-    root = Path(root)
-    if not root.exists():
-        raise NbpError(f"folder not found: {root}")
-    if (root / "mesh.obj").exists():
-        return [root]
-    return sorted(p.parent for p in root.rglob("mesh.obj") if ".nbpcache" not in p.parts
-                  and not p.parent.name.startswith("."))
+    """The scenes under ``root``, sorted, as ``nbp evaluate --scenes`` finds them
+    (:func:`nbp.scenes.discovery.discover_scenes`): a dataset's or a folder's scene folders, or its
+    loose mesh files, or ``root`` itself when it is one scene (a folder or a mesh file)."""
+    from nbp.scenes.discovery import discover_scenes
+
+    return discover_scenes(root)
 
 
-def map_stats(folder: Path, recompute: bool = False) -> dict:
-    """Floor space, navigation complexity and triangle count of one scene folder (from its
-    meta.json, or recomputed from the mesh at the generator's 0.1 m grid)."""
-    meta_path = folder / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    need = recompute or any(k not in meta for k in ("floor_space", "navigation_complexity", "triangles"))
+def map_stats(folder: Path, recompute: bool = False, up: str | None = None, scale: float | None = None) -> dict:
+    """Floor space, navigation complexity and triangle count of one scene (a folder or a mesh
+    file): from its meta.json, or recomputed from the mesh at the generator's 0.1 m grid (always
+    when ``up`` or ``scale`` are given: they read the mesh otherwise than its meta.json's figures did)."""
+    from nbp.scenes.scene import find_mesh, read_meta
+
+    folder = Path(folder)
+    meta = read_meta(find_mesh(folder))
+    need = (recompute or up is not None or scale is not None
+            or any(k not in meta for k in ("floor_space", "navigation_complexity", "triangles")))
     if need:
         from nbp.config import CoverageConfig
         from nbp.scenes.generator.level import CHECK_AGENT
         from nbp.scenes.navigation import floor_space, navigation_complexity
         from nbp.scenes.scene import load_scene
 
-        scene = load_scene(folder, CHECK_AGENT, CoverageConfig(gt_spacing=1.0, gt_max_points=1000))
+        scene = load_scene(folder, CHECK_AGENT, CoverageConfig(gt_spacing=1.0, gt_max_points=1000), up=up, scale=scale)
         origin = scene.reference_start
         meta = dict(meta)
         meta["floor_space"] = floor_space(scene.free)
@@ -207,8 +209,8 @@ def map_stats(folder: Path, recompute: bool = False) -> dict:
     # a generated dataset's <level>/<split>/<map>; an imported or loose scene has no level
     level = meta.get("level") or (folder.parent.parent.name if split != "-" else "-")
     try:
-        return {"map": folder.name, "level": str(level), "split": split, "floor_space": float(meta["floor_space"]),
-                "navigation_complexity": float(meta["navigation_complexity"]), "triangles": int(meta["triangles"])}
+        return {"map": folder.name if folder.is_dir() else folder.stem, "level": str(level), "split": split,
+                "floor_space": float(meta["floor_space"]), "navigation_complexity": float(meta["navigation_complexity"]), "triangles": int(meta["triangles"])}
     except (TypeError, ValueError) as exc:
         raise NbpError(f"cannot read the statistics of {folder}: {exc}") from None
 

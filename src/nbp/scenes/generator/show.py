@@ -26,8 +26,10 @@ def floor_heights(scene) -> np.ndarray:
     return out
 
 
-def show_map(path: str | Path, out: str | Path, dpi: int = 120) -> Path:
-    """Write a PNG of the scene folder ``path`` to ``out``; returns ``out``."""
+def show_map(path: str | Path, out: str | Path, dpi: int = 120, up: str | None = None,
+             scale: float | None = None) -> Path:
+    """Write a PNG of the scene ``path`` (a folder or a mesh file, read with ``up`` and ``scale``
+    over its meta.json's, as :func:`nbp.scenes.scene.load_scene` does) to ``out``; returns ``out``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -42,7 +44,7 @@ def show_map(path: str | Path, out: str | Path, dpi: int = 120) -> Path:
     out = Path(out)
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".pdf", ".svg"):
         raise NbpError(f"--out must be an image file (.png, .jpg, .pdf, .svg), got {out}")
-    scene = load_scene(path, CHECK_AGENT, CoverageConfig(gt_spacing=1.0, gt_max_points=1000))
+    scene = load_scene(path, CHECK_AGENT, CoverageConfig(gt_spacing=1.0, gt_max_points=1000), up=up, scale=scale)
     free = scene.free
     h = floor_heights(scene)
     h[~free.reachable & ~np.isfinite(h)] = np.nan
