@@ -3,7 +3,7 @@ through the voxel map, the score) and one map update (a step's frames into the v
 grid), over an episode on a Simple map.
 
     .venv/bin/python bench/nbv_decision.py [--scene data/aimdoom-val9/simple/test/simple_000900]
-        [--start-index 0] [--steps 100] [--preset aimdoom] [--policy-option KEY=VALUE ...] [--json out.json]
+        [--start-index 0] [--steps 100] [--sim-preset aimdoom] [--policy-option KEY=VALUE ...] [--json out.json]
 
 Prints the median and 90th-percentile wall and CPU milliseconds of a decision (``choose``) and of
 a step's map update (``observe``), the views scored per decision and the episode's coverage. The
@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from nbp.cli_options import alias
 from nbp.config import sim_preset
 from nbp.errors import NbpError
 from nbp.eval.episode import run_episode
@@ -45,12 +46,13 @@ def main(argv=None) -> int:
     ap.add_argument("--scene", default="data/aimdoom-val9/simple/test/simple_000900")
     ap.add_argument("--start-index", type=int, default=0, help="the scene's recorded start pose [default: 0]")
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--preset", default="aimdoom")
+    ap.add_argument("--sim-preset", dest="sim_preset", default="aimdoom", metavar="NAME", help="simulator preset")
+    alias(ap, "--preset", "--sim-preset", "sim_preset")  # the spelling before nbp's one grammar
     ap.add_argument("--policy-option", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
     try:
-        sim = sim_preset(args.preset).replace(max_steps=args.steps)
+        sim = sim_preset(args.sim_preset).replace(max_steps=args.steps)
         scene = load_scene(args.scene, sim.agent, sim.coverage)
         options = dict(kv.split("=", 1) for kv in args.policy_option)
         policy = make_policy("nbv-ig", **options)
@@ -73,14 +75,14 @@ def main(argv=None) -> int:
     result = run_episode(env, policy, start, seed=0, completeness_metrics=False)
     d, u = np.array(decisions[1:]) * 1000, np.array(updates[1:]) * 1000
     figures = {
-        "scene": args.scene, "start_index": args.start_index, "steps": args.steps, "preset": args.preset,
+        "scene": args.scene, "start_index": args.start_index, "steps": args.steps, "preset": args.sim_preset,
         "decision_wall_ms_median": float(np.median(d[:, 0])), "decision_wall_ms_p90": float(np.percentile(d[:, 0], 90)),
         "decision_cpu_ms_median": float(np.median(d[:, 1])), "decision_cpu_ms_p90": float(np.percentile(d[:, 1], 90)),
         "update_wall_ms_median": float(np.median(u[:, 0])), "update_cpu_ms_median": float(np.median(u[:, 1])),
         "views_per_decision_median": float(np.median(views)), "fallbacks": result.policy_stats.get("fallbacks"),
         "final_coverage": result.final_coverage, "auc": result.auc,
     }
-    print(f"nbv-ig on {args.scene} (start {args.start_index}, {args.steps} steps, {args.preset}): decision "
+    print(f"nbv-ig on {args.scene} (start {args.start_index}, {args.steps} steps, {args.sim_preset}): decision "
           f"{figures['decision_wall_ms_median']:.1f} ms wall / {figures['decision_cpu_ms_median']:.1f} ms CPU median "
           f"(90th percentile {figures['decision_wall_ms_p90']:.1f} / {figures['decision_cpu_ms_p90']:.1f}), "
           f"{figures['views_per_decision_median']:.0f} views; map update a step "

@@ -147,6 +147,7 @@ def test_evaluate_damaged_folder_files_are_one_line_or_redone(small_scene_dir, t
         assert {**again, "seconds": 0} == {**good, "seconds": 0}
     (out / "policies.json").write_text("[]")
     assert main(args) == 0
+    capsys.readouterr()  # its warning (the episodes are run again), printed where pytest does not take warnings
     config = (out / "config.json").read_text()
     for text in ('{"sim": ', "[1, 2]"):
         (out / "config.json").write_text(text)

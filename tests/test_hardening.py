@@ -18,7 +18,7 @@ from nbp.config import sim_preset
 from nbp.errors import NbpError, NbpWarning
 from nbp.scenes.builtin import rooms_mesh
 
-TINY = ["--preset", "tiny", "--steps", "3", "--no-progress"]
+TINY = ["--sim-preset", "tiny", "--steps", "3", "--no-progress"]
 
 
 def _write_small_scene(folder: Path) -> Path:
@@ -168,7 +168,7 @@ def test_train_on_a_full_disk_is_one_line_leaves_no_temporary_and_resumes(tmp_pa
     # a tiny run writes about 110 KB before its first training state (240 KB): that save meets the full disk
     disk = small_disk(tmp_path / "disk", size="256k")
     run = disk / "run"
-    base = ["train", "--scenes", str(scene), "--preset", "tiny", "--sim-preset", "tiny", "--no-progress",
+    base = ["train", "--scenes", str(scene), "--model-preset", "tiny", "--sim-preset", "tiny", "--no-progress",
             "--iterations", "1", "--out", str(run)]
     assert main(base) == 2
     line = _one_error_line(capsys.readouterr().err)
@@ -181,8 +181,8 @@ def test_train_on_a_full_disk_is_one_line_leaves_no_temporary_and_resumes(tmp_pa
 
 # -- 3. a results folder whose records are gone or damaged ----------------------------------------
 def test_evaluate_fails_closed_without_config_json_or_with_a_damaged_policies_json(small_scene_dir, tmp_path, capsys):
-    base = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories", "1",
-            "--workers", "1", "--preset", "tiny", "--no-progress"]
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--starts", "1",
+            "--workers", "1", "--sim-preset", "tiny", "--no-progress"]
     out = tmp_path / "res"
     assert main(base + ["--out", str(out), "--steps", "3"]) == 0
     (out / "config.json").unlink()
@@ -216,7 +216,7 @@ def test_infinite_settings_are_refused_in_one_line(small_scene_dir, tmp_path, ca
 # -- 5. absurd start counts -----------------------------------------------------------------------
 def test_an_absurd_number_of_start_poses_is_refused_before_any_work(small_scene_dir, tmp_path, capsys):
     out = tmp_path / "res"
-    assert main(["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--trajectories",
+    assert main(["evaluate", "--scenes", str(small_scene_dir), "--policies", "random", "--starts",
                  "1000000000000", "--out", str(out), "--workers", "1"] + TINY) == 2
     assert "at most 10000" in _one_error_line(capsys.readouterr().err)
     assert not out.exists()
@@ -231,7 +231,7 @@ def test_a_broken_scene_is_refused_before_the_run_skipped_on_request_and_the_goo
     out = tmp_path / "res"
 
     def evaluate(out):
-        return ["evaluate", "--scenes", str(root), "--policies", "random", "--trajectories", "1", "--out", str(out),
+        return ["evaluate", "--scenes", str(root), "--policies", "random", "--starts", "1", "--out", str(out),
                 "--workers", "1"] + TINY
 
     base = evaluate(out)
@@ -310,7 +310,7 @@ def test_progress_in_a_log_is_a_line_now_and_then(small_scene_dir, tmp_path, cap
     assert "1000/1000" in lines[-1]
     # an episode's bar written into a log (pytest's captured stderr is no terminal)
     assert main(["explore", "--scene", str(small_scene_dir), "--policy", "random", "--out", str(tmp_path / "x"),
-                 "--preset", "tiny", "--steps", "40"]) == 0
+                 "--sim-preset", "tiny", "--steps", "40"]) == 0
     err = capsys.readouterr().err
     assert "\r" not in err and len(err.splitlines()) <= 3, err
 
@@ -366,7 +366,7 @@ def test_every_setting_with_any_value_gives_a_result_or_one_error_line(key, prop
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             rc = main(["explore", "--scene", str(property_scene), "--policy", "random", "--out", str(tmp_path / "x"),
-                       "--preset", "tiny", "--steps", "1", "--no-progress", "--set", f"{key}={value}"])
+                       "--sim-preset", "tiny", "--steps", "1", "--no-progress", "--set", f"{key}={value}"])
         assert rc in (0, 2), (value, rc, err.getvalue())
         if rc == 2:
             line = _one_error_line(err.getvalue())

@@ -10,7 +10,7 @@ import pytest
 
 from nbp.cli import main
 
-TINY = ["--preset", "tiny", "--steps", "6", "--no-progress"]
+TINY = ["--sim-preset", "tiny", "--steps", "6", "--no-progress"]
 BROWSERS = ("chromium", "chromium-browser", "google-chrome")
 
 
@@ -73,7 +73,7 @@ def results(small_scene_dir, tmp_path):
     nbp evaluate wrote it, one without coverage.png and summary.json (the page draws and computes them)."""
     res = tmp_path / "res"
     assert main(["evaluate", "--scenes", str(small_scene_dir.parent), "--policies", "random,fbe",
-                 "--trajectories", "2", "--out", str(res), "--workers", "1"] + TINY) == 0
+                 "--starts", "2", "--out", str(res), "--workers", "1"] + TINY) == 0
     bare = tmp_path / "bare"
     shutil.copytree(res, bare)
     (bare / "coverage.png").unlink()

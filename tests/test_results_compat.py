@@ -5,7 +5,7 @@ import shutil
 
 from nbp.cli import main
 
-TINY = ["--preset", "tiny", "--steps", "6"]
+TINY = ["--sim-preset", "tiny", "--steps", "6"]
 
 
 def _strip_gt_visible(folder):
@@ -15,7 +15,7 @@ def _strip_gt_visible(folder):
 
 
 def test_a_folder_of_before_gt_visible_compares_with_a_new_one(small_scene_dir, tmp_path, capsys):
-    base = ["evaluate", "--scenes", str(small_scene_dir), "--trajectories", "1", "--workers", "1",
+    base = ["evaluate", "--scenes", str(small_scene_dir), "--starts", "1", "--workers", "1",
             "--no-progress", "--policies", "fbe"] + TINY
     assert main(base + ["--out", str(tmp_path / "new")]) == 0
     shutil.copytree(tmp_path / "new", tmp_path / "old")

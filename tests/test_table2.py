@@ -25,11 +25,13 @@ def _dataset(root):
 
 
 @pytest.mark.slow
-def test_reproduce_two_levels_then_resume(tmp_path):
+def test_reproduce_two_levels_then_resume(tmp_path, capsys):
     data, out = _dataset(tmp_path / "data"), tmp_path / "table"
     args = dict(levels=("simple", "normal"), policies=("random", "fbe"), trajectories=1, workers=1, progress=False,
                 preset="tiny", steps=4)
     reproduce(out, data, **args)
+    commands = [line for line in capsys.readouterr().out.splitlines() if line.startswith("== ")]
+    assert len(commands) == 2 and all(" --starts 1 " in c and " --sim-preset tiny" in c for c in commands), commands
     md = (out / "table2.md").read_text()
     assert "## simple, test split" in md and "## normal, test split" in md
     rows = json.loads((out / "table2.json").read_text())["rows"]
@@ -77,8 +79,8 @@ def test_evaluate_picks_the_scene_levels_checkpoint(tmp_path, monkeypatch):
     shutil.copy(ckpt_module.Path(__file__).parents[1] / "src/nbp/checkpoints/nbp_cpu_simple.pt",
                 tmp_path / "ck" / "nbp_cpu_normal.pt")
     out = tmp_path / "ev"
-    assert main(["evaluate", "--scenes", str(data / "normal"), "--policies", "nbp", "--trajectories", "1",
-                 "--preset", "tiny", "--steps", "2", "--workers", "1", "--no-progress", "--out", str(out)]) == 0
+    assert main(["evaluate", "--scenes", str(data / "normal"), "--policies", "nbp", "--starts", "1",
+                 "--sim-preset", "tiny", "--steps", "2", "--workers", "1", "--no-progress", "--out", str(out)]) == 0
     assert json.loads((out / "config.json").read_text())["checkpoint"] == str(tmp_path / "ck" / "nbp_cpu_normal.pt")
 
 

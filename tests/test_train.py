@@ -328,14 +328,14 @@ def test_checkpoints_chosen_by_exploration_on_selection_scenes(tmp_path, tiny_sc
 def test_train_refuses_bad_settings_and_broken_run_folders_in_one_line(tmp_path, tiny_scenes, capsys):
     from nbp.cli import main
 
-    base = ["train", "--scenes", tiny_scenes[0], "--preset", "tiny", "--sim-preset", "tiny", "--no-progress",
+    base = ["train", "--scenes", tiny_scenes[0], "--model-preset", "tiny", "--sim-preset", "tiny", "--no-progress",
             "--iterations", "1"]
-    for extra, message in ((["--train-set", "lr=abc"], "must be a number"),
-                           (["--train-set", "seed=-1"], "seed must be an integer >= 0"),
-                           (["--train-set", "save_every=0"], "save_every must be an integer >= 1"),
-                           (["--train-set", "replay_ratio=-1"], "replay_ratio"),
-                           (["--train-set", "sim_overrides=camera.width=abc"], "must be a list"),
-                           (["--model-set", "channels=3"], "must be a list"),
+    for extra, message in ((["--set", "train.lr=abc"], "must be a number"),
+                           (["--set", "train.seed=-1"], "seed must be an integer >= 0"),
+                           (["--set", "train.save_every=0"], "save_every must be an integer >= 1"),
+                           (["--set", "train.replay_ratio=-1"], "replay_ratio"),
+                           (["--set", "train.sim_overrides=camera.width=abc"], "must be a list"),
+                           (["--set", "model.channels=3"], "must be a list"),
                            (["--device", "meta"], "runs on cpu or cuda")):
         out = tmp_path / f"bad{len(extra[1])}"
         assert main(base + extra + ["--out", str(out)]) == 2, extra
@@ -362,14 +362,14 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
     plain = tmp_path / "plain"  # a folder of scenes, no dataset layout: every scene is trained on
     shutil.copytree(tiny_scenes[0], plain / "a")
     run = tmp_path / "run"
-    base = ["train", "--preset", "tiny", "--sim-preset", "tiny", "--no-progress", "--out", str(run)]
+    base = ["train", "--model-preset", "tiny", "--sim-preset", "tiny", "--no-progress", "--out", str(run)]
     assert main(base + ["--scenes", str(plain), "--iterations", "1"]) == 0
     assert json.loads((run / "config.json").read_text())["scenes"] == [str((plain / "a").resolve())]
-    for extra, message in ((["--preset", "cpu"], "--preset (the run's is tiny)"),
+    for extra, message in ((["--model-preset", "cpu"], "--model-preset (the run's is tiny)"),
                            (["--sim-preset", "aimdoom"], "--sim-preset"),
                            (["--scenes", str(tiny_scenes[1])], "the training scenes"),
                            (["--iterations", "0"], "iterations")):
-        args = [a for a in base if a not in ("--preset", "tiny", "--sim-preset")] + ["--resume"] + extra
+        args = [a for a in base if a not in ("--model-preset", "tiny", "--sim-preset")] + ["--resume"] + extra
         assert main(args) == 2, extra
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and message in err and "\n" not in err, err
@@ -382,7 +382,7 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
     torch.save(dict(saved, state=json.dumps(state)), run / "train_state.pt")
     (run / "state.json").write_text(json.dumps(state))
     extend = ["train", "--out", str(run), "--resume", "--iterations", "2", "--no-progress"]
-    for extra in ([], ["--train-set", f"early_stop_patience={patience}"]):
+    for extra in ([], ["--set", f"train.early_stop_patience={patience}"]):
         assert main(extend + extra) == 2, extra
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and "stopped early" in err and "\n" not in err, err
@@ -394,7 +394,7 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
     capsys.readouterr()
     assert main(["train", "--out", str(run), "--resume", "--no-progress"]) == 0
     assert f"iteration 1 done (stopped early: {patience} iterations" in capsys.readouterr().out
-    assert main(extend + ["--train-set", f"early_stop_patience={patience + 1}"]) == 0
+    assert main(extend + ["--set", f"train.early_stop_patience={patience + 1}"]) == 0
     assert (run / "model_iter2.pt").exists()
     test_only = tmp_path / "ds" / "simple" / "test"
     shutil.copytree(tiny_scenes[0], test_only / "a")

@@ -8,7 +8,7 @@ from nbp.cli import main
 from nbp.errors import NbpError
 from nbp.policies.registry import USER_POLICIES, load_policy_module, make_policy
 
-TINY = ["--preset", "tiny", "--steps", "6"]
+TINY = ["--sim-preset", "tiny", "--steps", "6"]
 
 POLICY = '''
 import numpy as np
@@ -39,7 +39,7 @@ def test_a_policy_file_is_benchmarked_like_a_built_in_one(small_scene_dir, polic
     file remembered by the results folder for its resumption, an edit of the file noticed."""
     out = tmp_path / "res"
     args = ["evaluate", "--scenes", str(small_scene_dir.parent), "--policies", "fbe,first-allowed",
-            "--policy-module", str(policy_file), "--trajectories", "2", "--workers", "2", "--out", str(out)] + TINY
+            "--policy-module", str(policy_file), "--starts", "2", "--workers", "2", "--out", str(out)] + TINY
     assert main(args) == 0
     rows = [json.loads(p.read_text()) for p in out.glob("episodes/*/first-allowed__*.json")]
     assert len(rows) == 2 and all(r["policy"] == "first-allowed" and len(r["trajectory"]) == 7 for r in rows)
@@ -47,12 +47,12 @@ def test_a_policy_file_is_benchmarked_like_a_built_in_one(small_scene_dir, polic
     assert json.loads((out / "config.json").read_text())["policy_modules"] == {
         "first-allowed": str(policy_file.resolve())}
     USER_POLICIES.clear()  # a new process: the folder's config names the file, nothing else does
-    assert main(["evaluate", "--scenes", str(small_scene_dir.parent), "--policies", "random", "--trajectories", "2",
+    assert main(["evaluate", "--scenes", str(small_scene_dir.parent), "--policies", "random", "--starts", "2",
                  "--workers", "1", "--out", str(out)] + TINY) == 0
     assert "first-allowed" in (out / "summary.md").read_text()
     USER_POLICIES.clear()  # the folder's own policy named again, without its file: found from the folder
     assert main(["evaluate", "--scenes", str(small_scene_dir.parent), "--policies", "first-allowed",
-                 "--trajectories", "2", "--workers", "1", "--out", str(out)] + TINY) == 0
+                 "--starts", "2", "--workers", "1", "--out", str(out)] + TINY) == 0
     capsys.readouterr()
     policy_file.write_text(POLICY.replace("+ 1) % n", "+ 2) % n"))
     assert main(args) == 2
@@ -123,7 +123,7 @@ def test_a_policy_bug_fails_its_episodes_only_and_says_where(small_scene_dir, tm
                     "class Crash(Policy):\n    name = 'crash'\n    def act(self, obs, info):\n        return {}['x']\n")
     out = tmp_path / "res"
     args = ["evaluate", "--scenes", str(small_scene_dir.parent), "--policy-module", str(path), "--policies",
-            "fbe,oor,crash", "--trajectories", "1", "--workers", "1", "--out", str(out)] + TINY
+            "fbe,oor,crash", "--starts", "1", "--workers", "1", "--out", str(out)] + TINY
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "2 episode(s) failed" in err and "returned (7, 0) at step 0" in err
@@ -138,7 +138,7 @@ def test_a_policy_bug_fails_its_episodes_only_and_says_where(small_scene_dir, tm
 
 def test_a_moved_policy_file_is_named_with_the_folder(small_scene_dir, policy_file, tmp_path, capsys):
     out = tmp_path / "res"
-    base = ["evaluate", "--scenes", str(small_scene_dir.parent), "--trajectories", "1", "--workers", "1",
+    base = ["evaluate", "--scenes", str(small_scene_dir.parent), "--starts", "1", "--workers", "1",
             "--out", str(out)] + TINY
     assert main(base + ["--policies", "first-allowed", "--policy-module", str(policy_file)]) == 0
     moved = tmp_path / "elsewhere.py"

@@ -204,7 +204,7 @@ def level_budget(sim: "SimConfig", levels: set, explicit: bool = False) -> "SimC
 
 @dataclass(frozen=True)
 class SimOptions:
-    """The simulator settings a command is given (``nbp explore`` / ``nbp evaluate``: ``--preset``,
+    """The simulator settings a command is given (``nbp explore`` / ``nbp evaluate``: ``--sim-preset``,
     ``--level``, ``--set``, ``--backend``, ``--steps``, ``--epsilon``); ``None`` / empty: not given.
 
     The step budget, weakest first: the preset's, the scenes' level (:meth:`for_levels`),

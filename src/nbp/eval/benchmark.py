@@ -360,9 +360,9 @@ def check_run(policies: list[str], trajectories: int, workers: int | None = None
     from nbp.policies.registry import make_policy
 
     if trajectories <= 0:
-        raise NbpError(f"--trajectories must be positive, got {trajectories}")
+        raise NbpError(f"--starts must be positive, got {trajectories}")
     if trajectories > MAX_TRAJECTORIES:  # the task list alone would fill the memory before any episode ran
-        raise NbpError(f"--trajectories {trajectories} is more start poses a scene than a benchmark runs (at most "
+        raise NbpError(f"--starts {trajectories} is more start poses a scene than a benchmark runs (at most "
                        f"{MAX_TRAJECTORIES})")
     if workers is not None and workers < 0:
         raise NbpError(f"--workers must be >= 0 (0: one per core), got {workers}")

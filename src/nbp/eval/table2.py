@@ -62,7 +62,7 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
     checkpoint path of the learned policies (default: the level's shipped checkpoint; a level
     without one is an error when a learned policy is asked for). ``preset``, ``steps``, ``sets``
     (``key=value`` strings): the simulator settings of every evaluation, as ``nbp evaluate``'s
-    ``--preset``, ``--steps``, ``--set`` (default: the aimdoom preset, each level's budget). Each
+    ``--sim-preset``, ``--steps``, ``--set`` (default: the aimdoom preset, each level's budget). Each
     level's folder is :func:`nbp.eval.run.run_evaluate`'s. Returns ``out``."""
     from nbp.config import SimOptions
     from nbp.eval.run import run_evaluate
@@ -84,12 +84,12 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
         runs = [("test", trajectories)] + ([("train", seen_trajectories)] if seen else [])
         for split, n in runs:
             argv = ["evaluate", "--scenes", str(data / level), "--split", split, "--policies", ",".join(policies),
-                    "--trajectories", str(n), "--seed", "0", "--out", str(folder(out, level, split))]
+                    "--starts", str(n), "--seed", "0", "--out", str(folder(out, level, split))]
             argv += ["--checkpoint", str(ckpt)] if learned else []
             argv += ["--workers", str(workers)] if workers is not None else []
             argv += [] if progress else ["--no-progress"]
             argv += ["--steps", str(steps)] if steps is not None else []
-            argv += ["--preset", preset] if preset is not None else []
+            argv += ["--sim-preset", preset] if preset is not None else []
             argv += [a for item in sets for a in ("--set", item)]
             print(f"== {level} {split}: {' '.join(argv)}")  # the run as an nbp command
             try:

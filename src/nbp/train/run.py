@@ -191,7 +191,7 @@ def open_run(out: str | Path, scenes: list[str], mcfg: ModelConfig, tcfg: TrainC
                 bad_its >= patience):
             raise NbpError(f"the run in {out} stopped early after iteration {done_iterations} ({bad_its} iteration(s) "
                            f"without a lower validation loss, early_stop_patience {patience}): --iterations "
-                           f"{changes['iterations']} would run nothing; give --train-set early_stop_patience=P with "
+                           f"{changes['iterations']} would run nothing; give --set train.early_stop_patience=P with "
                            f"P > {bad_its} to continue it")
         if changes:
             tcfg = replace(tcfg, **changes)
