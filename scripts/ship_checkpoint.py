@@ -5,7 +5,8 @@
 Copies ``RUN/model_iter<ITERATION>.pt`` to ``src/nbp/checkpoints/nbp_cpu_<LEVEL>.pt`` with, in its
 meta, the selection note and the compute it took (wall seconds of collection, training and
 selection up to that iteration, from the run's ``state.json`` and ``log.csv``; CPU-hours = wall
-hours x ``--cores``, an upper bound: the run's processes shared that many cores), and writes the
+hours x ``--cores``, an upper bound: the run's processes shared that many cores; a run started with
+``--init`` adds the compute in its starting checkpoint's meta), and writes the
 run's settings, log and curve beside it (``.config.json``, ``.log.csv``, ``.steps.csv``,
 ``.training.png``). The checkpoint is refused above 20 MB.
 """
@@ -42,7 +43,15 @@ def main(argv=None) -> int:
     select = sum(float(r.get("select_seconds") or 0.0) for r in kept)
     work = sum(v for k, v in timing.items() if int(k.rsplit("_", 1)[1]) <= n)
     hours = (work + select) / 3600
+    init = json.loads((run / "config.json").read_text()).get("train", {}).get("init_checkpoint")
+    before = {}
+    if init:  # a fine-tune costs what its starting weights cost too
+        start = torch.load(init, map_location="cpu", weights_only=True).get("meta", {})
+        before = {"init_checkpoint": Path(init).name, "init_wall_hours": start.get("wall_hours", 0.0),
+                  "init_cpu_hours": start.get("cpu_hours", 0.0), "init_selection": start.get("selection")}
+        hours += float(before["init_wall_hours"] or 0.0)
     payload["meta"].update({
+        **before,
         "selection": args.selection,
         "wall_hours": round(hours, 2),
         "cpu_hours": round(hours * args.cores, 2),

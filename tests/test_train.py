@@ -405,7 +405,7 @@ def test_train_resume_refuses_other_given_settings_and_test_only_folders(tmp_pat
 def test_oracle_labels_label_every_reachable_point_and_keep_view_sets(tmp_path, tiny_scenes):
     """value_labels=oracle: every reachable window point and heading of a sample is labelled with
     its true value (never negative), and each scene's view sets are kept on disk in the run; with
-    the heading-contrast term and the symmetry augmentation on, the log carries the contrast."""
+    the heading-contrast term on, the log carries the contrast."""
     import json as _json
 
     from nbp.train.loop import train
@@ -413,8 +413,7 @@ def test_oracle_labels_label_every_reachable_point_and_keep_view_sets(tmp_path, 
     sim = sim_preset("tiny")
     mcfg, tcfg = _tiny_cfg(iterations=2)
     run = tmp_path / "run"
-    train(tiny_scenes, run, mcfg, replace(tcfg, value_labels="oracle", oracle_stride=2, heading_contrast=50.0,
-                                          augment_symmetries=True), sim, device="cpu", progress=False)
+    train(tiny_scenes, run, mcfg, replace(tcfg, value_labels="oracle", oracle_stride=2, heading_contrast=50.0), sim, device="cpu", progress=False)
     log = np.genfromtxt(run / "log.csv", delimiter=",", names=True)
     assert np.all(np.isfinite(log["val_contrast"]) & (log["val_contrast"] > 0))
     caches = sorted((run / "views").glob("*.npz"))

@@ -184,9 +184,6 @@ class TrainConfig:
     # with "oracle" labels it makes the value map rank a point's headings, which the plain MSE
     # leaves at chance. It has no effect with "paths" labels (one heading per labelled cell).
     heading_contrast: float = 0.0
-    # Train on each sample turned or mirrored by one of the window's 8 symmetries, drawn per sample
-    # and step (nbp.train.augment): our addition, the levels have no preferred direction.
-    augment_symmetries: bool = False
     workers: int = 2  # collection processes (0 = in the main process)
     # Simulator settings for collection only ("section.key=value", see nbp.config.parse_overrides).
     sim_overrides: tuple[str, ...] = ()

@@ -42,25 +42,20 @@ from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
 from nbp.progress import progress_bar
 from nbp.train import collect as collection
-from nbp.train.augment import N_TRANSFORMS, transform_sample
 from nbp.train.labels import dense_value_target
 from nbp.train.memory import ReplayMemory
 from nbp.train.run import Run, open_run
 
 
-def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device,
-             transforms: np.ndarray | None = None) -> tuple[torch.Tensor, ...]:
+def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device) -> tuple[torch.Tensor, ...]:
     """Tensors of samples ``idx`` of gathered memory ``data``: inputs ``(B, K+1, S, S)``, value
-    target and mask ``(B, N_c, V, V)``, obstacle target ``(B, O, O)``. ``transforms`` ``(B,)``
-    int: each sample turned / mirrored by :func:`nbp.train.augment.transform_sample` (None: as is)."""
-    inputs = data["inputs"][idx].astype(np.float32)
+    target and mask ``(B, N_c, V, V)``, obstacle target ``(B, O, O)``."""
+    x = torch.from_numpy(data["inputs"][idx].astype(np.float32))
     tm = [dense_value_target(data["labels"][i], cfg.n_headings, cfg.value_size) for i in idx]
-    vt, vm = np.stack([t for t, _ in tm]), np.stack([m for _, m in tm])
-    obstacle = data["obstacle"][idx].astype(np.float32)
-    if transforms is not None:
-        for b, t in enumerate(transforms):
-            inputs[b], vt[b], vm[b], obstacle[b] = transform_sample(inputs[b], vt[b], vm[b], obstacle[b], int(t))
-    return tuple(torch.from_numpy(a).to(device) for a in (inputs, vt, vm, obstacle))
+    vt = torch.from_numpy(np.stack([t for t, _ in tm]))
+    vm = torch.from_numpy(np.stack([m for _, m in tm]))
+    ot = torch.from_numpy(data["obstacle"][idx].astype(np.float32))
+    return x.to(device), vt.to(device), vm.to(device), ot.to(device)
 
 
 def use_bf16(setting: str, device: torch.device) -> bool:
@@ -179,9 +174,6 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     early-stopped run given more iterations but no ``early_stop_patience`` above its
     ``bad_iterations`` is refused)."""
     device = resolve_device(device)
-    if tcfg.augment_symmetries and mcfg.n_headings % 4:
-        raise NbpError(f"train: augment_symmetries needs a number of headings divisible by 4, the model has "
-                       f"{mcfg.n_headings}")
     run = open_run(out, scenes, mcfg, tcfg, sim, resume, resume_changes)
     tcfg = run.tcfg
     torch.manual_seed(tcfg.seed)
@@ -301,12 +293,9 @@ def optimise(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig
             chunk = order[state["opt_step"] * eff:(state["opt_step"] + 1) * eff]
             opt.zero_grad(set_to_none=True)
             parts_sum = {"loss": 0.0, "mse": 0.0, "bce": 0.0}
-            turns = (np.random.default_rng([tcfg.seed, n, 3, state["epoch"], state["opt_step"]])
-                     .integers(N_TRANSFORMS, size=len(chunk)) if tcfg.augment_symmetries else None)
             for a in range(0, len(chunk), tcfg.batch_size):
                 idx = chunk[a:a + tcfg.batch_size]
-                x, vt, vm, ot = to_batch(data, idx, mcfg, device,
-                                         None if turns is None else turns[a:a + tcfg.batch_size])
+                x, vt, vm, ot = to_batch(data, idx, mcfg, device)
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                     v, o = model(x)
                 total, parts = loss_fn(v.float(), o.float(), vt, vm, ot)  # the loss in float32
