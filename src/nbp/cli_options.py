@@ -137,8 +137,6 @@ def scoped_sets(items, scopes, command: str) -> dict[str, list[str]]:
 
 def _scope_hint(name: str, scopes) -> str:
     """`` (did you mean train.NAME?)`` when ``name`` is a setting of one of ``scopes``."""
-    import dataclasses
-
     if not {"train", "model"} & set(scopes):
         return ""
     from nbp.model.config import ModelConfig, TrainConfig

@@ -28,7 +28,7 @@ from nbp.grid import GridFrame
 from nbp.scenes.freespace import FreeSpace, compute_free_space
 from nbp.scenes.mesh import MESH_SUFFIXES, load_mesh, mesh_digest
 from nbp.scenes.navigation import LatticeReach, lattice_reach
-from nbp.scenes.visibility import viewpoints, visible_points, walkable_floor
+from nbp.scenes.visibility import visible_ground_truth, walkable_floor
 
 CACHE_VERSION = 1
 
@@ -51,7 +51,8 @@ class Scene:
     agent_shape: dict = field(default_factory=dict)
     # points sampled on the whole mesh when ``gt_points`` keeps only the visible ones (coverage.gt_visible), else None
     gt_sampled: int | None = None
-    # lattice_reach's results of this scene, latest last, and the move steps whose low share was warned about
+    # lattice_reach's latest results (at most LATTICE_REACHES_KEPT), latest last, and the move steps
+    # whose low share was warned about
     _lattice_reaches: list = field(default_factory=list, repr=False, compare=False)
     _lattice_warned: set = field(default_factory=set, repr=False, compare=False)
 
@@ -125,6 +126,8 @@ class Scene:
                 return reach
         reach = lattice_reach(self.free, (float(anchor_xz[0]), float(anchor_xz[1])), move_step)
         self._lattice_reaches.append(reach)
+        # starts sampled off one another's lattice (a Gym env's resets) each make one: keep the latest
+        del self._lattice_reaches[:-LATTICE_REACHES_KEPT]
         return reach
 
     def known_lattice_reach(self, anchor_xz: np.ndarray) -> LatticeReach | None:
@@ -270,7 +273,7 @@ def build_scene(mesh: trimesh.Trimesh, agent: AgentConfig, coverage: CoverageCon
         floor_y = float(start[1])
         start_xz = np.array([start[0], start[2]], dtype=np.float64)
     else:
-        floor_y = floor_height(mesh, agent.camera_height + agent.body_above, caster)
+        floor_y = floor_height(mesh, agent.camera_height + agent.body_above, caster.get())
         start_xz = None
     camera_y = floor_y + agent.camera_height
     visible = gt_visible_on(coverage, meta)
@@ -342,17 +345,6 @@ def gt_visible_on(coverage: CoverageConfig, meta: dict) -> bool:
     return coverage.gt_visible == "on"
 
 
-def visible_ground_truth(gt_points: np.ndarray, free: FreeSpace, coverage: CoverageConfig,
-                         caster: RayCaster) -> np.ndarray:
-    """The points of ``gt_points`` ``(N, 3)`` float32 metres that the reachable free space of
-    ``free`` sees (:mod:`nbp.scenes.visibility`, with ``coverage``'s ``gt_visible_*`` settings),
-    in their order: ``(M, 3)`` float32, ``M <= N``."""
-    views = viewpoints(free, coverage.gt_visible_spacing)
-    keep = visible_points(caster, gt_points, views, coverage.gt_visible_nearest, coverage.gt_visible_random,
-                          coverage.gt_visible_tol, coverage.gt_seed)
-    return np.ascontiguousarray(gt_points[keep])
-
-
 #: The AgentConfig fields a scene's free space and camera plane are derived from.
 AGENT_SHAPE = ("camera_height", "body_radius", "body_below", "body_above", "grid_cell")
 
@@ -377,17 +369,18 @@ def _snap_start(free: FreeSpace, xz: tuple[float, float], heading: int) -> tuple
 #: its lowest corner), so that a speck of scan noise under the floor does not put the agent below the scene.
 FLOOR_AREA_SHARE = 1e-4
 
+#: Lattice reach results a scene keeps (each holds a bool image of its free-space grid).
+LATTICE_REACHES_KEPT = 8
+
 #: More ground-truth points than this is a mistake (a mesh in millimetres read as metres), not a scene.
 MAX_GT_POINTS = 50_000_000
 
 
-def floor_height(mesh: trimesh.Trimesh, headroom: float = 1.95, caster: RayCaster | _LazyCaster | None = None) -> float:
+def floor_height(mesh: trimesh.Trimesh, headroom: float = 1.95, caster: RayCaster | None = None) -> float:
     """The floor height (metres, world y) of a mesh without a recorded start: the walkable floor,
     the lowest large horizontal surface with ``headroom`` metres free above it (the top of a floor
     slab, not its underside; :func:`nbp.scenes.visibility.walkable_floor`, ray cast with ``caster``,
     by default one built here); for a mesh without one, the lowest height (``FLOOR_AREA_SHARE``)."""
-    if isinstance(caster, _LazyCaster):
-        caster = caster.get()
     if caster is None:
         caster = RayCaster(mesh.vertices, mesh.faces)
     walkable = walkable_floor(caster, mesh.vertices, mesh.faces, headroom)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from nbp.config import CoverageConfig
 from nbp.render.raycast import RayCaster
 from nbp.scenes.freespace import FreeSpace
 
@@ -89,6 +90,17 @@ def _try(caster: RayCaster, points: np.ndarray, views: np.ndarray, idx: np.ndarr
         t, _ = caster.intersect(v.reshape(-1, 3), d.reshape(-1, 3))
         reached = (t.reshape(dist.shape) >= dist - tol).any(axis=1)
         seen[ids[lo:lo + per][reached]] = True
+
+
+def visible_ground_truth(gt_points: np.ndarray, free: FreeSpace, coverage: CoverageConfig,
+                         caster: RayCaster) -> np.ndarray:
+    """The points of ``gt_points`` ``(N, 3)`` float32 metres that the reachable free space of
+    ``free`` sees (the module docstring, with ``coverage``'s ``gt_visible_*`` settings),
+    in their order: ``(M, 3)`` float32, ``M <= N``."""
+    views = viewpoints(free, coverage.gt_visible_spacing)
+    keep = visible_points(caster, gt_points, views, coverage.gt_visible_nearest, coverage.gt_visible_random,
+                          coverage.gt_visible_tol, coverage.gt_seed)
+    return np.ascontiguousarray(gt_points[keep])
 
 
 #: Faces whose normal is within this cosine of the vertical are horizontal (candidate floors).
