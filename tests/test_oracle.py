@@ -111,19 +111,6 @@ def test_value_window_layout(scene, sim):
     for h in range(8):
         assert target[h * 256 + iz * 16 + ix] == pytest.approx(10.0 * pg.gains[node, h], rel=1e-5)
     assert np.all(value >= 0)
-    # heading="view": the same mean over headings, the headings apart as the views alone (their
-    # sets against the coverage, here nothing: each view's whole set), the same cells
-    flat_v, value_v = value_window(pg, 20.0, 16, 10.0, heading="view")
-    assert np.array_equal(flat_v, flat)
-    alone = np.array([popcount(views.bits(views.keys(lat.xz[[node]]))[0, h]) for h in range(8)]) / views.n_points
-    assert np.allclose(pg.view_gains[node], alone)
-    got = np.zeros(8 * 16 * 16)
-    got[flat_v] = value_v
-    cell = np.array([got[h * 256 + iz * 16 + ix] for h in range(8)])
-    assert cell.mean() == pytest.approx(10.0 * pg.gains[node].mean(), rel=1e-5)
-    assert np.allclose(cell - cell.mean(), 10.0 * (alone - alone.mean()), atol=1e-5)
-    with pytest.raises(ValueError, match="heading"):
-        value_window(pg, 20.0, 16, 10.0, heading="goal")
 
 
 def test_view_sets_are_kept_on_disk_for_the_same_settings_only(scene, sim, tmp_path):

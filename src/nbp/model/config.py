@@ -176,10 +176,6 @@ class TrainConfig:
     # lattice through the scene's first start, so that one scene's trajectories share its view sets.
     value_labels: str = "paths"
     oracle_stride: int = 4
-    # How the oracle labels' headings of one point differ (nbp.oracle.value.value_window): "path",
-    # the true gain of the walk there looking along each (the last view's gain beyond the path's),
-    # or "view", around the same mean as each view's gain on its own against the coverage of now.
-    oracle_heading: str = "path"
     # Weight of the heading-contrast term of the value loss (nbp.model.loss; 0 = the paper's loss):
     # with "oracle" labels it makes the value map rank a point's headings, which the plain MSE
     # leaves at chance. It has no effect with "paths" labels (one heading per labelled cell).
@@ -225,8 +221,6 @@ class TrainConfig:
         if self.select_policy not in learned_policy_names():
             raise NbpError(f"train: select_policy must be one of {', '.join(learned_policy_names())}, "
                            f"got {self.select_policy!r}")
-        if self.oracle_heading not in ("path", "view"):
-            raise NbpError(f"train: oracle_heading must be 'path' or 'view', got {self.oracle_heading!r}")
         if self.value_labels not in ("paths", "oracle"):
             raise NbpError(f"train: value_labels must be 'paths' or 'oracle', got {self.value_labels!r}")
         at_least = {"iterations": 1, "epochs": 1, "trajectories_first": 1, "trajectories": 1, "episode_steps": 1, "val_samples": 1,

@@ -14,11 +14,7 @@ simulator renders between two poses are not counted (they can only add), so ``G`
 of what the walk covers, up to the views' stride.
 
 In NBP's label shape (:func:`value_window`): ``G x value_scale`` at each reachable lattice point's
-cell of the model's window, one channel per heading. With ``heading="view"`` the headings of a
-point differ as its views do on their own, ``W(j, h) = |V(j, h) - C| / n``, around the same mean:
-``mean_h G(j, .) + W(j, h) - mean_h W(j, .)``. The last view's gain beyond the path's views varies
-little with the heading (its std ~0.4 label units against ~1-2 for the view alone, at 3-30 m), and
-picks the same heading as the view alone in 30-80 % of the points (more near the agent).
+cell of the model's window, one channel per heading.
 """
 
 from __future__ import annotations
@@ -39,8 +35,7 @@ class PathGains:
     the source's row: turning on the spot); ``moves`` ``(n_nodes,)`` float64 moves to each node
     (inf where unreachable); ``headings`` ``(n_nodes,)`` int64 each node's greedy heading ``h*``;
     ``pred`` the shortest-path predecessors; ``union`` ``(n_nodes, n_words)`` uint64 ``A(j)`` (zero
-    where unreachable); ``view_gains`` ``(n_nodes, n_headings)`` float64 ``W(j, h)``, each view's
-    gain on its own (NaN where unreachable)."""
+    where unreachable)."""
 
     lattice: Lattice
     source: int
@@ -49,7 +44,6 @@ class PathGains:
     headings: np.ndarray
     pred: np.ndarray
     union: np.ndarray
-    view_gains: np.ndarray
 
     def path(self, goal: int) -> list[int]:
         """Node ids from the source to ``goal`` (both included); empty when unreachable."""
@@ -72,7 +66,6 @@ def path_gains(views: LatticeViews, lattice: Lattice, graph, covered: np.ndarray
     n_nodes, h, w = len(lattice.xz), views.n_headings, views.n_words
     moves = np.where(np.isfinite(dist), np.round(dist / lattice.step), np.inf)
     gains = np.full((n_nodes, h), np.nan)
-    view_gains = np.full((n_nodes, h), np.nan)
     headings = np.zeros(n_nodes, dtype=np.int64)
     union = np.zeros((n_nodes, w), dtype=np.uint64)
     uncovered = ~np.asarray(covered, dtype=np.uint64)
@@ -86,24 +79,19 @@ def path_gains(views: LatticeViews, lattice: Lattice, graph, covered: np.ndarray
         base = union[pred[nodes]] if level else np.zeros((len(nodes), w), dtype=np.uint64)
         counts = popcount((base[:, None, :] | v) & uncovered)  # (k, h)
         gains[nodes] = counts / max(views.n_points, 1)
-        view_gains[nodes] = popcount(v & uncovered) / max(views.n_points, 1)
         best = np.argmax(counts, axis=1)
         headings[nodes] = best
         if level:  # the source's own view is already covered: its paths start from nothing
             union[nodes] = base | v[np.arange(len(nodes)), best]
-    return PathGains(lattice, source, gains, moves, headings, pred, union, view_gains)
+    return PathGains(lattice, source, gains, moves, headings, pred, union)
 
 
-def value_window(gains: PathGains, extent: float, size: int, scale: float,
-                 heading: str = "path") -> tuple[np.ndarray, np.ndarray]:
+def value_window(gains: PathGains, extent: float, size: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """The true value map in NBP's label layout, for a ``lattice`` centred on the agent
     (:func:`nbp.model.planning.window_lattice`): ``(flat index (L,) int32, value (L,) float32)`` with
     flat index ``heading * size^2 + iz * size + ix`` of each reachable node's cell in the
     ``extent``-metre window and value ``G x scale``, for every heading; the source is left out
-    (a goal is somewhere else). ``heading``: "path" (``G``) or "view" (the headings' contrast of
-    the views on their own, module docstring)."""
-    if heading not in ("path", "view"):
-        raise ValueError(f"heading must be 'path' or 'view', got {heading!r}")
+    (a goal is somewhere else)."""
     from nbp.mapping.projection import window_index
 
     lat = gains.lattice
@@ -116,9 +104,5 @@ def value_window(gains: PathGains, extent: float, size: int, scale: float,
     n_h = gains.gains.shape[1]
     cell = idx[:, 0] * size + idx[:, 1]
     flat = (np.arange(n_h)[None, :] * size * size + cell[:, None]).ravel()
-    g = gains.gains[nodes]
-    if heading == "view":
-        w = gains.view_gains[nodes]
-        g = g.mean(axis=1, keepdims=True) + w - w.mean(axis=1, keepdims=True)
-    value = (g * scale).ravel()
+    value = (gains.gains[nodes] * scale).ravel()
     return flat.astype(np.int32), value.astype(np.float32)

@@ -54,7 +54,7 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
     voxels = SubVoxels(mcfg) if mcfg.density_sub > 0 else None
     encode = _encoder(env, mcfg, voxels)
     news = [info["newly_covered"]]
-    oracle = _OracleLabels(views, env, mcfg, tcfg.oracle_heading) if views is not None else None
+    oracle = _OracleLabels(views, env, mcfg) if views is not None else None
     true_labels = [oracle.label(info["newly_covered"])] if oracle else None
     inputs = [encode(obs)]
     obstacles = [obstacle_label(scene.free, env.pose.xz, mcfg.extent, mcfg.obstacle_size)]
@@ -122,8 +122,8 @@ class _OracleLabels:
     """The true value map of each step of a trajectory (:func:`nbp.oracle.value.value_window`),
     from the coverage so far and the scene's view sets."""
 
-    def __init__(self, views, env, mcfg: ModelConfig, heading: str = "path"):
-        self.views, self.env, self.mcfg, self.heading = views, env, mcfg, heading
+    def __init__(self, views, env, mcfg: ModelConfig):
+        self.views, self.env, self.mcfg = views, env, mcfg
         self.covered = np.zeros(views.n_words, dtype=np.uint64)
         self.seconds = 0.0
 
@@ -135,7 +135,7 @@ class _OracleLabels:
         self.covered |= self.views.ids_bits(newly_covered)
         lat = window_lattice(env.pose.xz, env.config.agent.move_step, mcfg.extent)
         gains = path_gains(self.views, lat, freespace_graph(lat, env.scene.free), self.covered)
-        out = value_window(gains, mcfg.extent, mcfg.value_size, mcfg.value_scale, self.heading)
+        out = value_window(gains, mcfg.extent, mcfg.value_size, mcfg.value_scale)
         self.seconds += time.perf_counter() - t0
         return out
 
