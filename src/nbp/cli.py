@@ -192,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_report(sub)
     from nbp.eval.table2 import register as register_reproduce  # nbp reproduce table2
     register_reproduce(sub)
+    __import__("nbp.eval.figure", fromlist=["register"]).register(sub)  # nbp figure greedy-trap (Figure 4)
 
     p = sub.add_parser("dataset", help="generate, import, inspect scene datasets")
     dsub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")

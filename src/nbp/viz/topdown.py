@@ -51,16 +51,18 @@ def legend_below(ax, handles: list, ncol: int = 3) -> None:
               frameon=False)
 
 
-def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: str | Path, title: str = "",
-                    n_headings: int = 8, max_points: int = 60000, move_step: float | None = None) -> None:
-    """Floor plan, trajectory coloured by move, and the ground-truth surface near the agent's
-    height (from 1.2 m below to 0.6 m above the camera: the walls it sees; the floor and ceiling
-    would hide them) as covered (green) / missed (red). ``trajectory``: ``[[x, z, heading], ...]``;
-    ``covered``: ``(N,)`` bool over ``scene.gt_points``. The reachable floor that the lattice of
-    ``move_step`` metres through the first pose misses has its own tint; without ``move_step``, that
-    of the lattice the scene last computed through it (:meth:`nbp.scenes.scene.Scene.known_lattice_reach`:
-    the episode's, whose start the environment checked), none if there is none."""
-    fig, ax = plt.subplots(figsize=(8, 8 * scene.free.reachable.shape[0] / max(scene.free.reachable.shape[1], 1) + 1.2))
+def draw_episode(ax, scene, trajectory: list, covered: np.ndarray | None, n_headings: int = 8,
+                 max_points: int = 60000, move_step: float | None = None, last_move: int | None = None):
+    """Draw one episode into ``ax``: floor plan, trajectory coloured by move, and the ground-truth
+    surface near the agent's height (from 1.2 m below to 0.6 m above the camera: the walls it sees;
+    the floor and ceiling would hide them) as covered (green) / missed (red). ``trajectory``:
+    ``[[x, z, heading], ...]``; ``covered``: ``(N,)`` bool over ``scene.gt_points``. The reachable
+    floor that the lattice of ``move_step`` metres through the first pose misses has its own tint;
+    without ``move_step``, that of the lattice the scene last computed through it
+    (:meth:`nbp.scenes.scene.Scene.known_lattice_reach`: the episode's, whose start the environment
+    checked), none if there is none. ``last_move``: the move the colour scale ends at (the longest of
+    several panels; default this episode's last). Returns ``(legend handles, the trajectory's line
+    collection for a colour bar, or None)``."""
     reach = None
     if len(trajectory):
         start = np.asarray(trajectory[0][:2], dtype=np.float64)
@@ -79,12 +81,13 @@ def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: s
         handles += [Line2D([], [], marker="o", ls="", color=c, label=lab) for c, lab in
                     (("#2ca02c", "surface covered"), ("#d62728", "surface missed"))]
     traj = np.asarray(trajectory, dtype=np.float64)
+    lc = None
     if len(traj) > 1:
         segs = np.stack([traj[:-1, :2], traj[1:, :2]], axis=1)
         lc = LineCollection(segs, cmap="plasma", linewidths=2.0)
         lc.set_array(np.arange(1, len(segs) + 1))  # segment k is move k
+        lc.set_clim(1, max(last_move or len(segs), 2))
         ax.add_collection(lc)
-        fig.colorbar(lc, ax=ax, fraction=0.035, label="move")
     if len(traj):
         ax.plot(traj[0, 0], traj[0, 1], "o", color="navy", ms=8)
         yaw = 2 * np.pi * traj[:, 2] / n_headings
@@ -94,10 +97,68 @@ def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: s
         handles += [Line2D([], [], marker="o", ls="", color="navy", label="start"),
                     Line2D([], [], marker=r"$\rightarrow$", ls="", color="k", ms=10, label="heading")]
     ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
     ax.set_aspect("equal")
+    return handles, lc
+
+
+def episode_picture(scene, trajectory: list, covered: np.ndarray | None, path: str | Path, title: str = "",
+                    n_headings: int = 8, max_points: int = 60000, move_step: float | None = None) -> None:
+    """One episode's top-down picture (:func:`draw_episode`), with a colour bar of the moves and
+    the legend below, written to ``path``."""
+    fig, ax = plt.subplots(figsize=(8, 8 * scene.free.reachable.shape[0] / max(scene.free.reachable.shape[1], 1) + 1.2))
+    handles, lc = draw_episode(ax, scene, trajectory, covered, n_headings, max_points, move_step)
+    if lc is not None:
+        fig.colorbar(lc, ax=ax, fraction=0.035, label="move")
+    ax.set_ylabel("z (m)")
     ax.set_title(title)
     legend_below(ax, handles)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+
+
+#: The file types :func:`episodes_side_by_side` writes, by the path's suffix.
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def episodes_side_by_side(scene, panels: list[tuple[list, np.ndarray | None, str]], path: str | Path,
+                          title: str = "", n_headings: int = 8, max_points: int = 60000,
+                          move_step: float | None = None, note: str = "") -> None:
+    """Episodes of one scene in panels side by side on the same axes (the paper's Figure 4): each
+    panel ``(trajectory, covered, title)`` drawn by :func:`draw_episode`, one colour scale of the
+    moves (to the longest episode), one legend below, ``note`` in small print under it. Written to
+    ``path``; its suffix (``.png``, ``.pdf``, ``.svg``) decides the file type."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in FIGURE_SUFFIXES:
+        raise ValueError(f"{path}: a figure is written as {', '.join(FIGURE_SUFFIXES)} (by its suffix)")
+    import textwrap
+
+    n = max(len(panels), 1)
+    rows, cols = scene.free.reachable.shape
+    # Sizes in inches, so that the panels (equal aspect) fill the figure: no band left empty above them.
+    panel_w, gap, left, right, top, bottom = 4.8, 0.3, 0.7, 1.0, 0.85, 1.3 if note else 1.0
+    panel_h = panel_w * rows / max(cols, 1)
+    width, height = left + n * panel_w + (n - 1) * gap + right, top + panel_h + bottom
+    fig, axes = plt.subplots(1, n, figsize=(width, height), sharex=True, sharey=True, squeeze=False)
+    fig.subplots_adjust(left=left / width, right=1 - right / width, top=1 - top / height, bottom=bottom / height,
+                        wspace=gap / panel_w)
+    last = max((len(t) - 1 for t, _, _ in panels), default=1)
+    handles, lc = [], None
+    for ax, (trajectory, covered, panel_title) in zip(axes[0], panels):
+        h, line = draw_episode(ax, scene, trajectory, covered, n_headings, max_points, move_step, last_move=last)
+        ax.set_title(panel_title, fontsize=10)
+        handles = h if len(h) > len(handles) else handles
+        lc = lc or line
+    axes[0][0].set_ylabel("z (m)")
+    if lc is not None:  # one scale for every panel, as tall as they are
+        fig.colorbar(lc, cax=axes[0][-1].inset_axes([1.04, 0.0, 0.04, 1.0]), label="move")
+    if title:
+        fig.suptitle(title, fontsize=11, y=1 - 0.12 / height, va="top")
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 4), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, (bottom - 0.45) / height))
+    if note:
+        fig.text(0.5, 0.05 / height, "\n".join(textwrap.wrap(note, int(width * 15))), ha="center", va="bottom",
+                 fontsize=7)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=DPI, bbox_inches="tight")
     plt.close(fig)

@@ -18,7 +18,7 @@ def picture_name(scene: str, policy: str, trajectory_index: int) -> str:
     return f"topdown/{safe_name(scene)}__{safe_name(policy)}__{trajectory_index}.png"
 
 
-def _scene_paths(folder: ResultsFolder) -> dict[str, Path]:
+def scene_paths(folder: ResultsFolder) -> dict[str, Path]:
     """Scene name in the episode files -> its mesh path, found below the folder's ``--scenes``
     (as given, relative to the working directory) or its own ``scenes`` folder (the demo's)."""
     from nbp.eval.benchmark import discover_scenes, scene_key
@@ -104,7 +104,7 @@ def draw_pictures(folder: ResultsFolder, section: Path, out: Path, picture_scene
         sim = SimConfig.from_dict(folder.config["sim"])
     except (NbpError, TypeError, ValueError) as exc:
         return {}, [f"no top-down pictures: the folder's simulator settings do not load ({exc})"]
-    paths = _scene_paths(folder)
+    paths = scene_paths(folder)
     missing = [s for s in chosen if s not in paths]
     if missing:
         notes.append(f"no top-down pictures of {', '.join(missing)}: its scene files were not found below "
