@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -42,7 +43,11 @@ def register(subparsers) -> None:
                    "main process]")
     p.add_argument("--iterations", type=int, default=None, help="number of iterations N [default: the preset's]")
     p.add_argument("--max-scenes", type=int, default=None, help="use only the first N scenes")
-    p.add_argument("--device", default=None, help="torch device for training [default: cuda if present, else cpu]")
+    p.add_argument("--device", default=None, help="torch device for training [default: cuda if present, else cpu; "
+                   "under torchrun each process takes the GPU of its LOCAL_RANK]")
+    p.add_argument("--dist-backend", default="auto", choices=("auto", "gloo", "nccl"),
+                   help="process group of a run launched by torchrun with several processes: nccl for GPUs, gloo "
+                        "for the CPU [default: auto, the one of the device]; docs/distributed-training.md")
     p.add_argument("--init", default=None, metavar="CHECKPOINT",
                    help="start from this checkpoint's weights (same preset and model sizes) instead of random "
                         "ones, to fine-tune, e.g. the shipped src/nbp/checkpoints/nbp_cpu_simple.pt")
@@ -214,11 +219,18 @@ def run_train(args) -> int:
     if not scenes and not resuming:
         raise NbpError(f"no training scenes under {args.scenes}")
     from nbp.io import folder_lock
+    from nbp.train.distributed import MainFailed, is_main_process
 
-    with folder_lock(args.out, "nbp train"):
-        state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume,
-                      device=args.device, progress=not args.no_progress,
-                      resume_changes=changes if args.resume else None)
+    main = is_main_process()  # under torchrun rank 0 holds the lock and writes; the others only train
+    try:
+        with folder_lock(args.out, "nbp train") if main else contextlib.nullcontext():
+            state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume,
+                          device=args.device, progress=not args.no_progress,
+                          resume_changes=changes if args.resume else None, dist_backend=args.dist_backend)
+    except MainFailed:
+        return 2  # rank 0 says why, in one line
+    if not main:
+        return 0
     chosen = state.get("best_select")
     explored = (f"; best exploration: iteration {chosen['iteration']}, final coverage {chosen['coverage']:.3f}"
                 if chosen else "")

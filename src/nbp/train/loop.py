@@ -14,6 +14,9 @@
    (:func:`exploration_score`); the iteration of highest mean final coverage is
    ``best_explore.pt``, and it, not ``best.pt``, becomes ``final.pt``.
 
+Launched by ``torchrun`` with several processes, step 2 runs on all of them, with the results of
+one process (:mod:`nbp.train.distributed`); rank 0 alone does steps 1 and 3 and writes the run folder.
+
 Everything lives in the run folder (:mod:`nbp.train.run`). Killed at any point and started again
 with ``resume=True``, the run redoes only the unfinished trajectory shards and continues training
 from the last saved optimiser step: the memory's shards are committed once, the per-iteration
@@ -23,6 +26,7 @@ training order is a pure function of the seed, so no sample is lost or seen twic
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -36,12 +40,13 @@ import torch
 from nbp.config import SimConfig
 from nbp.errors import NbpError
 from nbp.io import atomic_write_bytes, atomic_write_torch
-from nbp.model.checkpoint import resolve_device, save_checkpoint
+from nbp.model.checkpoint import save_checkpoint
 from nbp.model.config import ModelConfig, TrainConfig
 from nbp.model.loss import UncertaintyLoss
 from nbp.model.network import NbpNet
 from nbp.progress import progress_bar
 from nbp.train import collect as collection
+from nbp.train.distributed import BatchNormSteps, Ranks, session
 from nbp.train.labels import dense_value_target
 from nbp.train.memory import ReplayMemory
 from nbp.train.run import Run, open_run
@@ -118,10 +123,14 @@ class Learner:
     loss_fn: UncertaintyLoss
     opt: torch.optim.Optimizer
     sched: torch.optim.lr_scheduler.ReduceLROnPlateau
+    writes: bool = True  # False on the ranks other than 0 of a parallel run: they write nothing
 
     def save(self, run: Run, pending_steps: list[dict]) -> None:
         """The commit point of a resumable run. The step rows first, the state second: rows past a
         save that never happened are trimmed on resume; rows of a save that happened are never lost."""
+        if not self.writes:
+            pending_steps.clear()
+            return
         run.append_steps(pending_steps)
         pending_steps.clear()
         atomic_write_torch(run.out / "train_state.pt",
@@ -164,7 +173,7 @@ def make_learner(run: Run, mcfg: ModelConfig, device) -> Learner:
 
 def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConfig, sim: SimConfig,
           resume: bool = False, device: str | None = None, progress: bool = True, max_iterations: int | None = None,
-          resume_changes: dict | None = None) -> dict:
+          resume_changes: dict | None = None, dist_backend: str = "auto") -> dict:
     """Run (or resume) online training in ``out``; returns the final state. ``max_iterations``
     stops after that many iterations of this call (for tests and staged runs).
 
@@ -172,49 +181,113 @@ def train(scenes: list[str], out: str | Path, mcfg: ModelConfig, tcfg: TrainConf
     :data:`nbp.train.run.RESUME_CHANGEABLE` (e.g. ``{"iterations": 30}`` extends a finished run: it
     continues if the new limits let it, with its memory, optimiser and scheduler as they were; an
     early-stopped run given more iterations but no ``early_stop_patience`` above its
-    ``bad_iterations`` is refused)."""
-    device = resolve_device(device)
-    run = open_run(out, scenes, mcfg, tcfg, sim, resume, resume_changes)
+    ``bad_iterations`` is refused).
+
+    Under ``torchrun`` with several processes (``dist_backend``: ``auto``, ``gloo`` or ``nccl``)
+    every process calls this with the same arguments; rank 0 writes the run folder."""
+    with session(device, dist_backend) as ranks:
+        return _train(scenes, out, mcfg, tcfg, sim, resume, ranks, progress and ranks.main, max_iterations,
+                      resume_changes)
+
+
+def _train(scenes, out, mcfg: ModelConfig, tcfg: TrainConfig, sim: SimConfig, resume: bool, ranks: Ranks,
+           progress: bool, max_iterations: int | None, resume_changes: dict | None) -> dict:
+    device = ranks.device
+    sizes = {"input_channels": mcfg.in_channels, "input_size": mcfg.input_size, "value_size": mcfg.value_size,
+             "n_headings": mcfg.n_headings, "obstacle_size": mcfg.obstacle_size}
+
+    def open_on_main():
+        check_processes(out, tcfg, resume, ranks.world)
+        opened = open_run(out, scenes, mcfg, tcfg, sim, resume, resume_changes)
+        ReplayMemory(opened.out / "memory", sizes)  # created before the other ranks read it
+        return opened
+
+    # the other ranks get rank 0's run without the init weights (broadcast below with the learner)
+    run = ranks.from_main(open_on_main, share=lambda r: dataclasses.replace(r, init_state=None))
     tcfg = run.tcfg
     torch.manual_seed(tcfg.seed)
     if tcfg.threads > 0:
         torch.set_num_threads(tcfg.threads)
-    memory = ReplayMemory(run.out / "memory", {"input_channels": mcfg.in_channels, "input_size": mcfg.input_size,
-                                               "value_size": mcfg.value_size, "n_headings": mcfg.n_headings,
-                                               "obstacle_size": mcfg.obstacle_size})
-    learner = make_learner(run, mcfg, device)
+    memory = ReplayMemory(run.out / "memory", sizes, writer=ranks.main)
+    learner = make_learner(run, mcfg, device)  # every rank reads the same train_state.pt ...
+    learner.writes = ranks.main
+    ranks.barrier()  # ... before rank 0 writes anything
+    ranks.broadcast_modules(learner.model, learner.loss_fn)
     state = run.state
     if resume and state["done"] and state["iteration"] <= tcfg.iterations and (
             state["bad_iterations"] < tcfg.early_stop_patience):
         state["done"] = False  # extended by resume_changes
-    if resume:
+    if resume and ranks.main:
         run.trim_logs()
-    if not (run.out / "model_iter0.pt").exists():
+    if ranks.main and not (run.out / "model_iter0.pt").exists():
         save_checkpoint(run.out / "model_iter0.pt", learner.model, learner.loss_fn, meta={"iteration": 0})
     done_now = 0
     while not state["done"] and state["iteration"] <= tcfg.iterations:
         if max_iterations is not None and done_now >= max_iterations:
             break
         n = state["iteration"]
-        if state["phase"] == "collect":  # 1. trajectories of the previous iteration's model
-            collect(run, memory, n, progress)
-            state.update(phase="train", epoch=0, opt_step=0)
-            learner.save(run, [])
-        if state["phase"] == "train":  # 2. the optimiser on new and replayed samples
-            optimise(run, memory, learner, mcfg, n, device, progress)
+        if state["phase"] == "collect":  # 1. trajectories of the previous iteration's model (rank 0)
+            def collect_on_main():
+                collect(run, memory, n, progress)
+                state.update(phase="train", epoch=0, opt_step=0)
+                learner.save(run, [])
+
+            _follow_main(ranks, collect_on_main, run, learner, memory)
+        if state["phase"] == "train":  # 2. the optimiser on new and replayed samples (every rank)
+            optimise(run, memory, learner, mcfg, n, device, progress, ranks)
             state["phase"] = "validate"
             learner.save(run, [])
-        if state["phase"] == "validate":  # 3. validation loss, schedule, checkpoints, early stop
-            validate(run, memory, learner, mcfg, n, device)
-            stop = state["bad_iterations"] >= tcfg.early_stop_patience
-            state.update(iteration=n + 1, phase="collect", epoch=0, opt_step=0, done=stop or n >= tcfg.iterations)
-            learner.save(run, [])
+        if state["phase"] == "validate":  # 3. validation loss, schedule, checkpoints, early stop (rank 0)
+            def validate_on_main():
+                validate(run, memory, learner, mcfg, n, device)
+                stop = state["bad_iterations"] >= tcfg.early_stop_patience
+                state.update(iteration=n + 1, phase="collect", epoch=0, opt_step=0,
+                             done=stop or n >= tcfg.iterations)
+                learner.save(run, [])
+
+            _follow_main(ranks, validate_on_main, run, learner, memory)
             done_now += 1
-    if state["done"]:
+    if state["done"] and ranks.main:
         best = run.out / ("best_explore.pt" if (run.out / "best_explore.pt").exists() else "best.pt")
         if best.exists():
             atomic_write_bytes(run.out / "final.pt", best.read_bytes())  # a kill never leaves half a model
     return state
+
+
+def check_processes(out, tcfg: TrainConfig, resume: bool, world: int) -> None:
+    """Refuse, before anything is written, more processes than an optimiser step has passes
+    (``accum_steps``): the others would idle at every step."""
+    if world == 1:
+        return
+    if resume and (Path(out) / "config.json").exists():
+        from nbp.io import read_json_object
+
+        saved = read_json_object(Path(out) / "config.json", "the run cannot be resumed").get("train", {})
+        tcfg = TrainConfig.from_dict(saved)
+    if tcfg.accum_steps < world:
+        raise NbpError(f"{world} processes but train.accum_steps {tcfg.accum_steps}: an optimiser step is "
+                       f"accum_steps passes of batch_size samples, one pass a process, so {world - tcfg.accum_steps} "
+                       f"would idle; start a run with --set train.accum_steps={world} (and batch_size x accum_steps "
+                       "the global batch you want), or use fewer processes")
+
+
+def _follow_main(ranks: Ranks, fn, run: Run, learner: Learner, memory: ReplayMemory) -> None:
+    """``fn`` on rank 0 (collection, validation); the others wait, then take its state, learning
+    rates and scheduler and read the memory it wrote."""
+    def done_on_main():
+        fn()
+        return run.state, learner.sched.state_dict(), [g["lr"] for g in learner.opt.param_groups]
+
+    shared = ranks.from_main(done_on_main)
+    if ranks.main:
+        return
+    state, sched, lrs = shared
+    run.state.clear()
+    run.state.update(state)
+    learner.sched.load_state_dict(sched)
+    for g, lr in zip(learner.opt.param_groups, lrs):
+        g["lr"] = lr
+    memory.reload()
 
 
 def collect(run: Run, memory: ReplayMemory, n: int, progress: bool) -> None:
@@ -265,11 +338,15 @@ def collect(run: Run, memory: ReplayMemory, n: int, progress: bool) -> None:
 
 
 def optimise(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig, n: int, device,
-             progress: bool) -> None:
+             progress: bool, ranks: Ranks | None = None) -> None:
     """Step 2: ``epochs`` passes over the iteration's training rows (:func:`training_rows`), in an
-    order that is a pure function of the seed, saved every ``save_every`` optimiser steps."""
+    order that is a pure function of the seed, saved every ``save_every`` optimiser steps. With
+    several ``ranks``, pass ``j`` of a step runs on rank ``j % world`` and one all-reduce a step
+    sums what they did (:mod:`nbp.train.distributed`)."""
     tcfg, state = run.tcfg, run.state
+    ranks = ranks or Ranks(device=device)
     model, loss_fn, opt = learner.model, learner.loss_fn, learner.opt
+    params = [p for g in opt.param_groups for p in g["params"]]
     t0 = time.perf_counter()
     if tcfg.threads > 0:  # collection in this process (numba's OpenMP layer) can change it
         torch.set_num_threads(tcfg.threads)
@@ -293,17 +370,26 @@ def optimise(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig
             chunk = order[state["opt_step"] * eff:(state["opt_step"] + 1) * eff]
             opt.zero_grad(set_to_none=True)
             parts_sum = {"loss": 0.0, "mse": 0.0, "bce": 0.0}
-            for a in range(0, len(chunk), tcfg.batch_size):
+            starts = range(0, len(chunk), tcfg.batch_size)
+            bn = BatchNormSteps.of(model, len(starts), ranks)
+            for j, a in enumerate(starts):
+                if j % ranks.world != ranks.rank:  # another rank's pass
+                    continue
                 idx = chunk[a:a + tcfg.batch_size]
                 x, vt, vm, ot = to_batch(data, idx, mcfg, device)
+                if bn is not None:
+                    bn.before()
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                     v, o = model(x)
+                if bn is not None:
+                    bn.after(j)
                 total, parts = loss_fn(v.float(), o.float(), vt, vm, ot)  # the loss in float32
-                w = len(idx) / len(chunk)
+                w = len(idx) / len(chunk)  # the pass's share of the global batch, on any number of ranks
                 (total * w).backward()
                 parts_sum["loss"] += float(total.detach()) * w
                 parts_sum["mse"] += parts["mse"] * w
                 parts_sum["bce"] += parts["bce"] * w
+            ranks.reduce_step(params, parts_sum, bn)
             opt.step()
             state["opt_step"] += 1
             for k in ("loss", "mse", "bce"):

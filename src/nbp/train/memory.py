@@ -74,25 +74,36 @@ class ReplayMemory:
     (``input_channels``, ``input_size``, ``value_size``, ``n_headings``, ``obstacle_size``); an
     existing memory of other sizes is an error."""
 
-    def __init__(self, root: str | Path, sizes: dict):
+    def __init__(self, root: str | Path, sizes: dict, writer: bool = True):
         self.root = Path(root)
+        self.sizes = dict(sizes)
+        path = self.root / "index.json"
+        if not writer:  # a reader beside the process that writes (the other ranks of a parallel run)
+            if not path.exists():
+                raise NbpError(f"replay memory {self.root} has no index.json: the run folder must be on a file "
+                               "system every process sees")
+            self.reload()
+            return
         (self.root / "shards").mkdir(parents=True, exist_ok=True)
         for tmp in (self.root / "shards").glob(".*.tmp*"):  # a shard write killed half-way
             tmp.unlink(missing_ok=True)
-        self.sizes = dict(sizes)
-        path = self.root / "index.json"
         if path.exists():
-            try:
-                self.index = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                raise NbpError(f"replay memory index {path} is unreadable: {exc}") from None
-            if self.index.get("format") != FORMAT or self.index.get("version") != VERSION:
-                raise NbpError(f"{path} is not an nbp replay memory (version {VERSION})")
-            if self.index.get("sizes") != self.sizes:
-                raise NbpError(f"replay memory {self.root} holds samples of other sizes {self.index.get('sizes')}")
+            self.reload()
         else:
             self.index = {"format": FORMAT, "version": VERSION, "sizes": self.sizes, "shards": [], "val": {}}
             self._save()
+
+    def reload(self) -> None:
+        """Read ``index.json`` again (a reader, after the writer committed more)."""
+        path = self.root / "index.json"
+        try:
+            self.index = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise NbpError(f"replay memory index {path} is unreadable: {exc}") from None
+        if self.index.get("format") != FORMAT or self.index.get("version") != VERSION:
+            raise NbpError(f"{path} is not an nbp replay memory (version {VERSION})")
+        if self.index.get("sizes") != self.sizes:
+            raise NbpError(f"replay memory {self.root} holds samples of other sizes {self.index.get('sizes')}")
 
     def _save(self) -> None:
         _atomic_json(self.root / "index.json", self.index)
