@@ -86,7 +86,8 @@ def draw_episode(ax, scene, trajectory: list, covered: np.ndarray | None, n_head
         segs = np.stack([traj[:-1, :2], traj[1:, :2]], axis=1)
         lc = LineCollection(segs, cmap="plasma", linewidths=2.0)
         lc.set_array(np.arange(1, len(segs) + 1))  # segment k is move k
-        lc.set_clim(1, max(last_move or len(segs), 2))
+        if last_move:  # one scale over several panels
+            lc.set_clim(1, max(last_move, 2))
         ax.add_collection(lc)
     if len(traj):
         ax.plot(traj[0, 0], traj[0, 1], "o", color="navy", ms=8)
