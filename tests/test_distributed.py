@@ -181,6 +181,7 @@ def test_two_gloo_processes_train_as_one_and_resume_on_either_count(tmp_path, mo
             assert torch.allclose(v.float(), b["state_dict"][k].float(), rtol=1e-4, atol=1e-5), (run.name, k)
         for k, v in a["loss_state"].items():
             assert torch.allclose(v, b["loss_state"][k], atol=1e-6)
+        assert a["meta"]["obstacle_threshold"] == pytest.approx(b["meta"]["obstacle_threshold"], abs=1e-6)
     # the memory rank 0 collected is the single process's; one writer: no row twice
     index = [json.loads((r / "memory" / "index.json").read_text()) for r in (one, two)]
     assert [s["name"] for s in index[0]["shards"]] == [s["name"] for s in index[1]["shards"]]
