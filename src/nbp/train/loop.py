@@ -265,10 +265,11 @@ def check_processes(out, tcfg: TrainConfig, resume: bool, world: int) -> None:
         saved = read_json_object(Path(out) / "config.json", "the run cannot be resumed").get("train", {})
         tcfg = TrainConfig.from_dict(saved)
     if tcfg.accum_steps < world:
+        idle = world - tcfg.accum_steps
         raise NbpError(f"{world} processes but train.accum_steps {tcfg.accum_steps}: an optimiser step is "
-                       f"accum_steps passes of batch_size samples, one pass a process, so {world - tcfg.accum_steps} "
-                       f"would idle; start a run with --set train.accum_steps={world} (and batch_size x accum_steps "
-                       "the global batch you want), or use fewer processes")
+                       f"accum_steps passes of batch_size samples, one pass a process, so {idle} would idle; "
+                       f"start a run with --set train.accum_steps={world} (and batch_size x accum_steps the "
+                       "global batch you want), or use fewer processes")
 
 
 def _follow_main(ranks: Ranks, fn, run: Run, learner: Learner, memory: ReplayMemory) -> None:
