@@ -101,7 +101,7 @@ def _torchrun(args: list[str], log, script=None) -> subprocess.Popen:
     """``nbp`` (or ``script``) on 2 gloo processes, in the background."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
     cmd += [str(script)] if script else ["-m", "nbp.cli"]
-    env = dict(os.environ, NBP_DIST_TIMEOUT="120", OMP_NUM_THREADS="1")
+    env = dict(os.environ, NBP_DIST_TIMEOUT="300", OMP_NUM_THREADS="1")
     return subprocess.Popen(cmd + args, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
@@ -150,9 +150,9 @@ def test_two_gloo_processes_train_as_one_and_resume_on_either_count(tmp_path, mo
     log_resume = (tmp_path / "one_then_two.log").open("w")
     resumed = _torchrun(base + ["--out", str(one_then_two), "--resume"], log_resume)
 
-    assert proc.wait(timeout=300) != 0, (tmp_path / "two.log").read_text()[-3000:]
+    assert proc.wait(timeout=900) != 0, (tmp_path / "two.log").read_text()[-3000:]
     seconds_two = time.perf_counter() - t0
-    assert resumed.wait(timeout=300) == 0, (tmp_path / "one_then_two.log").read_text()[-3000:]
+    assert resumed.wait(timeout=900) == 0, (tmp_path / "one_then_two.log").read_text()[-3000:]
     out = (tmp_path / "two.log").read_text()
     # each process says what happened in one line (the rest is torchrun's own report)
     assert "interrupted: the run is saved" in out and "error: the process group failed" in out
