@@ -74,11 +74,15 @@ def cmd_evaluate(args) -> int:
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if args.starts < 1:
         raise NbpError(f"{spelled(args, 'starts', '--starts')} must be positive, got {args.starts}")
-    run_evaluate(args.scenes, args.out, policies, _sim_options(args, "nbp evaluate"), split=args.split,
-                 trajectories=args.starts,
-                 seed=args.seed, reference=args.reference, workers=args.workers, checkpoint=args.checkpoint,
-                 policy_options=args.policy_option, policy_modules=args.policy_module, up=args.up, scale=args.scale,
-                 skip_broken=args.skip_broken, progress=not args.no_progress)
+    from nbp.cli_options import executor_from_args
+    from nbp.workers import use_executor
+
+    with use_executor(executor_from_args(args)):
+        run_evaluate(args.scenes, args.out, policies, _sim_options(args, "nbp evaluate"), split=args.split,
+                     trajectories=args.starts,
+                     seed=args.seed, reference=args.reference, workers=args.workers, checkpoint=args.checkpoint,
+                     policy_options=args.policy_option, policy_modules=args.policy_module, up=args.up,
+                     scale=args.scale, skip_broken=args.skip_broken, progress=not args.no_progress)
     return 0
 
 
@@ -149,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", default=None,
                    help="policy the others are paired against [default: fbe if evaluated, else the first]")
     p.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
+    from nbp.cli_options import add_executor
+
+    add_executor(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
     p.add_argument("--skip-broken", action="store_true", help="leave out, with a warning each, the scenes that "
                    "cannot be loaded (bad meta.json, unreadable mesh) [default: refuse the run]")

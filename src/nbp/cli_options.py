@@ -101,6 +101,27 @@ def add_starts(p: argparse.ArgumentParser, new: str, old: str, dest: str, defaul
     alias(p, old, new, dest, type=int)
 
 
+def add_executor(p: argparse.ArgumentParser, what: str = "episodes") -> None:
+    """``--executor local|ray`` and ``--ray-address``: where the command's worker pool runs
+    (:class:`nbp.workers.Executor`; :func:`executor_from_args` reads them)."""
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help=f"where the {what} run: local, this machine's worker processes; ray, one Ray actor per "
+                   "worker on a Ray cluster (docs/cluster.md) [default: local]")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS|auto",
+                   help="the Ray cluster of --executor ray: HOST:PORT of its head, or auto (the one `ray start` "
+                   "started on this machine) [default: $RAY_ADDRESS, else a Ray instance started on this machine "
+                   "for this command]; --workers defaults to the cluster's CPUs")
+
+
+def executor_from_args(args, shared=()):
+    """The :class:`nbp.workers.Executor` of :func:`add_executor`'s options; ``shared``: folders every
+    worker must see at the same path."""
+    from nbp.workers import Executor
+
+    return Executor(getattr(args, "executor", "local") or "local", getattr(args, "ray_address", None),
+                    shared=tuple(str(s) for s in shared))
+
+
 def add_mesh_options(p: argparse.ArgumentParser) -> None:
     """``--up`` and ``--scale``: how to read mesh files, for every command that reads scenes."""
     p.add_argument("--up", choices=["y", "z"], default=None,

@@ -75,11 +75,13 @@ def _env_for(scene_path: str):
     from nbp.scenes.scene import load_scene
     from nbp.sim.env import ExplorationEnv
 
+    from nbp.workers import worker_path
+
     cache = _worker_state.setdefault("envs", {})
     if scene_path not in cache:
         cache.clear()  # one scene at a time per worker keeps memory flat
         sim = _worker_state["sim"]
-        scene = load_scene(scene_path, sim.agent, sim.coverage, **_worker_state.get("mesh_options", {}))
+        scene = load_scene(worker_path(scene_path), sim.agent, sim.coverage, **_worker_state.get("mesh_options", {}))
         cache[scene_path] = ExplorationEnv(scene, sim)
     return cache[scene_path]
 
@@ -100,14 +102,20 @@ def _policy_for(name: str):
     kept = _worker_state.setdefault("policies", {})
     if name in kept:
         return kept[name]
-    policy = make_policy(name, **_worker_state["policy_kwargs"].get(name, {}))
+    from nbp.workers import worker_path
+
+    kwargs = dict(_worker_state["policy_kwargs"].get(name, {}))
+    if kwargs.get("checkpoint") is not None:  # on a Ray worker, maybe the copy sent to its machine
+        kwargs["checkpoint"] = worker_path(str(kwargs["checkpoint"]))
+    policy = make_policy(name, **kwargs)
     if getattr(policy, "reusable", False):
         kept[name] = policy
     return policy
 
 
-def run_task(task: Task, out: str) -> dict:
-    """Run one episode and write its JSON; returns the result as a dict."""
+def run_task(task: Task, out: str | None) -> dict:
+    """Run one episode and write its JSON into the results folder ``out`` (``None``: the driver
+    writes it, as on a Ray worker that may not see the folder); returns the result as a dict."""
     from nbp.eval.episode import run_episode
 
     env = _env_for(task.scene_path)
@@ -119,7 +127,8 @@ def run_task(task: Task, out: str) -> dict:
     result.scene = task.scene_name
     d = result.to_dict()
     d["nbp_source"] = source_tag()  # which code made it (a mixed folder is noticed on resume)
-    atomic_write_text(episode_file(Path(out), task), json.dumps(d))
+    if out is not None:
+        atomic_write_text(episode_file(Path(out), task), json.dumps(d))
     return d
 
 
@@ -146,6 +155,23 @@ def _run_task_safe(args):
 
 
 # -- driver ----------------------------------------------------------------------------------
+def _worker_files(tasks: list[Task], policy_kwargs: dict) -> dict[str, list[str]]:
+    """What a worker reads besides its settings, for :func:`nbp.workers.ordered_map` to send to a
+    Ray cluster once: each scene's mesh file and meta.json (what :func:`nbp.scenes.scene.load_scene`
+    reads; its derived data is computed and cached on the worker's machine), each checkpoint file."""
+    from nbp.scenes.scene import find_mesh
+
+    files = {}
+    for path in dict.fromkeys(t.scene_path for t in tasks):
+        mesh = find_mesh(Path(path))
+        files[path] = [str(mesh)] + ([str(mesh.parent / "meta.json")] if (mesh.parent / "meta.json").is_file() else [])
+    for kwargs in policy_kwargs.values():
+        ckpt = kwargs.get("checkpoint")
+        if ckpt is not None and Path(ckpt).is_file():
+            files[str(ckpt)] = [str(ckpt)]
+    return files
+
+
 def policy_fingerprint(name: str, kwargs: dict) -> dict:
     """What decides a policy's episodes besides the simulator: its options (the checkpoint by the
     SHA-256 of its content, so a file replaced in place is noticed and a moved one is not; a policy of
@@ -378,14 +404,20 @@ def check_run(policies: list[str], trajectories: int, workers: int | None = None
 def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: int, seed: int, out: Path,
              sim: SimConfig, workers: int | None = None, policy_kwargs: dict | None = None,
              progress: bool = True, on_change: str = "error", up: str | None = None,
-             scale: float | None = None) -> list[dict]:
+             scale: float | None = None, executor=None) -> list[dict]:
     """Run every (scene, start pose, policy) episode not already in ``out``; return all results.
     ``on_change``: what to do with a policy's episodes when its options or checkpoint changed
     (``"error"`` or ``"redo"``; ``"redo"`` also runs again the episodes made by other nbp source
     code, which ``"error"`` keeps with a warning). ``up`` / ``scale``: of every mesh, over those of its meta.json
     (:func:`nbp.scenes.scene.load_scene`). Policies of the user's files
     (:func:`nbp.policies.registry.load_policy_module`, loaded before) run too: the workers load
-    the same files."""
+    the same files. ``executor`` (:class:`nbp.workers.Executor`, default
+    :func:`nbp.workers.current_executor`): where the workers run; on Ray the scenes and checkpoints
+    are sent to the workers once and the episodes' files are written here, by the driver, byte for
+    byte what a local worker writes."""
+    from nbp.workers import current_executor
+
+    executor = executor or current_executor()
     source_tag()  # the code this run starts with (cached: the warning below compares to it)
     check_run(policies, trajectories, workers, policy_kwargs, sim)
     out.mkdir(parents=True, exist_ok=True)
@@ -405,32 +437,41 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
             todo.append(t)
         else:
             results.append(done)
-    workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    workers = max(1, min(workers or (executor.default_workers() if todo else 1), len(todo) or 1))
     mesh_options = {"up": up, "scale": scale}
     from nbp.policies.registry import USER_POLICIES
 
     modules = tuple(dict.fromkeys(USER_POLICIES[p].spec for p in policies if p in USER_POLICIES))
     errors = []
     bar = progress_bar(total=len(tasks), initial=len(tasks) - len(todo), desc="episodes", unit="ep", disable=not progress)
+    in_process = workers == 1 and executor.is_local
     if todo:
-        if workers == 1:
+        if in_process:
             _init_worker(sim.to_dict(), policy_kwargs, mesh_options, modules)
             iterator = map(_run_task_safe, [(t, str(out)) for t in todo])
         else:
             from nbp.workers import ordered_map
 
-            iterator = ordered_map(_run_task_safe, [(t, str(out)) for t in todo], workers, _init_worker,
-                                   (sim.to_dict(), policy_kwargs, mesh_options, modules), what="benchmark episode")
+            # a Ray worker's machine may lack the results folder, the scenes and the checkpoints:
+            # it returns each episode for the driver to write, and gets the files once each
+            items = [(t, str(out) if executor.is_local else None) for t in todo]
+            iterator = ordered_map(_run_task_safe, items, workers, _init_worker,
+                                   (sim.to_dict(), policy_kwargs, mesh_options, modules), what="benchmark episode",
+                                   executor=executor, files=None if executor.is_local else _worker_files(todo, policy_kwargs),
+                                   describe=lambda item: f"{item[0].scene_name} / {item[0].policy} "
+                                                         f"#{item[0].trajectory_index}")
         try:
-            for res, err in iterator:
+            for t, (res, err) in zip(todo, iterator):
                 if err:
                     errors.append(err)
                 else:
+                    if not executor.is_local:
+                        atomic_write_text(episode_file(out, t), json.dumps(res))
                     results.append(res)
                     bar.set_postfix(last=f"{res['policy']} {res['final_coverage']:.3f}")
                 bar.update(1)
         finally:
-            if workers > 1:
+            if not in_process:
                 iterator.close()  # stops the workers now, also on Ctrl-C
     bar.close()
     if errors:

@@ -68,7 +68,9 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
     from nbp.eval.run import run_evaluate
     from nbp.model.checkpoint import shipped_checkpoint
     from nbp.policies.registry import policy_class
+    from nbp.workers import current_executor
 
+    executor = current_executor()  # the evaluations' (nbp.workers.use_executor); maps are generated here
     out, data = Path(out), Path(data)
     unknown = sorted(set(levels) - set(LEVELS))
     if unknown:
@@ -80,13 +82,15 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
         if learned and ckpt is None:
             raise NbpError(f"no checkpoint for level {level} (none is shipped): give one, or leave out "
                            f"{', '.join(learned)}")
-        _ensure_level(data, level, workers, progress)
+        _ensure_level(data, level, workers if executor.is_local else None, progress)  # --workers: the cluster's
         runs = [("test", trajectories)] + ([("train", seen_trajectories)] if seen else [])
         for split, n in runs:
             argv = ["evaluate", "--scenes", str(data / level), "--split", split, "--policies", ",".join(policies),
                     "--starts", str(n), "--seed", "0", "--out", str(folder(out, level, split))]
             argv += ["--checkpoint", str(ckpt)] if learned else []
             argv += ["--workers", str(workers)] if workers is not None else []
+            argv += [] if executor.is_local else ["--executor", executor.kind]
+            argv += ["--ray-address", executor.address] if executor.address else []
             argv += [] if progress else ["--no-progress"]
             argv += ["--steps", str(steps)] if steps is not None else []
             argv += ["--sim-preset", preset] if preset is not None else []
@@ -250,6 +254,9 @@ def register(sub) -> None:
     t.add_argument("--checkpoint", action="append", default=[], metavar="LEVEL=PATH",
                    help="checkpoint of a level's learned policies [default: the level's shipped one]")
     t.add_argument("--workers", type=int, default=None, help="worker processes [default and 0: one per core]")
+    from nbp.cli_options import add_executor
+
+    add_executor(t, "evaluations' episodes (maps are generated on this machine)")
     add_sim_preset(t, default=None)
     t.add_argument("--steps", type=int, default=None, help="step budget [default: each level's, 100/200/400/500]")
     add_set(t, ("sim",), "coverage.epsilon=0.1 (for every evaluation, as in nbp evaluate)")
@@ -282,9 +289,13 @@ def _cmd_table2(args) -> int:
         if not Path(path).is_file():
             raise NbpError(f"--checkpoint {item!r}: no such file")
         checkpoints[level.strip()] = path
-    out = reproduce(args.out, args.data, levels, policies, args.starts, args.seen, args.seen_starts,
-                    args.workers, checkpoints, progress=not args.no_progress, preset=args.sim_preset, steps=args.steps,
-                    sets=sets)
+    from nbp.cli_options import executor_from_args
+    from nbp.workers import use_executor
+
+    with use_executor(executor_from_args(args)):
+        out = reproduce(args.out, args.data, levels, policies, args.starts, args.seen, args.seen_starts,
+                        args.workers, checkpoints, progress=not args.no_progress, preset=args.sim_preset,
+                        steps=args.steps, sets=sets)
     if args.docs:
         preamble = Path(args.preamble).read_text() if args.preamble else ""
         print(f"results document {write_docs(out, args.docs, levels, preamble)}")

@@ -41,6 +41,10 @@ def register(subparsers) -> None:
                    "change them (e.g. --iterations 30 extends a finished run)")
     p.add_argument("--workers", type=int, default=None, help="collection processes [default: the preset's: cpu and paper 2, tiny 0 = in the "
                    "main process]")
+    from nbp.cli_options import add_executor
+
+    add_executor(p, "collection's trajectories and the selection's episodes (the run folder and the scenes must "
+                 "be at the same path on every machine)")
     p.add_argument("--iterations", type=int, default=None, help="number of iterations N [default: the preset's]")
     p.add_argument("--max-scenes", type=int, default=None, help="use only the first N scenes")
     p.add_argument("--device", default=None, help="torch device for training [default: cuda if present, else cpu; "
@@ -174,6 +178,22 @@ def _check_resume_arguments(args, explicit: set, saved: dict) -> None:
                        f"{'; '.join(differ)}. Leave them out, or start a new run with another --out")
 
 
+def _executor(args, tcfg, changes: dict, scenes: list[str], saved: dict | None):
+    """The collection's executor (``--executor``); on Ray its workers read the checkpoints from and
+    write the oracle's view sets into the run folder, and read the scenes: they must see them."""
+    from nbp.cli_options import executor_from_args
+
+    executor = executor_from_args(args)
+    if executor.is_local:
+        return executor
+    workers = changes.get("workers", (saved or {}).get("train", {}).get("workers", tcfg.workers))
+    if not workers:
+        raise NbpError("--executor ray needs --workers N (N >= 1): with 0 the trajectories are collected in this "
+                       "process")
+    scenes = scenes or [str(p) for p in (saved or {}).get("scenes", [])]
+    return executor_from_args(args, shared=(str(Path(args.out).resolve()), *scenes))
+
+
 def run_train(args) -> int:
     from nbp.config import sim_preset
     from nbp.scenes.discovery import discover_scenes
@@ -223,7 +243,10 @@ def run_train(args) -> int:
 
     main = is_main_process()  # under torchrun rank 0 holds the lock and writes; the others only train
     try:
-        with folder_lock(args.out, "nbp train") if main else contextlib.nullcontext():
+        from nbp.workers import use_executor
+
+        with folder_lock(args.out, "nbp train") if main else contextlib.nullcontext(), \
+                use_executor(_executor(args, tcfg, changes, scenes, saved if resuming else None)):
             state = train(scenes, args.out, mcfg, tcfg, sim_preset(args.sim_preset), resume=args.resume,
                           device=args.device, progress=not args.no_progress,
                           resume_changes=changes if args.resume else None, dist_backend=args.dist_backend)

@@ -153,9 +153,10 @@ def generate_dataset(jobs: list[MapJob], workers: int | None = None, progress: b
         if workers == 1:
             results = map(_run, todo)
         else:
-            from nbp.workers import ordered_map
+            from nbp.workers import LOCAL, ordered_map
 
-            results = ordered_map(_run, todo, workers, what="map generation")
+            # this machine's processes whatever --executor says: the maps are written where the driver reads them
+            results = ordered_map(_run, todo, workers, what="map generation", executor=LOCAL)
         for res, err in results:
             if err is not None:
                 raise NbpError(err)
