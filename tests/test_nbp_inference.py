@@ -164,6 +164,14 @@ def test_bad_policy_option_values_are_one_line_errors(tmp_path):
         make_policy("nbp", checkpoint=str(ckpt), device="cpu", traversability="true")
 
 
+def test_a_word_the_command_line_read_as_json_stays_the_word_for_a_text_option():
+    from nbp.policies.nbp.config import NBPConfig
+    from nbp.policies.options import with_options
+
+    # --policy-option traversability=true arrives as JSON's True
+    assert with_options(NBPConfig(), {"traversability": True}, "nbp-oracle-value").traversability == "true"
+
+
 def test_frontier_fallback_without_a_limit_walks_like_fbe(tiny_sim):
     """With an infinite threshold every decision hands over to the frontier rule: the hybrid takes
     FBE's poses step for step until FBE first turns in place for want of a reachable frontier

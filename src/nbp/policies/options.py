@@ -46,6 +46,8 @@ def _parse(cls, name: str, value):
         if math.isnan(number):
             raise NbpError(f"option {name} must be a number, got {value!r}")
         return number
+    if isinstance(value, bool):  # the command line's JSON made a word of a text option a bool
+        return "true" if value else "false"
     return str(value)
 
 
