@@ -22,10 +22,6 @@ ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 TINY = ["--sim-preset", "tiny", "--steps", "4", "--no-progress"]
 
 
-def _square(x):
-    return x * x
-
-
 def _die_once(item):
     """Kills its worker the first time it meets 3 (a lost machine, the out-of-memory killer)."""
     x, marker = item
@@ -112,27 +108,37 @@ def _args(scenes: Path, out: Path) -> list[str]:
 
 
 def _episodes(out: Path) -> dict:
-    """Every episode file of a results folder, without its wall-clock ``seconds``."""
+    """Every episode file of a results folder, without its wall-clock ``seconds`` and the fingerprint
+    of the source files its process started with (``nbp_source``: a checkout edited while the test
+    runs gives later workers another one; what the episode is does not change)."""
     found = {}
     for f in sorted((out / "episodes").rglob("*.json")):
         d = json.loads(f.read_text())
         d.pop("seconds")
+        d.pop("nbp_source")
         found[str(f.relative_to(out))] = d
     return found
 
 
-def test_ordered_map_on_ray_keeps_the_order_and_retries_a_lost_worker(ray_address, tmp_path):
+def _same(got: dict, want: dict) -> None:
+    assert sorted(got) == sorted(want)
+    for name in want:
+        assert got[name] == want[name], (name, [k for k in want[name] if got[name].get(k) != want[name][k]])
+
+
+def test_ordered_map_on_ray_keeps_the_order_and_retries_a_lost_worker(ray_address, tmp_path, monkeypatch):
+    from nbp import workers_ray
     from nbp.workers import Executor, ordered_map
-    from nbp.workers_ray import RETRIES
 
     ex = Executor("ray")
-    assert list(ordered_map(_square, [5, 1, 4, 2, 3], 2, executor=ex)) == [25, 1, 16, 4, 9]
-    # A worker lost once: started again, its item run again, nothing lost or doubled.
+    # In item order; a worker lost once is started again and its item run again: nothing lost or doubled.
     marker = str(tmp_path / "marker")
-    assert list(ordered_map(_die_once, [(x, marker) for x in (1, 2, 3, 4)], 2, executor=ex)) == [1, 4, 9, 16]
+    assert list(ordered_map(_die_once, [(x, marker) for x in (5, 1, 3, 4, 2)], 2, executor=ex)) == [25, 1, 9, 16, 4]
     assert (tmp_path / "marker").exists()
-    # An item that kills every worker it runs on: an error naming it, after the retries.
-    with pytest.raises(NbpError, match=rf"died during a test item \(item 3\) and was started again {RETRIES} times"):
+    # An item that kills every worker it runs on: an error naming it, after the retries (1 here: each
+    # costs a worker's start).
+    monkeypatch.setattr(workers_ray, "RETRIES", 1)
+    with pytest.raises(NbpError, match=r"died during a test item \(item 3\), and again after 1 restart\(s\)"):
         list(ordered_map(_die_always, [1, 2, 3, 4], 1, executor=ex, what="test item",
                          describe=lambda x: f"item {x}"))
     # An NbpError of an item is that error, one line, not Ray's wrapping of it.
@@ -144,10 +150,12 @@ def test_evaluate_on_ray_gives_the_local_episodes(ray_address, two_scenes, local
     out = tmp_path / "res"
     assert main(_args(two_scenes, out) + ["--workers", "2", "--executor", "ray"]) == 0
     got = _episodes(out)
-    assert len(got) == 8 and got == local_episodes
+    assert len(got) == 8
+    _same(got, local_episodes)
     assert json.loads((out / "episodes.json").read_text())  # the tables as with the local executor
 
 
+@pytest.mark.slow
 def test_a_killed_ray_driver_resumes_with_no_episode_lost_or_run_twice(ray_address, two_scenes, local_episodes,
                                                                        tmp_path):
     out = tmp_path / "res"
@@ -177,6 +185,16 @@ def test_a_killed_ray_driver_resumes_with_no_episode_lost_or_run_twice(ray_addre
         run_evaluate(two_scenes, out, ["random", "fbe"], SimOptions(preset="tiny", steps=4), trajectories=2,
                      workers=2, progress=False)
     assert {f: f.stat().st_mtime_ns for f in kept} == kept  # the finished ones untouched
-    assert _episodes(out) == local_episodes
+    _same(_episodes(out), local_episodes)
     copies = sorted(p.name for p in Path(os.environ["NBP_RAY_FILES"]).glob("*/*") if p.is_dir())
     assert copies == ["a", "b"]  # each scene unpacked once on this machine, by content
+
+
+def test_train_on_ray_needs_workers_and_evaluate_a_scope(tmp_path, two_scenes, capsys):
+    base = ["train", "--scenes", str(two_scenes / "a"), "--model-preset", "tiny", "--sim-preset", "tiny",
+            "--no-progress", "--iterations", "1", "--executor", "ray"]
+    assert main(base + ["--out", str(tmp_path / "run")]) == 2  # tiny collects in the main process
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --executor ray needs --workers N") and "\n" not in err
+    assert main(_args(two_scenes, tmp_path / "res") + ["--ray-address", "auto"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --ray-address needs --executor ray"

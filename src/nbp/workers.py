@@ -54,9 +54,6 @@ class Executor:
         connect(self.address)
         return cluster_cpus()
 
-    def describe(self) -> str:
-        return "local processes" if self.is_local else f"Ray ({self.address or os.environ.get('RAY_ADDRESS') or 'local instance'})"
-
 
 LOCAL = Executor()
 _current = [LOCAL]

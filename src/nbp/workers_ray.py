@@ -255,8 +255,8 @@ def ray_ordered_map(fn, items, workers: int, initializer, initargs, what: str, e
                     raise NbpError(str(cause)) from None
                 raise
             except RayActorError:
-                raise NbpError(f"a Ray worker died during a {what}{name(i)} and was started again {RETRIES} times "
-                               "(a lost machine, killed, or out of memory?); run the same command again to "
+                raise NbpError(f"a Ray worker died during a {what}{name(i)}, and again after {RETRIES} "
+                               "restart(s) (a lost machine, killed, or out of memory?); run the same command again to "
                                "resume") from None
     finally:
         for a in actors:
