@@ -63,15 +63,27 @@ def connect(address: str | None):
     return ray
 
 
+#: Tries of :func:`start_local`: on a machine busy with other work Ray's agents (Python processes)
+#: can take longer to start than its raylet waits for them (about 15 s, not configurable), and
+#: the start fails; a second try finds their modules in the page cache.
+LOCAL_START_TRIES = 3
+
+
 def start_local(num_cpus: int | None = None, **kwargs):
-    """Start a Ray instance on this machine for this process (stopped with it). Its raylet waits
-    for its Python agents for 120 s instead of Ray's 10 s, which a machine busy with other work
-    overruns (the raylet then aborts and the start fails)."""
+    """Start a Ray instance on this machine for this process (stopped with it)."""
     import ray
 
-    os.environ.setdefault("RAY_agent_register_timeout_ms", "120000")
+    os.environ.setdefault("RAY_agent_register_timeout_ms", "120000")  # the agents' registration, after their start
     kwargs = {"include_dashboard": False, "logging_level": logging.ERROR, **kwargs}
-    return ray.init(num_cpus=num_cpus, **kwargs)
+    for attempt in range(LOCAL_START_TRIES):
+        try:
+            return ray.init(num_cpus=num_cpus, **kwargs)
+        except Exception as exc:
+            if "timed out during startup" not in str(exc) or attempt == LOCAL_START_TRIES - 1:
+                raise
+            ray.shutdown()
+            print(f"Ray's local start timed out (a busy machine?); trying again ({attempt + 2} of "
+                  f"{LOCAL_START_TRIES})", file=sys.stderr, flush=True)
 
 
 def _check_reachable(address: str, timeout: float = 10.0) -> None:
