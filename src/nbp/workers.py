@@ -66,7 +66,12 @@ def current_executor() -> Executor:
 
 @contextlib.contextmanager
 def use_executor(executor: Executor | None):
-    """Run the pools started inside (a command's, e.g. ``nbp train``'s collection) on ``executor``."""
+    """Run the pools started inside (a command's, e.g. ``nbp train``'s collection) on ``executor``;
+    a Ray cluster is connected to here, so that an unreachable one stops a command before its work."""
+    if executor is not None and not executor.is_local:
+        from nbp.workers_ray import connect
+
+        connect(executor.address)
     _current.append(executor or LOCAL)
     try:
         yield executor or LOCAL
