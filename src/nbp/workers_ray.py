@@ -267,6 +267,8 @@ def ray_ordered_map(fn, items, workers: int, initializer, initargs, what: str, e
                     raise NbpError(str(cause)) from None
                 raise
             except RayActorError:
+                # the items queued behind the one it was running fail with it: that one is the first
+                i = min([i] + [j for j, b in running.values() if b is actor])
                 raise NbpError(f"a Ray worker died during a {what}{name(i)}, and again after {RETRIES} "
                                "restart(s) (a lost machine, killed, or out of memory?); run the same command again to "
                                "resume") from None

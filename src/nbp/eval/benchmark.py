@@ -455,9 +455,10 @@ def evaluate(scenes: list[Path], root: Path, policies: list[str], trajectories: 
             # a Ray worker's machine may lack the results folder, the scenes and the checkpoints:
             # it returns each episode for the driver to write, and gets the files once each
             items = [(t, str(out) if executor.is_local else None) for t in todo]
+            files = None if executor.is_local else _worker_files(todo, policy_kwargs)
             iterator = ordered_map(_run_task_safe, items, workers, _init_worker,
                                    (sim.to_dict(), policy_kwargs, mesh_options, modules), what="benchmark episode",
-                                   executor=executor, files=None if executor.is_local else _worker_files(todo, policy_kwargs),
+                                   executor=executor, files=files,
                                    describe=lambda item: f"{item[0].scene_name} / {item[0].policy} "
                                                          f"#{item[0].trajectory_index}")
         try:
