@@ -52,6 +52,9 @@ def test_reproduce_two_levels_then_resume(tmp_path, capsys):
     reproduce(out, data, **args)
     assert episodes[0].exists() and all(p.stat().st_mtime_ns == t for p, t in kept.items())
     assert (out / "table2.md").read_text() == md
+    # one level run again: the table keeps the other level's rows
+    reproduce(out, data, **{**args, "levels": ("normal",)})
+    assert (out / "table2.md").read_text() == md
 
 
 def test_reproduce_refuses_a_level_without_a_model(tmp_path, monkeypatch):

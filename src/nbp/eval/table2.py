@@ -53,6 +53,12 @@ def folder(out: Path, level: str, split: str) -> Path:
     return Path(out) / f"{level}-{split}"
 
 
+def levels_of_table(out: str | Path, levels) -> list[str]:
+    """The levels a table of ``out`` shows, in the paper's order: those asked for and those
+    already evaluated into it (a run of one more level keeps the others in the table)."""
+    return [lv for lv in LEVELS if lv in levels or (folder(Path(out), lv, "test") / "summary.json").is_file()]
+
+
 def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT_POLICIES, trajectories: int = 5,
               seen: bool = False, seen_trajectories: int = 1, workers: int | None = None, checkpoints: dict | None = None,
               progress: bool = True, preset: str | None = None, steps: int | None = None, sets=()) -> Path:
@@ -101,7 +107,7 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
                              seed=0, workers=workers, checkpoint=str(ckpt) if learned else None, progress=progress)
             except NbpError as exc:
                 raise NbpError(f"nbp evaluate failed on {level} {split}: {exc}") from None
-    write_table(out, [lv for lv in LEVELS if lv in levels])
+    write_table(out, levels_of_table(out, levels))
     return out
 
 
@@ -243,7 +249,8 @@ def register(sub) -> None:
                         "the same command again after a kill; --levels and --policies can grow it.")
     t.add_argument("--out", required=True, help="results folder of the table")
     t.add_argument("--data", default="data/aimdoom", help="dataset folder [default: data/aimdoom]")
-    t.add_argument("--levels", default=",".join(LEVELS), help=f"comma-separated levels [default: {','.join(LEVELS)}]")
+    t.add_argument("--levels", default=",".join(LEVELS), help=f"comma-separated levels to evaluate (the table also keeps the levels already in --out) "
+                        f"[default: {','.join(LEVELS)}]")
     t.add_argument("--policies", default=",".join(DEFAULT_POLICIES),
                    help=f"comma-separated policies [default: {','.join(DEFAULT_POLICIES)}; add oracle for the ceiling]")
     from nbp.cli_options import add_set, add_sim_preset, add_starts
@@ -298,7 +305,7 @@ def _cmd_table2(args) -> int:
                         steps=args.steps, sets=sets)
     if args.docs:
         preamble = Path(args.preamble).read_text() if args.preamble else ""
-        print(f"results document {write_docs(out, args.docs, levels, preamble)}")
+        print(f"results document {write_docs(out, args.docs, levels_of_table(out, levels), preamble)}")
     print((out / "table2.md").read_text())
     print(f"tables in {out}/ (table2.md/csv/json; each level's folder has its own tables and coverage.png)")
     return 0
