@@ -79,31 +79,6 @@ def use_executor(executor: Executor | None):
         _current.pop()
 
 
-# -- files a worker reads: the driver's paths, or their copies sent to its machine --------------------
-_shipment: dict = {}
-
-
-def install_shipment(shipped: dict, send: str = "auto") -> None:
-    """A Ray worker's table of the files sent to it (:func:`nbp.workers_ray.ship`)."""
-    _shipment.clear()
-    _shipment.update({"entries": dict(shipped), "send": send, "paths": {}})
-
-
-def worker_path(path: str) -> str:
-    """Where a worker finds ``path`` (a scene, a checkpoint) the driver named: the path itself in a
-    local pool, or on a Ray worker whose machine holds the same bytes there; else the copy sent
-    through Ray's object store, unpacked once per machine."""
-    entries = _shipment.get("entries") or {}
-    if path not in entries:
-        return path
-    paths = _shipment["paths"]
-    if path not in paths:
-        from nbp.workers_ray import local_copy
-
-        paths[path] = local_copy(entries[path], _shipment["send"])
-    return paths[path]
-
-
 def init_worker_process(poll_seconds: float = 1.0) -> None:
     """Call first in a pool worker's initializer. Ctrl-C reaches the whole process group: the
     worker ignores it and the parent stops the pool (no half-written result, no traceback per
@@ -153,7 +128,7 @@ def ordered_map(fn, items, workers: int, initializer=None, initargs: tuple = (),
     was started again and its item retried :data:`nbp.workers_ray.RETRIES` times; ``describe(item)``
     names the item in that message). Leaving early (an error, Ctrl-C) stops the workers at once;
     their unfinished items are simply not yielded. ``files`` (Ray): paths the items name -> the files
-    each needs, sent once through the object store; a worker reads them at :func:`worker_path`."""
+    each needs, sent once through the object store; a worker reads them at :func:`nbp.workers_ray.worker_path`."""
     executor = executor or current_executor()
     if not executor.is_local:
         from nbp.workers_ray import ray_ordered_map

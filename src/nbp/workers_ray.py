@@ -4,7 +4,7 @@ results yielded in item order, so that the driver commits the same files as with
 
 Files the items refer to (a benchmark's scenes, a checkpoint) travel once through Ray's object store
 (:func:`ship`): a worker uses the driver's path where it holds the same bytes (one machine, a shared
-folder), else a copy unpacked once per machine under the temporary folder (:func:`nbp.workers.worker_path`).
+folder), else a copy unpacked once per machine under the temporary folder (:func:`worker_path`).
 
 Imported only by ``--executor ray``: ``ray`` is needed by nothing else.
 """
@@ -173,6 +173,29 @@ def local_copy(entry: dict, send: str) -> str:
     return str(folder / entry["name"])
 
 
+# -- files a worker reads: the driver's paths, or their copies sent to its machine --------------------
+_shipment: dict = {}
+
+
+def install_shipment(shipped: dict, send: str = "auto") -> None:
+    """A Ray worker's table of the files sent to it (:func:`ship`)."""
+    _shipment.clear()
+    _shipment.update({"entries": dict(shipped), "send": send, "paths": {}})
+
+
+def worker_path(path: str) -> str:
+    """Where a worker finds ``path`` (a scene, a checkpoint) the driver named: the path itself in a
+    local pool, or on a Ray worker whose machine holds the same bytes there; else the copy sent
+    through Ray's object store, unpacked once per machine."""
+    entries = _shipment.get("entries") or {}
+    if path not in entries:
+        return path
+    paths = _shipment["paths"]
+    if path not in paths:
+        paths[path] = local_copy(entries[path], _shipment["send"])
+    return paths[path]
+
+
 # -- the actors -----------------------------------------------------------------------------------
 class RayWorker:
     """One worker: set up once, then ``run`` items one after the other. A setup that fails is
@@ -204,8 +227,6 @@ class RayWorker:
         restartable actor's constructor arguments would not outlive a restart) is read once."""
         key = sorted((k, v["digest"]) for k, v in shipped.items())
         if self.shipped != key:
-            from nbp.workers import install_shipment
-
             install_shipment(shipped, self.send)
             self.shipped = key
         return self.fn(item)

@@ -75,7 +75,7 @@ def _env_for(scene_path: str):
     from nbp.scenes.scene import load_scene
     from nbp.sim.env import ExplorationEnv
 
-    from nbp.workers import worker_path
+    from nbp.workers_ray import worker_path
 
     cache = _worker_state.setdefault("envs", {})
     if scene_path not in cache:
@@ -102,7 +102,7 @@ def _policy_for(name: str):
     kept = _worker_state.setdefault("policies", {})
     if name in kept:
         return kept[name]
-    from nbp.workers import worker_path
+    from nbp.workers_ray import worker_path
 
     kwargs = dict(_worker_state["policy_kwargs"].get(name, {}))
     if kwargs.get("checkpoint") is not None:  # on a Ray worker, maybe the copy sent to its machine
