@@ -7,7 +7,7 @@ from nbp.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from nbp.policies.fbe import FrontierPolicy
 from nbp.lattice import Lattice, path_to, shortest_paths
 from nbp.policies.random_walk import RandomPolicy
-from nbp.policies.registry import make_policy
+from nbp.policies.registry import make_policy, policy_class
 from nbp.errors import NbpError
 from nbp.grid import GridFrame
 from nbp.sim.env import ExplorationEnv
@@ -157,8 +157,13 @@ def test_a_reusable_policy_replays_an_episode_after_another(name, small_scene, t
     benchmark's workers run it so)."""
     env = ExplorationEnv(small_scene, tiny_sim)
     starts = small_scene.start_poses(2, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)
-    fresh = run_episode(env, make_policy(name), starts[0], seed=3)
-    policy = make_policy(name)
+    kwargs = {}
+    if getattr(policy_class(name), "checkpoint_family", "nbp") != "nbp":  # macarons: none shipped, a tiny model
+        from nbp.model import NbpNet, preset
+
+        kwargs["model"] = NbpNet(preset("tiny")[0])
+    fresh = run_episode(env, make_policy(name, **kwargs), starts[0], seed=3)
+    policy = make_policy(name, **kwargs)
     run_episode(env, policy, starts[1], seed=4)
     again = run_episode(env, policy, starts[0], seed=3)
     assert again.trajectory == fresh.trajectory and again.coverage_curve == fresh.coverage_curve

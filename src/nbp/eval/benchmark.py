@@ -188,7 +188,7 @@ def policy_fingerprint(name: str, kwargs: dict) -> dict:
     if ckpt is None and getattr(policy_class(name), "needs_checkpoint", False):
         from nbp.model.checkpoint import shipped_checkpoint
 
-        ckpt = shipped_checkpoint(None)
+        ckpt = shipped_checkpoint(None, family=getattr(policy_class(name), "checkpoint_family", "nbp"))
     if ckpt is not None and Path(ckpt).is_file():
         st = Path(ckpt).stat()
         fp["checkpoint_sha256"] = _file_sha256(str(Path(ckpt).resolve()), st.st_mtime_ns, st.st_size)

@@ -51,26 +51,47 @@ def policy_kwargs(policies: list[str], options: list[str] = (), checkpoint: str 
     for name in policies:
         if name in learned:
             kwargs[name] = dict(parsed)
-            if checkpoint:
+            family = checkpoint_family(name)
+            if family != "nbp":  # its own family's shipped checkpoint where the run's is a shipped one or none
+                from nbp.model.checkpoint import family_checkpoint
+
+                kwargs[name]["checkpoint"] = family_checkpoint(family, checkpoint)
+            elif checkpoint:
                 kwargs[name]["checkpoint"] = checkpoint
     return kwargs
 
 
+def checkpoint_family(name: str) -> str:
+    """The family of shipped checkpoints (:data:`nbp.model.checkpoint.FAMILIES`) that the learned
+    policy ``name`` runs with: ``nbp`` but for a policy that declares another (``macarons``)."""
+    from nbp.policies.registry import policy_class
+
+    return getattr(policy_class(name), "checkpoint_family", "nbp")
+
+
 def level_checkpoint(checkpoint: str | None, policies: list[str], levels: set) -> str | None:
     """``checkpoint``, or with none given and learned policies on scenes of one level, that level's
-    shipped checkpoint (``nbp_cpu_<level>.pt``); the Simple one where the level has none (said in a
-    line, returning ``None``: the policies' own default)."""
-    from nbp.model.checkpoint import shipped_checkpoint
+    shipped checkpoint (``nbp_cpu_<level>.pt``; when no NBP policy is run, that of the learned
+    policies' family, e.g. ``macarons_cpu_<level>.pt``); the Simple one where the level has none
+    (said in a line, returning ``None``: the policies' own default); a one-line error when the
+    family ships none at all. :func:`policy_kwargs` gives a policy of another family its own."""
+    from nbp.model.checkpoint import missing_checkpoint, shipped_checkpoint
 
-    if checkpoint or not learned_policies(policies):
+    learned = learned_policies(policies)
+    if checkpoint or not learned:
         return checkpoint
+    families = {checkpoint_family(p) for p in learned}
+    family = "nbp" if "nbp" in families else min(families)
     level = next(iter(levels)) if len(levels) == 1 else None
-    path = shipped_checkpoint(level, fallback=False)
+    path = shipped_checkpoint(level, fallback=False, family=family)
     if path is not None:
         return str(path)
+    simple = shipped_checkpoint(None, family=family)
+    if family != "nbp" and not simple.is_file():
+        raise missing_checkpoint(family, level)
     if level is not None:
         print(f"note: no checkpoint is shipped for level {level}: the learned policies use the Simple one "
-              f"({shipped_checkpoint(None).name}); --checkpoint chooses another")
+              f"({simple.name}); --checkpoint chooses another")
     return None
 
 

@@ -25,18 +25,67 @@ from nbp.model.network import NbpNet
 FORMAT = "nbp-checkpoint"
 VERSION = 1
 
-#: The checkpoints shipped with the package: ``nbp_cpu_<level>.pt``, each with its config and log beside it.
+#: The checkpoints shipped with the package: ``<prefix>_<level>.pt`` of each family, each with its
+#: config and log beside it.
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
+#: Checkpoint family (a learned policy's ``checkpoint_family``) -> (file prefix of its shipped
+#: checkpoints, the model preset that trains one). The NBP policies take ``nbp``; ``macarons`` needs a
+#: model trained on its self-supervised labels (none is shipped yet).
+FAMILIES = {"nbp": ("nbp_cpu", "cpu"), "macarons": ("macarons_cpu", "macarons")}
 
 
-def shipped_checkpoint(level: str | None, fallback: bool = True) -> Path | None:
-    """The shipped checkpoint trained on ``level``'s maps (``simple``, ``normal``, ``hard``, ``insane``);
-    for a level without one (or ``None``: scenes of no known level), the Simple one when ``fallback``,
-    else ``None``."""
-    path = CHECKPOINTS / f"nbp_cpu_{level}.pt"
+def _family(family: str) -> tuple[str, str]:
+    if family not in FAMILIES:
+        raise NbpError(f"unknown checkpoint family {family!r} (choose from {', '.join(FAMILIES)})")
+    return FAMILIES[family]
+
+
+def shipped_checkpoint(level: str | None, fallback: bool = True, family: str = "nbp") -> Path | None:
+    """The shipped checkpoint of ``family`` trained on ``level``'s maps (``simple``, ``normal``,
+    ``hard``, ``insane``); for a level without one (or ``None``: scenes of no known level), the
+    Simple one's path when ``fallback`` (it may not exist: see :func:`missing_checkpoint`), else ``None``."""
+    prefix = _family(family)[0]
+    path = CHECKPOINTS / f"{prefix}_{level}.pt"
     if level and path.is_file():
         return path
-    return CHECKPOINTS / "nbp_cpu_simple.pt" if fallback else None
+    return CHECKPOINTS / f"{prefix}_simple.pt" if fallback else None
+
+
+def shipped_family(path: str | Path) -> tuple[str, str] | None:
+    """``(family, level)`` of a shipped checkpoint's file ``path``; ``None`` for any other file."""
+    p = Path(path)
+    if p.suffix != ".pt" or p.parent.resolve() != Path(CHECKPOINTS).resolve():
+        return None
+    for family, (prefix, _) in FAMILIES.items():
+        if p.stem.startswith(prefix + "_"):
+            return family, p.stem[len(prefix) + 1:]
+    return None
+
+
+def missing_checkpoint(family: str, level: str | None = None) -> NbpError:
+    """The one-line error of a policy whose family ships no checkpoint (for ``level``): how to train one."""
+    preset = _family(family)[1]
+    where = f" for level {level}" if level else ""
+    return NbpError(f"no {family} checkpoint is shipped{where}: train one with `nbp train --model-preset {preset} "
+                    f"--level {level or 'simple'} --out runs/{family}` and pass --checkpoint runs/{family}/final.pt")
+
+
+def family_checkpoint(family: str, checkpoint: str | Path | None) -> str:
+    """The checkpoint a learned policy of ``family`` runs with when a run gives ``checkpoint``
+    (``nbp evaluate``'s: ``--checkpoint``, or the level's shipped one of another family, or
+    ``None``): a file of the user's as it is; a shipped one, or none, stands for its level: the
+    shipped one of ``family`` for that level (the Simple one for a level without its own).
+    :func:`missing_checkpoint` when ``family`` ships none."""
+    shipped = shipped_family(checkpoint) if checkpoint else None
+    if checkpoint and shipped is None:
+        return str(checkpoint)
+    if shipped is not None and shipped[0] == family:
+        return str(checkpoint)
+    level = shipped[1] if shipped else None
+    path = shipped_checkpoint(level, family=family)
+    if not path.is_file():
+        raise missing_checkpoint(family, level)
+    return str(path)
 
 
 def default_device() -> torch.device:

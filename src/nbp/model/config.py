@@ -12,6 +12,9 @@ Presets:
   value labels from the oracle (every reachable window point and heading), one 32-sample pass an
   optimiser step at lr 5e-4; about 17 minutes an iteration on the Simple training maps
   (docs/nbp.md for the measured figures).
+- ``macarons``: the ``cpu`` preset with self-supervised value labels counted on the agent's own
+  reconstruction (``value_labels="self"``), the model of the ``macarons`` policy
+  (docs/baselines.md).
 """
 
 from __future__ import annotations
@@ -170,12 +173,22 @@ class TrainConfig:
     beta: float = 0.5  # Boltzmann temperature over the value map (label units)
     heading_random: float = 0.6  # share of path headings drawn uniformly instead of from the value map
     # Value labels: "paths" (the paper's: along each executed path, every sub-path's coverage gain at
-    # its end point and heading) or "oracle" (every reachable lattice point of the window and every
+    # its end point and heading), "oracle" (every reachable lattice point of the window and every
     # heading labelled with the true gain of walking there, nbp.oracle.value, from view sets rendered on
-    # the true mesh at every oracle_stride-th pixel). With "oracle" the collection starts on the
-    # lattice through the scene's first start, so that one scene's trajectories share its view sets.
+    # the true mesh at every oracle_stride-th pixel) or "self" (the macarons preset's: the pairs of
+    # "paths", each gain counted on the agent's own reconstruction, the voxels its frames opened, over
+    # self_label_voxels; no ground truth). With "oracle" the collection starts on the lattice through
+    # the scene's first start, so that one scene's trajectories share its view sets.
     value_labels: str = "paths"
     oracle_stride: int = 4
+    # value_labels="self": the new-voxel counts are divided by this fixed number (in place of N_GT, the
+    # same for every scene) before x value_scale, so a label is a coverage gain of a nominal scene.
+    # 400,000 voxels is about what the cpu preset's collection camera (228 x 128, every 5th pixel,
+    # 5 cm voxels) opens while covering a whole Simple map: ~130 new voxels per m^2 of surface covered
+    # (153 and 113 on the built-in small and demo rooms, 30 random steps) x ~3,200 m^2 of mesh surface
+    # (2,880-3,570 on the first 8 Simple train maps); so the labels have the magnitude of the "paths"
+    # ones and beta keeps its meaning. Larger maps give larger labels: the gain is absolute, as MACARONS's.
+    self_label_voxels: float = 400_000.0
     # Weight of the heading-contrast term of the value loss (nbp.model.loss; 0 = the paper's loss):
     # with "oracle" labels it makes the value map rank a point's headings, which the plain MSE
     # leaves at chance. It has no effect with "paths" labels (one heading per labelled cell).
@@ -221,8 +234,11 @@ class TrainConfig:
         if self.select_policy not in learned_policy_names():
             raise NbpError(f"train: select_policy must be one of {', '.join(learned_policy_names())}, "
                            f"got {self.select_policy!r}")
-        if self.value_labels not in ("paths", "oracle"):
-            raise NbpError(f"train: value_labels must be 'paths' or 'oracle', got {self.value_labels!r}")
+        if self.value_labels not in ("paths", "oracle", "self"):
+            raise NbpError(f"train: value_labels must be 'paths', 'oracle' or 'self', got {self.value_labels!r}")
+        if isinstance(self.self_label_voxels, bool) or not (self.self_label_voxels > 0
+                                                             and math.isfinite(self.self_label_voxels)):
+            raise NbpError(f"train: self_label_voxels must be positive and finite, got {self.self_label_voxels!r}")
         at_least = {"iterations": 1, "epochs": 1, "trajectories_first": 1, "trajectories": 1, "episode_steps": 1, "val_samples": 1,
                     "save_every": 1, "early_stop_patience": 1, "seed": 0, "easy_iterations": 0,
                     "easy_skip_steps": 0, "lr_patience": 0, "workers": 0, "threads": 0, "oracle_stride": 1}
@@ -292,6 +308,17 @@ def _cpu() -> tuple[ModelConfig, TrainConfig]:
                                        "coverage.gt_max_points=50000")))
 
 
+def _macarons() -> tuple[ModelConfig, TrainConfig]:
+    # The macarons policy's model (docs/baselines.md): the cpu preset's network, collection and
+    # optimiser, with the self-supervised value labels (no ground truth in them). One heading is
+    # labelled per cell, as with "paths", so no heading contrast; no observed penalty: a label
+    # already counts only what the agent had not reconstructed. The in-run selection explores with
+    # the macarons rule. Not trained yet: its recipe is the cpu one, unmeasured with these labels.
+    mcfg, tcfg = _cpu()
+    return (dataclasses.replace(mcfg, preset="macarons", observed_penalty=0.0),
+            dataclasses.replace(tcfg, value_labels="self", heading_contrast=0.0, select_policy="macarons"))
+
+
 def _tiny() -> tuple[ModelConfig, TrainConfig]:
     # For tests: seconds per iteration on two small scenes.
     return (ModelConfig(preset="tiny", input_size=32, extent=20.0, channels=(4, 8, 16), value_size=16,
@@ -302,11 +329,11 @@ def _tiny() -> tuple[ModelConfig, TrainConfig]:
                         weight_decay=0.0, autocast="off"))  # float32: the same figures on every CPU
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+PRESETS = {"paper": _paper, "cpu": _cpu, "macarons": _macarons, "tiny": _tiny}
 
 
 def preset(name: str) -> tuple[ModelConfig, TrainConfig]:
-    """``(ModelConfig, TrainConfig)`` of a named preset (``paper``, ``cpu``, ``tiny``)."""
+    """``(ModelConfig, TrainConfig)`` of a named preset (``paper``, ``cpu``, ``macarons``, ``tiny``)."""
     if name not in PRESETS:
         raise NbpError(f"unknown model preset {name!r} (choose from {', '.join(PRESETS)})")
     return PRESETS[name]()

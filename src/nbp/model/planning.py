@@ -7,7 +7,8 @@ with ``L * step < extent / 2``. Maps of the window (obstacle map ``(O, O)``, val
 
 - :func:`plan_greedy` (inference): goal = the reachable lattice point and heading of maximum value
   (minus an optional penalty map, skipping excluded points such as the ones already visited), each
-  point's heading the best one of the value map there.
+  point's heading the best one of the value map there; optionally only among the points within a
+  few moves (``max_moves``: MACARONS' neighbouring candidate poses).
 - :func:`calibrate_threshold`: the obstacle-probability threshold that best separates free from
   blocked cells on labelled samples (the validation samples of the replay memory).
 - :func:`plan_boltzmann` (training data collection): goal drawn with probability
@@ -124,16 +125,23 @@ def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int, np.nda
 
 def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
                 penalty: np.ndarray | None = None, exclude: np.ndarray | None = None,
-                rate_offset: float | None = None) -> Plan:
+                rate_offset: float | None = None, max_moves: int | None = None) -> Plan:
     """Inference: goal = reachable point and heading of maximum ``value`` ``(N_c, V, V)`` (minus
     ``penalty`` ``(V, V)`` if given); every point of the path gets its best heading.
 
     ``exclude``: ``(n_nodes,)`` bool, points not to take as a goal (e.g. already visited: the
     value map is relative to the current pose, so without it two neighbours can each rate the
-    other best and the agent shuttles between them); ignored when it excludes every reachable point.
+    other best and the agent shuttles between them); ignored when it excludes every candidate.
 
     ``rate_offset`` (moves): rank the goals of positive score by gain per move instead,
-    ``score / (moves to the goal + rate_offset)``; goals of score <= 0 only when no other is left."""
+    ``score / (moves to the goal + rate_offset)``; goals of score <= 0 only when no other is left.
+
+    ``max_moves`` (>= 1): the candidates are only the points within that many moves on ``graph``
+    (its edges are one move, ``lat.step`` metres, each), not in a straight line: a point behind a wall
+    is as far as the way round it. A point is reachable only through a neighbour, so with any point
+    reachable there is a candidate; with none the plan turns on the spot, as always."""
+    if max_moves is not None and max_moves < 1:
+        raise ValueError(f"max_moves must be >= 1, got {max_moves}")
     ok, pred, source, dist = _reachable(lat, graph)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)
@@ -143,8 +151,10 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
         h = int(np.argmax(vals[source]))
         return Plan(np.stack([lat.xz[source]] * 2), np.array([current_heading, h]), float(vals[source, h]), 0)
     cand = ok
-    if exclude is not None and (ok & ~exclude).any():
-        cand = ok & ~exclude
+    if max_moves is not None:
+        cand = ok & (dist <= (max_moves + 0.5) * lat.step)  # whole moves: half a move of slack for rounding
+    if exclude is not None and (cand & ~exclude).any():
+        cand = cand & ~exclude
     rank = score
     if rate_offset is not None and (score[cand] > 0).any():
         moves = np.where(ok, dist, np.inf) / lat.step

@@ -25,6 +25,7 @@ POLICIES = {
     "nbp-oracle-no-false-free": "nbp.policies.nbp:NBPOracleNoFalseFreePolicy",
     "nbp-oracle-no-missed-free": "nbp.policies.nbp:NBPOracleNoMissedFreePolicy",
     "nbp-oracle-value": "nbp.policies.nbp:NBPOracleValuePolicy",
+    "macarons": "nbp.policies.nbp:MacaronsPolicy",
 }
 
 
@@ -47,8 +48,10 @@ def policy_names() -> list[str]:
 
 
 def learned_policy_names() -> list[str]:
-    """The built-in policies that explore with an NBP checkpoint and nothing of the ground truth."""
-    return [n for n in POLICIES if n.startswith("nbp") and "oracle" not in n]
+    """The built-in policies that explore with an NBP checkpoint and nothing of the ground truth: those
+    composed of NBP's parts (:mod:`nbp.policies.nbp`, ``macarons`` among them) but its oracles. By name,
+    so that nothing is imported."""
+    return [n for n, where in POLICIES.items() if where.startswith("nbp.policies.nbp:") and "oracle" not in n]
 
 
 def load_policy_module(spec: str) -> list[str]:

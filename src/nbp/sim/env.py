@@ -79,9 +79,10 @@ class ExplorationEnv:
         self.pose = start
         self.trajectory = [start]
         self.step_count = 0
+        before = len(self.reconstruction)
         (frame,), (new_ids,) = self._observe_all([(start.position, start.yaw)])
         self.coverage_curve = [self.coverage.fraction]
-        return {"frames": [frame], "pose": start}, self._info(False, [new_ids])
+        return {"frames": [frame], "pose": start}, self._info(False, [new_ids], len(self.reconstruction) - before)
 
     def step(self, action) -> tuple[dict, float, bool, bool, dict]:
         """Apply ``(move, heading)`` (or a flat int ``move * n_headings + heading``): ``move`` indexes
@@ -94,8 +95,10 @@ class ExplorationEnv:
         ``max_steps``-th step, after which ``step`` raises until :meth:`reset`. ``info``:
         ``coverage`` (fraction covered so far), ``step`` (steps taken), ``blocked`` (the move was
         refused), ``allowed_moves`` ``(5,)`` bool (the moves the body can make from the new pose),
-        ``newly_covered`` ``(N,)`` int64 ids of the ground-truth points this step covered and
-        ``frame_newly_covered`` the same per frame (a list of arrays)."""
+        ``newly_covered`` ``(N,)`` int64 ids of the ground-truth points this step covered,
+        ``frame_newly_covered`` the same per frame (a list of arrays), and ``new_voxels`` (int) the
+        voxels of the agent's own reconstruction that the step's frames opened (no ground truth in
+        it: the self-supervised labels of :mod:`nbp.train.labels` count these)."""
         if self.pose is None:
             raise RuntimeError("call reset() before step()")
         if self.step_count >= self.config.max_steps:
@@ -104,7 +107,7 @@ class ExplorationEnv:
         step = self.config.agent.move_step
         blocked = not allowed_moves(self.scene.free, self.pose, step)[move]
         target = moved(self.pose, 0 if blocked else move, heading, step)
-        before = self.coverage.fraction
+        before, voxels = self.coverage.fraction, len(self.reconstruction)
         frames, new_ids = self._observe_all(interpolate(self.pose, target, self.config.agent.interp_frames))
         self.pose = target
         self.trajectory.append(target)
@@ -112,7 +115,8 @@ class ExplorationEnv:
         self.coverage_curve.append(self.coverage.fraction)
         reward = self.coverage.fraction - before
         truncated = self.step_count >= self.config.max_steps
-        return {"frames": frames, "pose": target}, reward, False, truncated, self._info(blocked, new_ids)
+        return ({"frames": frames, "pose": target}, reward, False, truncated,
+                self._info(blocked, new_ids, len(self.reconstruction) - voxels))
 
     # -- helpers ---------------------------------------------------------------------------
     def decode_action(self, action) -> tuple[int, int]:
@@ -169,7 +173,7 @@ class ExplorationEnv:
             frames.append(Frame(depth, m, points, faces))
         return frames, new_ids
 
-    def _info(self, blocked: bool, new_ids: list[np.ndarray]) -> dict:
+    def _info(self, blocked: bool, new_ids: list[np.ndarray], new_voxels: int) -> dict:
         return {
             "coverage": self.coverage.fraction,
             "step": self.step_count,
@@ -177,6 +181,7 @@ class ExplorationEnv:
             "allowed_moves": self.allowed_moves(),
             "newly_covered": np.concatenate(new_ids) if new_ids else np.zeros(0, np.int64),
             "frame_newly_covered": new_ids,
+            "new_voxels": int(new_voxels),
         }
 
 

@@ -31,7 +31,8 @@ def register(subparsers) -> None:
     from nbp.cli_options import add_set, add_sim_preset, add_starts, alias
 
     p.add_argument("--model-preset", dest="model_preset", default=None, metavar="NAME",
-                   help="model and training preset: cpu, paper, tiny [default: cpu]; `nbp config keys "
+                   help="model and training preset: cpu, paper, macarons (the macarons policy's model, "
+                   "self-supervised labels), tiny [default: cpu]; `nbp config keys "
                    "--model-preset NAME` shows its settings")
     alias(p, "--preset", "--model-preset", "model_preset")
     add_sim_preset(p, default=None, old=None)

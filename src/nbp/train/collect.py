@@ -4,8 +4,9 @@ in explore mode and every visited pose becomes a training sample.
 Explore mode (section 4.3, training phase): at each decision the goal is drawn by Boltzmann
 exploration over the predicted value map, the path to it is the shortest one on the ground-truth
 free space (scipy Dijkstra on the lattice), the headings along it are drawn from the value map.
-The path is followed to its end, then the next decision is taken. Labels: :mod:`nbp.train.labels`
-(the paper's) or the oracle's true value map (``TrainConfig.value_labels``).
+The path is followed to its end, then the next decision is taken. Labels (``TrainConfig.value_labels``):
+:mod:`nbp.train.labels` (the paper's, or the same pairs counted on the agent's own reconstruction:
+``"self"``) or the oracle's true value map.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
     voxels = SubVoxels(mcfg) if mcfg.density_sub > 0 else None
     encode = _encoder(env, mcfg, voxels)
     news = [info["newly_covered"]]
+    new_voxels = [info["new_voxels"]]  # value_labels="self": the agent's own reconstruction, no ground truth
     oracle = _OracleLabels(views, env, mcfg) if views is not None else None
     true_labels = [oracle.label(info["newly_covered"])] if oracle else None
     inputs = [encode(obs)]
@@ -75,6 +77,7 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
             obs, _, _, truncated, info = env.step((move, int(plan.headings[k])))
             t += 1
             news.append(info["newly_covered"])
+            new_voxels.append(info["new_voxels"])
             if oracle:
                 true_labels.append(oracle.label(info["newly_covered"]))
             inputs.append(encode(obs))
@@ -91,8 +94,12 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
         paths.append(path)
     if oracle:
         labels = true_labels
+    elif tcfg.value_labels == "self":
+        labels = path_labels(np.array(new_voxels, dtype=np.int64), paths, np.array(pos), np.array(head),
+                             tcfg.self_label_voxels, mcfg)
     else:
-        labels = path_labels(news, paths, np.array(pos), np.array(head), len(scene.gt_points), mcfg)
+        labels = path_labels(first_cover_counts(news), paths, np.array(pos), np.array(head), len(scene.gt_points),
+                             mcfg)
     stats = {"coverage": [float(c) for c in env.coverage_curve], "final_coverage": float(env.coverage.fraction),
              "steps": t, "decisions": decisions, "blocked": blocked, "seconds": time.perf_counter() - t0,
              "model_seconds": t_model, "label_seconds": oracle.seconds if oracle else 0.0}
@@ -101,17 +108,18 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
     return samples, stats
 
 
-def path_labels(news: list[np.ndarray], paths: list[list[int]], pos: np.ndarray, head: np.ndarray, n_gt: int,
+def path_labels(counts: np.ndarray, paths: list[list[int]], pos: np.ndarray, head: np.ndarray, norm: float,
                 mcfg: ModelConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """The paper's value labels of a trajectory (:mod:`nbp.train.labels`): per step, the gains of
-    the sub-paths of its executed path that start there. ``news``: per-step newly covered ids;
+    the sub-paths of its executed path that start there. ``counts`` ``(T + 1,)``: what each step
+    gained, divided by ``norm`` (:func:`nbp.train.labels.pair_gains`: first-covered ground-truth
+    points and N_GT, or the agent's new reconstruction voxels and ``TrainConfig.self_label_voxels``);
     ``paths``: the steps of each executed path; ``pos`` ``(T + 1, 2)``, ``head`` ``(T + 1,)``."""
-    counts = first_cover_counts(news)
     empty = (np.zeros(0, np.int32), np.zeros(0, np.float32))
     labels = [empty] * len(pos)
     for path in paths:  # a path's last pose is the next path's first: the later assignment wins
         p = np.array(path)
-        lab = value_labels(pos[p], head[p], pair_gains(counts, p, n_gt), mcfg.extent, mcfg.value_size,
+        lab = value_labels(pos[p], head[p], pair_gains(counts, p, norm), mcfg.extent, mcfg.value_size,
                            mcfg.value_scale)
         for i, tt in enumerate(path):
             labels[tt] = lab[i]

@@ -6,6 +6,12 @@ grows, so the gain from ``c_i`` to ``c_j`` is the number of ground-truth points 
 first time by the frames of steps ``t_i + 1 .. t_j``, divided by ``N_GT``: it comes from the
 per-step sets of newly covered ids (``info["newly_covered"]``), never from rendering again.
 
+Self-supervised value labels (``TrainConfig.value_labels = "self"``, the ``macarons`` policy's,
+docs/baselines.md): the same pairs, with the gain counted on the agent's own reconstruction
+instead of the ground truth: the voxels of the reconstruction opened by the frames of steps
+``t_i + 1 .. t_j`` (``info["new_voxels"]``), divided by a fixed normaliser
+(``TrainConfig.self_label_voxels``) in place of ``N_GT``. :func:`pair_gains` takes either count.
+
 Obstacle map: the scene's ground-truth free space at the agent's height (the mesh cut by the
 body's slab, dilated by the body radius: :class:`nbp.scenes.freespace.FreeSpace`), sampled at
 the cell centres of the window around the agent: 1 = the agent cannot stand there.
@@ -35,9 +41,14 @@ def first_cover_counts(newly_covered: list[np.ndarray]) -> np.ndarray:
     return np.bincount(step[first], minlength=len(ids)).astype(np.int64)
 
 
-def pair_gains(counts: np.ndarray, steps: np.ndarray, n_gt: int) -> np.ndarray:
+def pair_gains(counts: np.ndarray, steps: np.ndarray, n_gt: float) -> np.ndarray:
     """``(m + 1, m + 1)`` float64 ``G[i, j] = Delta Cov_{c_i -> c_j}`` for the path poses taken at
-    trajectory steps ``steps`` (increasing); zero on and below the diagonal."""
+    trajectory steps ``steps`` (increasing); zero on and below the diagonal.
+
+    ``counts`` ``(T + 1,)``: what each step gained (index 0 = the reset frame), counted once:
+    ground-truth points covered for the first time (:func:`first_cover_counts`; ``n_gt`` = the
+    number of ground-truth points), or the new voxels of the agent's own reconstruction (each voxel
+    is new once by construction; ``n_gt`` = the fixed normaliser ``TrainConfig.self_label_voxels``)."""
     cum = np.concatenate([[0], np.cumsum(counts)])  # cum[t + 1] = points covered up to step t
     s = np.asarray(steps, dtype=np.int64)
     g = (cum[s + 1][None, :] - cum[s + 1][:, None]) / float(n_gt)

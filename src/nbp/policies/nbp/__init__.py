@@ -8,26 +8,31 @@ once, and plans on the pose lattice of its window. The parts (:mod:`nbp.policies
   thresholded, merged with what the agent knows; or (oracles) the true free space, or the
   predicted map with one kind of its errors corrected;
 - **goal**: the reachable point and heading of highest value (minus the observed penalty, never a
-  point already stood on while another is reachable), or of highest value per move;
+  point already stood on while another is reachable), or of highest value per move, or of highest
+  value among the points a few moves away (``neighbour``, the ``macarons`` policy's);
 - **headings** along the path: the value map's best at each point, or uniform;
 - **fallback**: none, or FBE's nearest frontier of the whole map when the best goal is worth
   less than ``fallback_gain``;
 - **replan**: at the end of the path (a refused move halts it), or after every move.
 
 Every built-in NBP policy is one config of parts (:data:`POLICY_CONFIGS`); :func:`named_policy`
-makes its class. ``NBPPolicy(checkpoint, goal="rate", ...)`` swaps parts of any of them.
+makes its class. ``NBPPolicy(checkpoint, goal="rate", ...)`` swaps parts of any of them. A policy's
+``checkpoint_family`` names the shipped checkpoints it runs with by default
+(:data:`nbp.model.checkpoint.FAMILIES`) and ``value_labels`` the labels they should be trained
+on (``None``: any).
 """
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from nbp.errors import NbpError
+from nbp.errors import NbpError, NbpWarning
 from nbp.mapping.projection import encode_state
-from nbp.model.checkpoint import load_checkpoint, shipped_checkpoint
+from nbp.model.checkpoint import load_checkpoint, missing_checkpoint, shipped_checkpoint
 from nbp.model.planning import node_values, observed_penalty_map, plan_greedy, window_frame, window_lattice
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.policies.nbp.config import POLICY_CONFIGS, NBPConfig
@@ -40,7 +45,10 @@ class NBPPolicy(Policy):
     """``checkpoint``: path of a model checkpoint (default: the shipped Simple one); ``preset``:
     refuse a checkpoint of another preset; ``device``: torch device (default CUDA when present);
     ``model``: a model object instead of a checkpoint; ``config``: an :class:`NBPConfig`; further
-    keywords set single fields of it (``goal="rate"``, ``fallback_gain=0.2``).
+    keywords set single fields of it (``goal="rate"``, ``fallback_gain=0.2``). A checkpoint whose
+    training config (``meta["config"]``) names other value labels than the policy's ``value_labels``
+    is used with a warning (the decision rule can be run on any model; what it learned is another
+    thing); one that records none (e.g. a hand-made one) is used as it is.
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
@@ -51,6 +59,8 @@ class NBPPolicy(Policy):
     needs_checkpoint = True
     reusable = True  # reset() makes all that an episode changes; the model is loaded once
     config = POLICY_CONFIGS["nbp"]
+    checkpoint_family = "nbp"  # the shipped checkpoints taken without one given (nbp.model.checkpoint.FAMILIES)
+    value_labels: str | None = None  # the TrainConfig.value_labels its checkpoint should have (None: any)
 
     def __init__(self, checkpoint: str | Path | None = None, preset: str | None = None, device: str | None = None,
                  model=None, config: NBPConfig | None = None, **parts):
@@ -61,11 +71,15 @@ class NBPPolicy(Policy):
                            "policies with those parts are named nbp-oracle-...")
         meta: dict = {}
         if model is None:
-            path = Path(checkpoint) if checkpoint else shipped_checkpoint(None)  # the Simple one
+            family = type(self).checkpoint_family
+            path = Path(checkpoint) if checkpoint else shipped_checkpoint(None, family=family)  # the Simple one
             if checkpoint is None and not path.exists():
+                if family != "nbp":
+                    raise missing_checkpoint(family)
                 raise NbpError(f"no checkpoint given and no shipped checkpoint at {path}: pass --checkpoint")
             model, payload = load_checkpoint(path, preset=preset, device=device)
             meta = payload.get("meta") or {}
+            self._check_labels(path, meta)
         self.model = model.eval()
         self.cfg = model.cfg
         self.device = next(model.parameters()).device
@@ -81,6 +95,15 @@ class NBPPolicy(Policy):
         self.fallback_below = n.fallback_gain * self.cfg.value_scale if n.fallback == "frontier" else None
         self.timings: dict[str, float] = {"decisions": 0}
         self.stats: dict[str, int] = {}
+
+    def _check_labels(self, path: Path, meta: dict) -> None:
+        """Warn when the checkpoint says it was trained on other value labels than the policy's."""
+        want = type(self).value_labels
+        trained = meta.get("config", {}).get("value_labels") if isinstance(meta.get("config"), dict) else None
+        if want is not None and trained is not None and trained != want:
+            warnings.warn(f"policy {self.name!r} expects a model of value_labels={want!r}; {path} was trained on "
+                          f"{trained!r} labels, so this runs {self.name}'s decision rule on another model",
+                          NbpWarning, stacklevel=3)
 
     # -- episode ------------------------------------------------------------------------------
     def check_config(self, config) -> None:
@@ -217,7 +240,8 @@ class NBPPolicy(Policy):
             penalty = observed_penalty_map(known.observed_points(), here, self.cfg.extent, self.cfg.value_size,
                                            self.penalty)
         plan = plan_greedy(lat, graph, value, self.cfg.extent, pose.heading, penalty, exclude,
-                           rate_offset=n.rate_offset if n.goal == "rate" else None)
+                           rate_offset=n.rate_offset if n.goal == "rate" else None,
+                           max_moves=n.neighbour_moves if n.goal == "neighbour" else None)
         if n.headings == "uniform":  # the path's headings, not the goal's
             for i in range(1, len(plan.headings) - 1):
                 if self.rng.random() < 1.0:  # kept: the episodes' random stream is that of a share of 1
@@ -263,13 +287,14 @@ class _TrueValues:
         return value.reshape(cfg.n_headings, cfg.value_size, cfg.value_size)
 
 
-def named_policy(name: str, doc: str) -> type:
+def named_policy(name: str, doc: str, **attrs) -> type:
     """The class of the built-in NBP policy ``name``: :class:`NBPPolicy` with the parts of
-    :data:`POLICY_CONFIGS` ``[name]`` (its ``oracle`` flag follows from them)."""
+    :data:`POLICY_CONFIGS` ``[name]`` (its ``oracle`` flag follows from them); ``attrs`` set other
+    class attributes (``checkpoint_family``, ``value_labels``)."""
     config = POLICY_CONFIGS[name]
-    cls_name = "NBP" + "".join(w.capitalize() for w in name.split("-")[1:]) + "Policy"
+    cls_name = "".join("NBP" if w == "nbp" else w.capitalize() for w in name.split("-")) + "Policy"
     return type(cls_name, (NBPPolicy,), {"name": name, "config": config, "oracle": config.oracle,
-                                         "__doc__": doc, "__module__": __name__, "__qualname__": cls_name})
+                                         "__doc__": doc, "__module__": __name__, "__qualname__": cls_name, **attrs})
 
 
 NBPRatePolicy = named_policy("nbp-rate", "NBP ranking goals by predicted gain per move (goal=rate; our addition).")
@@ -284,6 +309,10 @@ NBPOracleNoMissedFreePolicy = named_policy("nbp-oracle-no-missed-free", "NBP's m
                                            "blocked: what its missed free cells cost (a diagnostic oracle).")
 NBPOracleValuePolicy = named_policy("nbp-oracle-value", "NBP with the scene's true value map in place of the "
                                     "model's, its own traversability: what the value head costs (an oracle).")
+MacaronsPolicy = named_policy(
+    "macarons", "In the spirit of MACARONS (Guedon et al. 2023): the neighbouring pose of highest predicted gain "
+    "(goal=neighbour), a model of self-supervised labels (value_labels=self; docs/baselines.md).",
+    checkpoint_family="macarons", value_labels="self")
 
-__all__ = ["NBPConfig", "NBPPolicy", "POLICY_CONFIGS", "named_policy", "true_free_window", "window_frame",
+__all__ = ["MacaronsPolicy", "NBPConfig", "NBPPolicy", "POLICY_CONFIGS", "named_policy", "true_free_window", "window_frame",
            "node_values"]

@@ -24,7 +24,8 @@ TRAVERSABILITY = {"predicted": "the predicted obstacle map thresholded, merged w
                   "no-missed-free": "the predicted map plus the truly free cells it calls blocked (a diagnostic oracle)"}
 #: goal: which reachable point and heading the path goes to.
 GOALS = {"max": "the highest value (the paper)",
-         "rate": "the highest value per move, value / (moves + rate_offset) (our addition)"}
+         "rate": "the highest value per move, value / (moves + rate_offset) (our addition)",
+         "neighbour": "the highest value among the points within neighbour_moves moves (MACARONS' greedy rule)"}
 #: headings: where the camera looks at the points along the path (the goal keeps its own).
 HEADINGS = {"value": "each point's best heading of the value map (the paper)",
             "uniform": "drawn uniformly, seeded by the episode (our addition)"}
@@ -40,7 +41,8 @@ REPLANS = {"path": "when the path is walked or a move is refused (the paper's or
 class NBPConfig:
     """One choice per part (see the tables above) and the settings they take.
 
-    ``rate_offset`` (moves) of ``goal="rate"``; ``fallback_gain`` (coverage gain, a fraction; in
+    ``rate_offset`` (moves) of ``goal="rate"``; ``neighbour_moves`` (moves on the planning graph,
+    >= 1) of ``goal="neighbour"``; ``fallback_gain`` (coverage gain, a fraction; in
     label units it is x the model's ``value_scale``) of ``fallback="frontier"``;
     ``observed_penalty`` (label units) and ``obstacle_threshold`` (probability): ``None`` = the
     checkpoint's (its config's penalty; its calibrated ``meta["obstacle_threshold"]``, else its
@@ -55,6 +57,7 @@ class NBPConfig:
     traversability: str = "predicted"
     goal: str = "max"
     rate_offset: float = 3.0
+    neighbour_moves: int = 1
     headings: str = "value"
     fallback: str = "none"
     fallback_gain: float = 0.10
@@ -74,6 +77,9 @@ class NBPConfig:
                 raise NbpError(f"NBP {part} must be one of {', '.join(choices)}, got {getattr(self, part)!r}")
         if not self.rate_offset >= 0:
             raise NbpError(f"rate_offset must be >= 0, got {self.rate_offset}")
+        moves = self.neighbour_moves
+        if isinstance(moves, bool) or not isinstance(moves, int) or moves < 1:
+            raise NbpError(f"neighbour_moves must be an integer >= 1, got {self.neighbour_moves!r}")
         if self.obstacle_threshold is not None and not 0.0 <= self.obstacle_threshold <= 1.0:
             raise NbpError(f"obstacle_threshold is a probability in [0, 1], got {self.obstacle_threshold}")
         if self.max_frame_points < 1 or self.truth_stride < 1:
@@ -86,6 +92,8 @@ class NBPConfig:
 
 
 #: The built-in NBP policies. Only ``nbp`` is the paper's; the others swap one or two parts.
+#: ``macarons`` (docs/baselines.md) is MACARONS' greedy rule over the neighbouring poses, with a
+#: model of its own self-supervised labels (its checkpoint family).
 POLICY_CONFIGS = {
     "nbp": NBPConfig(),
     "nbp-rate": NBPConfig(goal="rate"),
@@ -95,4 +103,5 @@ POLICY_CONFIGS = {
     "nbp-oracle-no-false-free": NBPConfig(traversability="no-false-free"),
     "nbp-oracle-no-missed-free": NBPConfig(traversability="no-missed-free"),
     "nbp-oracle-value": NBPConfig(value="truth"),
+    "macarons": NBPConfig(goal="neighbour"),
 }
