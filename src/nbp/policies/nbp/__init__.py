@@ -102,7 +102,7 @@ class NBPPolicy(Policy):
         trained = meta.get("config", {}).get("value_labels") if isinstance(meta.get("config"), dict) else None
         if want is not None and trained is not None and trained != want:
             warnings.warn(f"policy {self.name!r} expects a model of value_labels={want!r}; {path} was trained on "
-                          f"{trained!r} labels, so this runs {self.name}'s decision rule on another model",
+                          f"{trained!r} labels, so this runs the {self.name} decision rule on another model",
                           NbpWarning, stacklevel=3)
 
     # -- episode ------------------------------------------------------------------------------
