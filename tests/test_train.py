@@ -313,13 +313,16 @@ def test_checkpoints_chosen_by_exploration_on_selection_scenes(tmp_path, tiny_sc
               progress=False)
     run = tmp_path / "run"
     state = train(train_on, run, mcfg, replace(tcfg, select_scenes=tuple(select_on), select_trajectories=2,
-                                               select_policy="nbp-rate"), sim, device="cpu", progress=False)
+                                               select_policy="nbp-rate", select_steps=5), sim, device="cpu",
+                  progress=False)
     log = np.genfromtxt(run / "log.csv", delimiter=",", names=True)
     assert np.all((log["select_coverage"] > 0) & (log["select_coverage"] <= 1))
     assert np.all((log["select_auc"] > 0) & (log["select_auc"] <= log["select_coverage"]))
     best = state["best_select"]
     assert best["iteration"] == int(log["iteration"][np.argmax(log["select_coverage"])]) and best["episodes"] == 2
-    assert len(list((run / "select" / "it001" / "episodes").glob("*/nbp-rate__*.json"))) == 2  # the policy asked for
+    episodes = list((run / "select" / "it001" / "episodes").glob("*/nbp-rate__*.json"))
+    assert len(episodes) == 2  # the policy asked for
+    assert all(json.loads(p.read_text())["steps"] == 5 for p in episodes)  # select_steps, not episode_steps
     assert (run / "final.pt").read_bytes() == (run / "best_explore.pt").read_bytes()
     meta = read_checkpoint(run / "final.pt")["meta"]
     assert meta["iteration"] == best["iteration"] and meta["select"]["coverage"] == pytest.approx(best["coverage"])
@@ -333,6 +336,7 @@ def test_train_refuses_bad_settings_and_broken_run_folders_in_one_line(tmp_path,
     for extra, message in ((["--set", "train.lr=abc"], "must be a number"),
                            (["--set", "train.seed=-1"], "seed must be an integer >= 0"),
                            (["--set", "train.save_every=0"], "save_every must be an integer >= 1"),
+                           (["--set", "train.select_steps=0"], "select_steps must be an integer >= 1"),
                            (["--set", "train.replay_ratio=-1"], "replay_ratio"),
                            (["--set", "train.sim_overrides=camera.width=abc"], "must be a list"),
                            (["--set", "model.channels=3"], "must be a list"),

@@ -213,6 +213,9 @@ class TrainConfig:
     select_scenes: tuple[str, ...] = ()
     select_policy: str = "nbp"  # the learned policy that explores them (nbp.policies.registry)
     select_trajectories: int = 1
+    # Step budget of the selection episodes; None = episode_steps (a run that collects shorter
+    # episodes than the level's budget, e.g. 200 of Hard's 400, then chooses on 200-step episodes).
+    select_steps: int | None = None
     select_seed: int = 0
     seed: int = 0
 
@@ -249,6 +252,9 @@ class TrainConfig:
         if self.max_train_samples is not None and not (isinstance(self.max_train_samples, int)
                                                        and self.max_train_samples >= 1):
             raise NbpError(f"train: max_train_samples must be an integer >= 1 or null, got {self.max_train_samples!r}")
+        if self.select_steps is not None and (isinstance(self.select_steps, bool) or not isinstance(self.select_steps, int)
+                                              or self.select_steps < 1):
+            raise NbpError(f"train: select_steps must be an integer >= 1 or null, got {self.select_steps!r}")
         if self.loss_weight_lr is not None and not (self.loss_weight_lr > 0 and math.isfinite(self.loss_weight_lr)):
             raise NbpError(f"train: loss_weight_lr must be positive or null, got {self.loss_weight_lr}")
         if not (self.lr > 0 and self.min_lr >= 0 and self.weight_decay >= 0 and self.replay_ratio >= 0

@@ -144,7 +144,7 @@ def open_run(out: str | Path, scenes: list[str], mcfg: ModelConfig, tcfg: TrainC
     before anything is written."""
     out = Path(out)
     # Selection episodes run like the benchmark's: the simulator as given, without the collection overrides.
-    select_sim = sim.replace(max_steps=tcfg.episode_steps)
+    select_sim = sim.replace(max_steps=tcfg.select_steps or tcfg.episode_steps)
     sim = parse_overrides(sim, list(tcfg.sim_overrides)).replace(max_steps=tcfg.episode_steps)
     # absolute: a run resumed from another working directory finds its scenes and checkpoints
     scenes = [str(Path(s).resolve()) for s in scenes]
