@@ -106,3 +106,31 @@ def test_shipped_simple_checkpoint_beats_random_on_a_fixed_scene():
                 for k, start in enumerate(scene.start_poses(2, 0))]
         cov[name] = float(np.mean(runs))
     assert cov["nbp-rate-random-headings"] > cov["random"] + 0.1
+
+
+def _fake_level(out, level, final):
+    summary = {"step_budget": 4, "paired": [], "policies": [
+        {"policy": "fbe", "episodes": 1, "scenes": 1, "final_coverage_mean": final, "final_coverage_std": None,
+         "auc_mean": final / 2, "auc_std": None}]}
+    (out / f"{level}-test").mkdir(parents=True)
+    (out / f"{level}-test" / "summary.json").write_text(json.dumps(summary))
+
+
+def test_docs_keep_the_levels_the_folder_lacks(tmp_path):
+    """A results page grows one level at a time: a level the folder has no results of keeps its
+    section of the page (marked as kept), a level the folder has is written from it."""
+    first, second, doc = tmp_path / "a", tmp_path / "b", tmp_path / "docs" / "results.md"
+    _fake_level(first, "simple", 0.61)
+    _fake_level(first, "hard", 0.31)
+    write_docs(first, doc, ("simple", "hard"))
+    _fake_level(second, "normal", 0.52)
+    _fake_level(second, "hard", 0.33)
+    for _ in range(2):  # written twice: the kept note is not repeated
+        text = write_docs(second, doc, ("normal", "hard"), "Preamble.").read_text()
+        heads = [line for line in text.splitlines() if line.startswith("## ")]
+        assert [h.split(",")[0] for h in heads] == ["## simple", "## normal", "## hard"], heads
+        simple, normal, hard = text.split("\n## ")[1:]
+        assert "0.610" in simple and text.count("Kept from the earlier version") == 1 and "Kept" in simple
+        assert "0.520" in normal and "Kept" not in normal
+        assert "0.330" in hard and "0.310" not in hard and "Kept" not in hard
+        assert text.startswith("# Results\n\nPreamble.") and text.count("Ours: mean") == 1
