@@ -39,8 +39,11 @@ def test_gymnasium_wrapper(small_scene, tiny_sim):
     obs, info = env.reset(seed=0)
     assert obs["depth"].shape == (tiny_sim.camera.height, tiny_sim.camera.width)
     assert info["scene"] == "small" and info["scene_index"] == 0
+    assert info["new_voxels"] > 0  # the first frame opens voxels of the agent's own reconstruction
     obs, r, term, trunc, info = env.step(env.action_space.sample())
     assert 0 <= info["coverage"] <= 1
+    wait = env.inner.pose.heading  # stay facing the same way: the same view again opens nothing
+    assert env.step(wait)[4]["new_voxels"] == 0
     # Gymnasium's convention: the seed draws the start; the benchmark's starts are an option
     starts = {(i["start"].x, i["start"].z) for i in (env.reset(seed=s)[1] for s in range(4))}
     assert len(starts) > 1

@@ -37,7 +37,9 @@ scenes): ``{"depth", "pose", "allowed_moves"}``.
 Reward: the coverage gained by the step, counting all of its ``1 + agent.interp_frames`` frames (the way there
 too). ``terminated`` is always False; ``truncated`` comes at ``config.max_steps``. Info (reset and step):
 ``coverage`` (fraction covered so far), ``step``, ``blocked``, ``scene`` (its name), ``scene_index``, ``start``
-(the episode's start, an :class:`nbp.pose.Pose` in the world).
+(the episode's start, an :class:`nbp.pose.Pose` in the world), ``new_voxels`` (int: the voxels of the agent's
+own reconstruction, one per ``coverage.recon_voxel``, that the step's frames opened; a gain measured without the
+ground truth, the one that ``macarons``' labels count).
 
 Start poses: ``reset(seed=s)`` starts at a pose drawn on the scene's reachable free space by the env's random
 generator. ``options={"start_index": k}`` starts at the k-th of the scene's benchmark start poses (its recorded
@@ -283,7 +285,8 @@ class GymExplorationEnv(gym.Env):
 
     def _info(self, info: dict) -> dict:
         return {"coverage": info["coverage"], "step": info["step"], "blocked": info["blocked"],
-                "scene": self.scene_names[self.scene_index], "scene_index": self.scene_index, "start": self._start}
+                "scene": self.scene_names[self.scene_index], "scene_index": self.scene_index, "start": self._start,
+                "new_voxels": info["new_voxels"]}
 
     def render(self):
         """The last depth image as ``(H, W, 3)`` uint8 (``render_mode="rgb_array"``), or ``None``
