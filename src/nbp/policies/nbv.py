@@ -169,14 +169,17 @@ def _integrate(state, corner, voxel, camera, ends, stride, hits):
 
 
 @numba.njit(cache=True)
-def _view_gains(state, marks, mark, corner, voxel, positions, directions, t_end, gains):
+def _view_gains(state, marks, mark, corner, voxel, positions, directions, t_end, weights, weighted, gains):
     """``gains[v, h]`` = distinct unknown voxels crossed by the rays ``directions[h]`` (R, 3) world
     (z-depth 1 per unit of ``t``) from ``positions[v]`` (3,) world, before their first occupied
-    voxel and for ``t < t_end``. ``marks`` (same shape as ``state``) int32 remembers which view
-    counted a voxel last (``mark`` onwards): no clearing between views. Returns the next mark."""
+    voxel and for ``t < t_end``; with ``weighted``, the sum of those voxels' ``weights`` (same
+    shape as ``state``) instead of their number. ``marks`` (same shape as ``state``) int32
+    remembers which view counted a voxel last (``mark`` onwards): no clearing between views.
+    Returns the next mark."""
     ny, nz, nx = state.shape
     flat = state.ravel()
     seen = marks.ravel()
+    w = weights.ravel()
     out = np.empty(nx + ny + nz + 3, dtype=np.int64)
     p = np.empty(3)
     d = np.empty(3)
@@ -185,7 +188,7 @@ def _view_gains(state, marks, mark, corner, voxel, positions, directions, t_end,
             p[a] = (positions[v, a] - corner[a]) / voxel
         for h in range(directions.shape[0]):
             mark += 1
-            g = 0
+            g = 0.0
             for r in range(directions.shape[1]):
                 for a in range(3):
                     d[a] = directions[h, r, a] / voxel
@@ -194,7 +197,7 @@ def _view_gains(state, marks, mark, corner, voxel, positions, directions, t_end,
                     j = out[i]
                     if flat[j] == 0 and seen[j] != mark:
                         seen[j] = mark
-                        g += 1
+                        g += w[j] if weighted else 1.0
             gains[v, h] = g
     return mark
 
@@ -237,20 +240,27 @@ class VoxelMap:
                 _integrate(self.state, self.corner, self.voxel, c, np.ascontiguousarray(pts, dtype=np.float64),
                            int(s), hits)
 
-    def gains(self, positions: np.ndarray, directions: np.ndarray, t_end: float) -> np.ndarray:
+    def gains(self, positions: np.ndarray, directions: np.ndarray, t_end: float,
+              weights: np.ndarray | None = None) -> np.ndarray:
         """``(V, H)`` int64: the information gain of a view at each of ``positions`` ``(V, 3)``
         world with each ray bundle ``directions`` ``(H, R, 3)`` world (z-depth 1 per unit:
         camera rays of :func:`nbp.render.camera.pixel_rays` turned into the world): distinct
-        unknown voxels the rays cross before their first occupied voxel, up to z-depth ``t_end``."""
+        unknown voxels the rays cross before their first occupied voxel, up to z-depth ``t_end``.
+        ``weights`` (float32, the shape of ``state``): ``(V, H)`` float64, the sum of those voxels'
+        weights instead of their number (the ``scone`` policy's: each voxel's predicted surface probability)."""
         positions = np.ascontiguousarray(np.atleast_2d(positions), dtype=np.float64)
         directions = np.ascontiguousarray(directions, dtype=np.float64)
-        out = np.zeros((len(positions), len(directions)), dtype=np.int64)
+        out = np.zeros((len(positions), len(directions)), dtype=np.float64)
+        weighted = weights is not None
+        if weighted and weights.shape != self.state.shape:
+            raise ValueError(f"weights of shape {weights.shape}, the map's is {self.state.shape}")
+        w = np.ascontiguousarray(weights, dtype=np.float32) if weighted else np.zeros((1, 1, 1), np.float32)
         if self._mark > np.iinfo(np.int32).max - len(out.ravel()) - 1:  # the marks would wrap: start afresh
             self._marks[:] = 0
             self._mark = 0
         self._mark = _view_gains(self.state, self._marks, self._mark, self.corner, self.voxel, positions,
-                                 directions, float(t_end), out)
-        return out
+                                 directions, float(t_end), w, weighted, out)
+        return out if weighted else out.astype(np.int64)  # counts: exact in float64
 
 
 class NBVPolicy(Policy):
@@ -314,7 +324,7 @@ class NBVPolicy(Policy):
         nodes, moves, pred = self._candidates(here)
         positions = np.column_stack([self.lattice.xz[nodes, 0], np.full(len(nodes), pose.y),
                                      self.lattice.xz[nodes, 1]])
-        gains = self.map.gains(positions, self.directions, self.gain_range)
+        gains = self.view_gains(positions, pose)
         self.last_gains = dict(zip(nodes.tolist(), gains))
         steps = np.maximum(moves, 1)[:, None]  # turning on the spot takes a step too
         if self.cfg.score == "discounted":
@@ -327,7 +337,7 @@ class NBVPolicy(Policy):
             return self._fall_back(pose)
         self.fallback = False
         self.fbe.idle_turns = 0
-        self.stats["best_gain_sum"] += int(gains[best])
+        self.stats["best_gain_sum"] += gains[best].item()  # an int for counts, a float for weighted gains
         if goal == here:
             self.path = []
             self.stats["turns_in_place"] += 1
@@ -340,6 +350,12 @@ class NBVPolicy(Policy):
         self.path = path[1:]
         self.fbe.moved_to(self.lattice.xz[nxt])
         return move_between(self.lattice.xz[here], self.lattice.xz[nxt], self.step), heading
+
+    def view_gains(self, positions: np.ndarray, pose) -> np.ndarray:
+        """``(C, n_headings)``: the gain of every candidate view (``positions`` ``(C, 3)`` world, each
+        heading): the unknown voxels their rays cross (:meth:`VoxelMap.gains`). A subclass weighs
+        them (``scone``)."""
+        return self.map.gains(positions, self.directions, self.gain_range)
 
     def _fall_back(self, pose) -> tuple[int, int]:
         """FBE's nearest frontier (or its turn on the spot / stay when it has none)."""
