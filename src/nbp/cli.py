@@ -189,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--sim-preset", default=None, metavar="NAME", help="show this simulator preset's values "
                    "(aimdoom, mp3d, tiny) [default: aimdoom]")
     k.add_argument("--model-preset", default=None, metavar="NAME", help="show this model preset's model and "
-                   "training values (cpu, paper, macarons, tiny) [default: cpu]")
+                   "training values (cpu, paper, macarons, scone, tiny) [default: cpu]")
     k.add_argument("--scope", action="append", choices=list(SCOPES), default=None,
                    help="only this scope's keys; repeatable [default: all]")
     k.set_defaults(handler=cmd_config_keys, on_interrupt="stopped")

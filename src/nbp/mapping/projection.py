@@ -87,6 +87,29 @@ def slice_range(camera_y: float, camera_height: float, cfg) -> tuple[float, floa
     return floor + cfg.slice_lo, floor + cfg.slice_hi
 
 
+def surface_slice(y: np.ndarray, camera_y: float, camera_height: float, cfg) -> np.ndarray:
+    """``(...)`` int64: the height slice of a surface-occupancy field (``cfg.surface_slices`` equal
+    slices of :func:`slice_range`, the encoder's height span) holding the world heights ``y``; -1
+    outside the span."""
+    n = int(cfg.surface_slices)
+    lo, hi = slice_range(camera_y, camera_height, cfg)
+    k = np.floor((np.asarray(y, dtype=np.float64) - lo) * (n / (hi - lo))).astype(np.int64)
+    return np.where((k >= 0) & (k < n), k, -1)
+
+
+def surface_cells(points: np.ndarray, center_xz: np.ndarray, camera_y: float, camera_height: float,
+                  cfg) -> np.ndarray:
+    """``(N,)`` int64 flat index ``slice * V^2 + iz * V + ix`` (V = ``cfg.value_size``) of the
+    surface-field cell of each world point ``(N, 3)`` in the window centred on ``center_xz``
+    (:func:`window_index`, :func:`surface_slice`); -1 for a point outside the window or the span."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    size = int(cfg.value_size)
+    idx = window_index(pts[:, [0, 2]], center_xz, cfg.extent, size)
+    k = surface_slice(pts[:, 1], camera_y, camera_height, cfg)
+    ok = (k >= 0) & (idx >= 0).all(axis=1) & (idx < size).all(axis=1)
+    return np.where(ok, (k * size + idx[:, 0]) * size + idx[:, 1], -1)
+
+
 def encode_state(points: np.ndarray, trajectory_xz: np.ndarray, camera_y: float, camera_height: float,
                  cfg, raw: bool = False) -> np.ndarray:
     """:func:`encode_inputs` for an agent whose positions so far are ``trajectory_xz`` ``(T, 2)``

@@ -30,8 +30,9 @@ VERSION = 1
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 #: Checkpoint family (a learned policy's ``checkpoint_family``) -> (file prefix of its shipped
 #: checkpoints, the model preset that trains one). The NBP policies take ``nbp``; ``macarons`` needs a
-#: model trained on its self-supervised labels (none is shipped yet).
-FAMILIES = {"nbp": ("nbp_cpu", "cpu"), "macarons": ("macarons_cpu", "macarons")}
+#: model trained on its self-supervised labels, ``scone`` one with a surface-occupancy head (none of
+#: either is shipped yet).
+FAMILIES = {"nbp": ("nbp_cpu", "cpu"), "macarons": ("macarons_cpu", "macarons"), "scone": ("scone_cpu", "scone")}
 
 
 def _family(family: str) -> tuple[str, str]:

@@ -15,6 +15,10 @@ Presets:
 - ``macarons``: the ``cpu`` preset with self-supervised value labels counted on the agent's own
   reconstruction (``value_labels="self"``), the model of the ``macarons`` policy
   (docs/baselines.md).
+- ``scone``: the ``cpu`` network whose value head predicts a surface-occupancy field instead
+  (``surface_slices`` height slices over a 64 x 64 window map), supervised by the scene's
+  ground-truth surface points (``value_labels="surface"``), the model of the ``scone`` policy
+  (docs/baselines.md).
 """
 
 from __future__ import annotations
@@ -62,6 +66,11 @@ class ModelConfig:
     # so never-observed cells come first; chosen on the validation maps (docs/nbp.md) for models of the
     # paper's labels. Oracle labels already count what is covered: the cpu preset sets 0.
     observed_penalty: float = 10.0
+    # 0: the value head is the coverage-gain map (one channel per heading). > 0: it is a surface-occupancy
+    # field instead (the scone preset's, docs/baselines.md): this many equal height slices of
+    # [floor + slice_lo, floor + slice_hi), each cell the probability x value_scale that the scene's surface
+    # passes through that cell and slice (nbp.mapping.projection.surface_slice).
+    surface_slices: int = 0
 
     def __post_init__(self):
         if self.input_size <= 0 or self.extent <= 0:
@@ -80,6 +89,8 @@ class ModelConfig:
             raise NbpError("model: slice_hi must be above slice_lo")
         if self.n_slices < 1 or self.n_headings < 1:
             raise NbpError("model: n_slices and n_headings must be >= 1")
+        if isinstance(self.surface_slices, bool) or not isinstance(self.surface_slices, int) or self.surface_slices < 0:
+            raise NbpError(f"model: surface_slices must be an integer >= 0, got {self.surface_slices!r}")
         if self.norm not in ("batch", "group"):
             raise NbpError(f"model: norm must be 'batch' or 'group', got {self.norm!r}")
         if self.input_transform not in ("log1p", "none"):
@@ -88,6 +99,11 @@ class ModelConfig:
     @property
     def in_channels(self) -> int:
         return self.n_slices + 1
+
+    @property
+    def value_channels(self) -> int:
+        """Channels of the value head: one per heading, or one per height slice of a surface field."""
+        return self.surface_slices or self.n_headings
 
     @property
     def bottleneck_size(self) -> int:
@@ -128,6 +144,20 @@ class ModelConfig:
         if unknown:
             raise NbpError(f"model config: unknown keys {sorted(unknown)}")
         return cls(**d)
+
+
+#: The label sources of the value head (``TrainConfig.value_labels``); ``surface`` is the only one of a
+#: surface-occupancy head (``ModelConfig.surface_slices`` > 0), :func:`check_labels`.
+VALUE_LABELS = ("paths", "oracle", "self", "surface")
+
+
+def check_labels(mcfg: ModelConfig, tcfg: "TrainConfig") -> None:
+    """A one-line error when the value head and its label source do not fit: a surface-occupancy
+    head (``surface_slices`` > 0) learns only ``value_labels="surface"``, a coverage-gain head any other."""
+    if (mcfg.surface_slices > 0) != (tcfg.value_labels == "surface"):
+        raise NbpError(f"train: value_labels={tcfg.value_labels!r} does not fit a model with surface_slices="
+                       f"{mcfg.surface_slices}: a surface-occupancy head (surface_slices > 0, the scone preset) "
+                       "learns value_labels='surface', a coverage-gain head the others")
 
 
 #: Training settings measured and removed, with the default at which a saved run config may hold them.
@@ -175,10 +205,13 @@ class TrainConfig:
     # Value labels: "paths" (the paper's: along each executed path, every sub-path's coverage gain at
     # its end point and heading), "oracle" (every reachable lattice point of the window and every
     # heading labelled with the true gain of walking there, nbp.oracle.value, from view sets rendered on
-    # the true mesh at every oracle_stride-th pixel) or "self" (the macarons preset's: the pairs of
+    # the true mesh at every oracle_stride-th pixel), "self" (the macarons preset's: the pairs of
     # "paths", each gain counted on the agent's own reconstruction, the voxels its frames opened, over
-    # self_label_voxels; no ground truth). With "oracle" the collection starts on the lattice through
-    # the scene's first start, so that one scene's trajectories share its view sets.
+    # self_label_voxels; no ground truth) or "surface" (the scone preset's, for a model with
+    # surface_slices > 0: every cell and height slice of the window labelled 1 where the scene's
+    # ground-truth surface points lie, else 0; the collection then walks to goals drawn uniformly).
+    # With "oracle" the collection starts on the lattice through the scene's first start, so that one
+    # scene's trajectories share its view sets.
     value_labels: str = "paths"
     oracle_stride: int = 4
     # value_labels="self": the new-voxel counts are divided by this fixed number (in place of N_GT, the
@@ -237,8 +270,8 @@ class TrainConfig:
         if self.select_policy not in learned_policy_names():
             raise NbpError(f"train: select_policy must be one of {', '.join(learned_policy_names())}, "
                            f"got {self.select_policy!r}")
-        if self.value_labels not in ("paths", "oracle", "self"):
-            raise NbpError(f"train: value_labels must be 'paths', 'oracle' or 'self', got {self.value_labels!r}")
+        if self.value_labels not in VALUE_LABELS:
+            raise NbpError(f"train: value_labels must be one of {', '.join(VALUE_LABELS)}, got {self.value_labels!r}")
         if isinstance(self.self_label_voxels, bool) or not (self.self_label_voxels > 0
                                                              and math.isfinite(self.self_label_voxels)):
             raise NbpError(f"train: self_label_voxels must be positive and finite, got {self.self_label_voxels!r}")
@@ -325,6 +358,19 @@ def _macarons() -> tuple[ModelConfig, TrainConfig]:
             dataclasses.replace(tcfg, value_labels="self", heading_contrast=0.0, select_policy="macarons"))
 
 
+def _scone() -> tuple[ModelConfig, TrainConfig]:
+    # The scone policy's model (docs/baselines.md): the cpu preset's encoder, obstacle head, collection
+    # and optimiser; its value head predicts a surface-occupancy field of 8 slices of 0.625 m over a
+    # 64 x 64 map (0.625 m cells), labelled 0/1 from the ground-truth surface points (value_scale 1:
+    # the MSE of a 0/1 label is the Brier score, so the head estimates the probability). The collection
+    # walks to goals drawn uniformly (no gain map to draw them from). Not trained yet: every size and
+    # setting here is a first choice, unmeasured.
+    mcfg, tcfg = _cpu()
+    return (dataclasses.replace(mcfg, preset="scone", surface_slices=8, value_size=64, value_scale=1.0,
+                                observed_penalty=0.0),
+            dataclasses.replace(tcfg, value_labels="surface", heading_contrast=0.0, select_policy="scone"))
+
+
 def _tiny() -> tuple[ModelConfig, TrainConfig]:
     # For tests: seconds per iteration on two small scenes.
     return (ModelConfig(preset="tiny", input_size=32, extent=20.0, channels=(4, 8, 16), value_size=16,
@@ -335,11 +381,11 @@ def _tiny() -> tuple[ModelConfig, TrainConfig]:
                         weight_decay=0.0, autocast="off"))  # float32: the same figures on every CPU
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu, "macarons": _macarons, "tiny": _tiny}
+PRESETS = {"paper": _paper, "cpu": _cpu, "macarons": _macarons, "scone": _scone, "tiny": _tiny}
 
 
 def preset(name: str) -> tuple[ModelConfig, TrainConfig]:
-    """``(ModelConfig, TrainConfig)`` of a named preset (``paper``, ``cpu``, ``macarons``, ``tiny``)."""
+    """``(ModelConfig, TrainConfig)`` of a named preset (``paper``, ``cpu``, ``macarons``, ``scone``, ``tiny``)."""
     if name not in PRESETS:
         raise NbpError(f"unknown model preset {name!r} (choose from {', '.join(PRESETS)})")
     return PRESETS[name]()

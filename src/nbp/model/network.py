@@ -18,8 +18,9 @@ from nbp.model.config import ModelConfig
 class NbpNet(nn.Module):
     """``forward(x)``: ``x`` ``(B, K+1, S, S)`` raw point / visit counts (S = ``input_size``) ->
     ``(value (B, N_c, V, V) in label units, obstacle logits (B, 1, O, O))`` with V =
-    ``value_size``, O = ``obstacle_size``, N_c = ``n_headings``. Row = world Z, column = world X,
-    centred on the agent, the same ``extent`` square for every map."""
+    ``value_size``, O = ``obstacle_size``, N_c = ``value_channels`` (``n_headings``; for a
+    surface-occupancy head, ``surface_slices``). Row = world Z, column = world X, centred on the
+    agent, the same ``extent`` square for every map."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -31,7 +32,7 @@ class NbpNet(nn.Module):
         # Decoder block i goes from level depth - i to depth - i - 1 (level 0 = full resolution).
         self.value_ups = nn.ModuleList(Up(ch[depth - i], ch[depth - i - 1], ch[depth - i - 1], cfg.norm)
                                        for i in range(cfg.value_ups))
-        self.value_out = nn.Conv2d(ch[depth - cfg.value_ups], cfg.n_headings, 1)
+        self.value_out = nn.Conv2d(ch[depth - cfg.value_ups], cfg.value_channels, 1)
         self.obstacle_ups = nn.ModuleList(Up(ch[depth - i], ch[depth - i - 1], ch[depth - i - 1], cfg.norm)
                                           for i in range(cfg.obstacle_ups))
         self.obstacle_out = nn.Conv2d(ch[depth - cfg.obstacle_ups], 1, 1)

@@ -32,7 +32,8 @@ def register(subparsers) -> None:
 
     p.add_argument("--model-preset", dest="model_preset", default=None, metavar="NAME",
                    help="model and training preset: cpu, paper, macarons (the macarons policy's model, "
-                   "self-supervised labels), tiny [default: cpu]; `nbp config keys "
+                   "self-supervised labels), scone (the scone policy's: a surface-occupancy head, ground-truth "
+                   "surface labels), tiny [default: cpu]; `nbp config keys "
                    "--model-preset NAME` shows its settings")
     alias(p, "--preset", "--model-preset", "model_preset")
     add_sim_preset(p, default=None, old=None)

@@ -6,7 +6,10 @@ exploration over the predicted value map, the path to it is the shortest one on 
 free space (scipy Dijkstra on the lattice), the headings along it are drawn from the value map.
 The path is followed to its end, then the next decision is taken. Labels (``TrainConfig.value_labels``):
 :mod:`nbp.train.labels` (the paper's, or the same pairs counted on the agent's own reconstruction:
-``"self"``) or the oracle's true value map.
+``"self"``), the oracle's true value map, or (``"surface"``, a model whose value head is a
+surface-occupancy field) the ground-truth surface cells of the window around each pose; such a
+model has no gain map to draw goals from, so its collection draws them uniformly (Boltzmann over a
+zero map: every reachable point and heading alike).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from nbp.mapping.projection import SubVoxels, encode_env
 from nbp.model.config import ModelConfig, TrainConfig
 from nbp.model.planning import freespace_graph, plan_boltzmann, window_lattice
 from nbp.sim.motion import move_between
-from nbp.train.labels import first_cover_counts, obstacle_label, pair_gains, value_labels
+from nbp.train.labels import first_cover_counts, obstacle_label, pair_gains, surface_labels, value_labels
 from nbp.train.memory import pack_samples
 
 
@@ -63,9 +66,11 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
     pos, head = [env.pose.xz], [env.pose.heading]
     paths, decisions, blocked, t, done = [], 0, 0, 0, False
     t_model = 0.0
+    surface = mcfg.surface_slices > 0  # no gain map: uniform goals and headings
     while not done:
         tm = time.perf_counter()
-        value = predict_value(model, inputs[-1], device)
+        value = (np.zeros((mcfg.n_headings, mcfg.value_size, mcfg.value_size), np.float32) if surface
+                 else predict_value(model, inputs[-1], device))
         t_model += time.perf_counter() - tm
         lat = window_lattice(env.pose.xz, step, mcfg.extent)
         graph = freespace_graph(lat, scene.free)
@@ -94,6 +99,9 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
         paths.append(path)
     if oracle:
         labels = true_labels
+    elif tcfg.value_labels == "surface":  # what the field should say around each pose: the true surface
+        camera_h = env.config.agent.camera_height
+        labels = [surface_labels(scene.gt_points, p, scene.camera_y, camera_h, mcfg) for p in pos]
     elif tcfg.value_labels == "self":
         labels = path_labels(np.array(new_voxels, dtype=np.int64), paths, np.array(pos), np.array(head),
                              tcfg.self_label_voxels, mcfg)

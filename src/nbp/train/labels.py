@@ -12,6 +12,12 @@ instead of the ground truth: the voxels of the reconstruction opened by the fram
 ``t_i + 1 .. t_j`` (``info["new_voxels"]``), divided by a fixed normaliser
 (``TrainConfig.self_label_voxels``) in place of ``N_GT``. :func:`pair_gains` takes either count.
 
+Surface labels (``TrainConfig.value_labels = "surface"``, the ``scone`` policy's model, whose value
+head is a surface-occupancy field: ``ModelConfig.surface_slices`` > 0): every cell of the field's
+window and height slices is labelled, 1 x ``value_scale`` where one of the scene's ground-truth
+surface points lies in it, else 0 (:func:`surface_labels`; stored sparse as the occupied cells, read
+dense by :func:`dense_value_target`).
+
 Obstacle map: the scene's ground-truth free space at the agent's height (the mesh cut by the
 body's slab, dilated by the body radius: :class:`nbp.scenes.freespace.FreeSpace`), sampled at
 the cell centres of the window around the agent: 1 = the agent cannot stand there.
@@ -21,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nbp.mapping.projection import window_centres, window_index
+from nbp.mapping.projection import surface_cells, window_centres, window_index
 
 
 def first_cover_counts(newly_covered: list[np.ndarray]) -> np.ndarray:
@@ -73,6 +79,17 @@ def value_labels(positions: np.ndarray, headings: np.ndarray, gains: np.ndarray,
     return out
 
 
+def surface_labels(gt_points: np.ndarray, center_xz: np.ndarray, camera_y: float, camera_height: float,
+                   cfg) -> tuple[np.ndarray, np.ndarray]:
+    """The surface labels of one pose (agent at ``center_xz``, camera height ``camera_y``): ``(flat
+    index (L,) int32, value (L,) float32)`` of the field cells (:func:`nbp.mapping.projection.surface_cells`)
+    that hold at least one of the ground-truth surface points ``gt_points`` ``(N, 3)``, each
+    ``cfg.value_scale``; every other cell of the field is labelled 0 (``dense`` in :func:`dense_value_target`)."""
+    cells = surface_cells(gt_points, center_xz, camera_y, camera_height, cfg)
+    flat = np.unique(cells[cells >= 0]).astype(np.int32)
+    return flat, np.full(len(flat), cfg.value_scale, dtype=np.float32)
+
+
 def obstacle_label(free, center_xz: np.ndarray, extent: float, size: int) -> np.ndarray:
     """``(size, size)`` bool, True where the agent cannot stand (not in the reachable free space,
     or outside the scene's grid), sampled at the cell centres of the window around ``center_xz``."""
@@ -80,12 +97,14 @@ def obstacle_label(free, center_xz: np.ndarray, extent: float, size: int) -> np.
     return ~free.is_free(c.reshape(-1, 2)).reshape(size, size)
 
 
-def dense_value_target(labels: tuple[np.ndarray, np.ndarray], n_headings: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+def dense_value_target(labels: tuple[np.ndarray, np.ndarray], n_headings: int, size: int,
+                       dense: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Sparse labels -> ``(target (N_c, V, V) float32, mask (N_c, V, V) bool)``; a cell labelled
-    twice keeps its last value."""
+    twice keeps its last value. ``n_headings``: the value head's channels N_c. ``dense``: every cell
+    is labelled, 0 where the sparse labels list none (the surface labels)."""
     flat, val = labels
     target = np.zeros(n_headings * size * size, dtype=np.float32)
-    mask = np.zeros(n_headings * size * size, dtype=bool)
+    mask = np.full(n_headings * size * size, dense, dtype=bool)
     target[flat] = val
     mask[flat] = True
     return target.reshape(n_headings, size, size), mask.reshape(n_headings, size, size)

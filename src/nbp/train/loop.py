@@ -54,9 +54,10 @@ from nbp.train.run import Run, open_run
 
 def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device) -> tuple[torch.Tensor, ...]:
     """Tensors of samples ``idx`` of gathered memory ``data``: inputs ``(B, K+1, S, S)``, value
-    target and mask ``(B, N_c, V, V)``, obstacle target ``(B, O, O)``."""
+    target and mask ``(B, N_c, V, V)`` (N_c = ``value_channels``), obstacle target ``(B, O, O)``."""
     x = torch.from_numpy(data["inputs"][idx].astype(np.float32))
-    tm = [dense_value_target(data["labels"][i], cfg.n_headings, cfg.value_size) for i in idx]
+    dense = cfg.surface_slices > 0  # a surface field: every cell labelled, the stored ones are the occupied
+    tm = [dense_value_target(data["labels"][i], cfg.value_channels, cfg.value_size, dense) for i in idx]
     vt = torch.from_numpy(np.stack([t for t, _ in tm]))
     vm = torch.from_numpy(np.stack([m for _, m in tm]))
     ot = torch.from_numpy(data["obstacle"][idx].astype(np.float32))
@@ -195,6 +196,8 @@ def _train(scenes, out, mcfg: ModelConfig, tcfg: TrainConfig, sim: SimConfig, re
     device = ranks.device
     sizes = {"input_channels": mcfg.in_channels, "input_size": mcfg.input_size, "value_size": mcfg.value_size,
              "n_headings": mcfg.n_headings, "obstacle_size": mcfg.obstacle_size}
+    if mcfg.surface_slices > 0:  # only then: the memories of the other models keep their sizes as before
+        sizes["surface_slices"] = mcfg.surface_slices
 
     def open_on_main():
         check_processes(out, tcfg, resume, ranks.world)

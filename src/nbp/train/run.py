@@ -20,7 +20,7 @@ import numpy as np
 from nbp.config import SimConfig, parse_overrides
 from nbp.errors import NbpError
 from nbp.io import atomic_write_text, read_json_object
-from nbp.model.config import ModelConfig, TrainConfig, replace
+from nbp.model.config import ModelConfig, TrainConfig, check_labels, replace
 
 ITER_COLUMNS = ["iteration", "new_samples", "replay_samples", "opt_steps", "train_loss", "train_mse", "train_bce",
                 "val_loss", "val_mse", "val_bce", "val_obstacle_acc", "lr", "sigma1", "sigma2",
@@ -36,6 +36,14 @@ RESUME_CHANGEABLE = {"iterations", "early_stop_patience", "workers", "threads", 
 def _trained_settings(model_config: dict) -> dict:
     """A model config dict without the settings used only when deciding (they may change on resume)."""
     return {k: v for k, v in model_config.items() if k not in ModelConfig.INFERENCE_ONLY}
+
+
+def _model_dict(saved: dict) -> dict:
+    """A saved model config with the settings it predates at their defaults (as it is if it does not parse)."""
+    try:
+        return ModelConfig.from_dict(saved).to_dict()
+    except (NbpError, TypeError, ValueError):
+        return saved
 
 
 def read_init_checkpoint(path: str | Path, mcfg: ModelConfig) -> tuple[dict, dict]:
@@ -143,6 +151,8 @@ def open_run(out: str | Path, scenes: list[str], mcfg: ModelConfig, tcfg: TrainC
     :data:`RESUME_CHANGEABLE`) and must find what it needs to go on. Every refusal is one line,
     before anything is written."""
     out = Path(out)
+    if not resume:  # a resumed run goes on with its saved settings, which were checked when it started
+        check_labels(mcfg, tcfg)
     # Selection episodes run like the benchmark's: the simulator as given, without the collection overrides.
     select_sim = sim.replace(max_steps=tcfg.select_steps or tcfg.episode_steps)
     sim = parse_overrides(sim, list(tcfg.sim_overrides)).replace(max_steps=tcfg.episode_steps)
@@ -170,7 +180,8 @@ def open_run(out: str | Path, scenes: list[str], mcfg: ModelConfig, tcfg: TrainC
     out.mkdir(parents=True, exist_ok=True)
     if resume:
         saved = _read_json(out / "config.json")
-        if _trained_settings(saved["model"]) != _trained_settings(config["model"]):
+        # read through ModelConfig: a run saved before a model setting existed has it at its default
+        if _trained_settings(_model_dict(saved["model"])) != _trained_settings(config["model"]):
             raise NbpError(f"{out} was started with another model config (preset {saved['model'].get('preset')})")
         config = saved
         tcfg = TrainConfig.from_dict(saved["train"])
