@@ -158,10 +158,12 @@ def test_a_reusable_policy_replays_an_episode_after_another(name, small_scene, t
     env = ExplorationEnv(small_scene, tiny_sim)
     starts = small_scene.start_poses(2, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)
     kwargs = {}
-    if getattr(policy_class(name), "checkpoint_family", "nbp") != "nbp":  # macarons: none shipped, a tiny model
+    family = getattr(policy_class(name), "checkpoint_family", "nbp")
+    if family != "nbp":  # macarons, scone: none shipped, a tiny model (scone's with a surface-occupancy head)
         from nbp.model import NbpNet, preset
+        from nbp.model.config import replace
 
-        kwargs["model"] = NbpNet(preset("tiny")[0])
+        kwargs["model"] = NbpNet(replace(preset("tiny")[0], surface_slices=4 if family == "scone" else 0))
     fresh = run_episode(env, make_policy(name, **kwargs), starts[0], seed=3)
     policy = make_policy(name, **kwargs)
     run_episode(env, policy, starts[1], seed=4)

@@ -26,7 +26,10 @@ POLICIES = {
     "nbp-oracle-no-missed-free": "nbp.policies.nbp:NBPOracleNoMissedFreePolicy",
     "nbp-oracle-value": "nbp.policies.nbp:NBPOracleValuePolicy",
     "macarons": "nbp.policies.nbp:MacaronsPolicy",
+    "scone": "nbp.policies.scone:SconePolicy",
 }
+#: The modules of the built-in learned policies (NBP's parts, and scone: nbv-ig with a learned field).
+LEARNED_MODULES = ("nbp.policies.nbp:", "nbp.policies.scone:")
 
 
 class UserPolicy(NamedTuple):
@@ -49,9 +52,9 @@ def policy_names() -> list[str]:
 
 def learned_policy_names() -> list[str]:
     """The built-in policies that explore with an NBP checkpoint and nothing of the ground truth: those
-    composed of NBP's parts (:mod:`nbp.policies.nbp`, ``macarons`` among them) but its oracles. By name,
-    so that nothing is imported."""
-    return [n for n, where in POLICIES.items() if where.startswith("nbp.policies.nbp:") and "oracle" not in n]
+    composed of NBP's parts (:mod:`nbp.policies.nbp`, ``macarons`` among them) but its oracles, and
+    ``scone`` (:mod:`nbp.policies.scone`). By name, so that nothing is imported."""
+    return [n for n, where in POLICIES.items() if where.startswith(LEARNED_MODULES) and "oracle" not in n]
 
 
 def load_policy_module(spec: str) -> list[str]:

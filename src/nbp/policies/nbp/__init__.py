@@ -31,7 +31,6 @@ import numpy as np
 import torch
 
 from nbp.errors import NbpError, NbpWarning
-from nbp.mapping.projection import encode_state
 from nbp.model.checkpoint import load_checkpoint, missing_checkpoint, shipped_checkpoint
 from nbp.model.planning import node_values, observed_penalty_map, plan_greedy, window_frame, window_lattice
 from nbp.policies.base import EpisodeContext, Policy
@@ -80,6 +79,10 @@ class NBPPolicy(Policy):
             model, payload = load_checkpoint(path, preset=preset, device=device)
             meta = payload.get("meta") or {}
             self._check_labels(path, meta)
+        if model.cfg.surface_slices > 0:
+            raise NbpError(f"policy {self.name!r} needs a model whose value head is a coverage-gain map; "
+                           f"{checkpoint or 'this model'} predicts a surface-occupancy field (preset "
+                           f"{model.cfg.preset!r}), the scone policy's")
         self.model = model.eval()
         self.cfg = model.cfg
         self.device = next(model.parameters()).device
@@ -210,10 +213,7 @@ class NBPPolicy(Policy):
     # -- one decision -------------------------------------------------------------------------
     def _inputs(self, pose) -> np.ndarray:
         """The encoder input ``(K+1, S, S)``."""
-        known = self.known
-        raw = known.voxels is not None
-        points = known.voxels.points() if raw else self.context.reconstruction.points
-        return encode_state(points, np.array(known.trajectory), pose.y, self.agent.camera_height, self.cfg, raw=raw)
+        return self.known.encode(pose)
 
     def predict(self, pose) -> tuple[np.ndarray, np.ndarray]:
         """``(value (N_c, V, V), obstacle probability (O, O))`` for the current observations."""

@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from nbp.mapping.occupancy import FREE, OccupancyGrid
-from nbp.mapping.projection import SubVoxels, window_centres, window_index
+from nbp.mapping.projection import SubVoxels, encode_state, window_centres, window_index
 from nbp.model.planning import clear_segments, freespace_graph, map_graph
 from nbp.sim.motion import MOVES
 
@@ -63,6 +63,14 @@ class Knowledge:
             return self.voxels.points()
         rec = self.context.reconstruction
         return rec.points if rec is not None else np.zeros((0, 3), np.float32)
+
+    def encode(self, pose) -> np.ndarray:
+        """The encoder input ``(K+1, S, S)`` of the model (:func:`nbp.mapping.projection.encode_state`)
+        for the agent at ``pose``: the sub-voxels' centres (or the reconstruction's points) and the
+        trajectory so far."""
+        raw = self.voxels is not None
+        points = self.voxels.points() if raw else self.context.reconstruction.points
+        return encode_state(points, np.array(self.trajectory), pose.y, self.agent.camera_height, self.cfg, raw=raw)
 
     def clear_map(self, pose, here: np.ndarray, prob: np.ndarray, allowed: np.ndarray, threshold: float,
                   remember_allowed: bool) -> tuple[np.ndarray, np.ndarray]:
