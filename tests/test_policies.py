@@ -191,3 +191,32 @@ def test_a_benchmark_worker_makes_a_reusable_policy_once(small_scene_dir, tiny_s
     assert made.count("fresh-random") == 1 + 3
     by = {(r["policy"], r["trajectory_index"]): r["trajectory"] for r in results}
     assert all(by["random", k] == by["fresh-random", k] for k in range(3))  # the same seeds, the same walk
+
+
+def test_policy_options_go_to_the_policies_that_have_them(tmp_path):
+    """--policy-option KEY=VALUE reaches every policy of the run with that option (the oracle's
+    lookahead, nbv-ig's horizon, not only the learned ones), POLICY:KEY=VALUE one policy; an option
+    no run policy has, or a scope not run, is a one-line error."""
+    from nbp.eval.run import policy_kwargs
+    from nbp.model.checkpoint import save_checkpoint
+    from nbp.model.config import preset
+    from nbp.model.network import NbpNet
+
+    kw = policy_kwargs(["fbe", "oracle", "nbv-ig"], ["lookahead=4", "horizon=3", "fbe:goal_radius=2"])
+    assert kw == {"oracle": {"lookahead": 4}, "nbv-ig": {"horizon": 3}, "fbe": {"goal_radius": 2}}
+    assert make_policy("oracle", **kw["oracle"]).cfg.lookahead == 4
+    assert make_policy("nbv-ig", **kw["nbv-ig"]).cfg.horizon == 3
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, NbpNet(preset("tiny")[0]))
+    kw = policy_kwargs(["nbp", "oracle"], ["rate_offset=1", "oracle:lookahead=2", "goal=rate"], str(ckpt))
+    assert kw["nbp"] == {"rate_offset": 1, "goal": "rate", "checkpoint": str(ckpt)}
+    assert kw["oracle"] == {"rate_offset": 1, "lookahead": 2}
+    assert policy_kwargs(["random", "fbe"]) == {}
+    with pytest.raises(NbpError, match="no policy of this run has an option 'lookahead'.*fbe: .*goal_radius"):
+        policy_kwargs(["fbe", "nbp"], ["lookahead=4"])
+    with pytest.raises(NbpError, match="policy 'oracle' is not run here"):
+        policy_kwargs(["fbe"], ["oracle:lookahead=4"])
+    with pytest.raises(NbpError, match="--checkpoint sets the learned"):
+        policy_kwargs(["fbe"], [], str(ckpt))
+    with pytest.raises(NbpError, match="no option bananas"):  # a scoped option the policy lacks
+        make_policy("fbe", **policy_kwargs(["fbe"], ["fbe:bananas=1"])["fbe"])

@@ -44,7 +44,9 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None, help="model checkpoint for the nbp policies "
                    "(default: the shipped one)")
     p.add_argument("--policy-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="option of the nbp policies, e.g. goal=rate, headings=uniform or obstacle_threshold=0.3 (docs/nbp.md)")
+                   help="an option of the run's policies that have it, e.g. goal=rate or obstacle_threshold=0.3 (NBP, "
+                   "docs/nbp.md), lookahead=4 (oracle), horizon=3 (nbv-ig), goal_radius=2 (fbe); POLICY:KEY=VALUE "
+                   "sets one policy's only (oracle:rate_offset=1); repeatable")
 
 
 def _sim_options(args, command: str):

@@ -333,7 +333,7 @@ def register(sub) -> None:
     g.add_argument("--checkpoint", default=None, help="without --results: model checkpoint of the learned policies "
                    "[default: the shipped one of the scene's level]")
     g.add_argument("--policy-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="without --results: option of the learned policies (docs/nbp.md)")
+                   help="without --results: an option of the policies that have it, or POLICY:KEY=VALUE (as nbp evaluate's)")
     g.add_argument("--policy-module", action="append", default=[], metavar="FILE.py|MODULE",
                    help="a Python file or module defining policies of your own; repeatable")
     add_mesh_options(g)

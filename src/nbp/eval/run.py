@@ -33,24 +33,43 @@ def learned_policies(policies: list[str]) -> list[str]:
 
 
 def policy_kwargs(policies: list[str], options: list[str] = (), checkpoint: str | None = None) -> dict:
-    """Constructor arguments of the learned policies among ``policies``: ``checkpoint`` and the
-    ``KEY=VALUE`` strings ``options`` (``--policy-option``; a value is JSON, else a string)."""
-    parsed = {}
+    """Constructor arguments of ``policies``: ``checkpoint`` for the learned ones, and the
+    ``[POLICY:]KEY=VALUE`` strings ``options`` (``--policy-option``; a value is JSON, else a
+    string). ``POLICY:KEY=VALUE`` goes to that policy only; ``KEY=VALUE`` to every policy of the
+    run that has an option ``KEY`` (:meth:`nbp.policies.base.Policy.option_names`), and is an error
+    when none has."""
+    from nbp.policies.registry import policy_class
+
+    parsed: dict[str, dict] = {}
     for item in options or []:
         if "=" not in item:
-            raise NbpError(f"--policy-option {item!r} is not of the form key=value")
+            raise NbpError(f"--policy-option {item!r} is not of the form key=value or policy:key=value")
         key, raw = item.split("=", 1)
+        scope, _, key = key.strip().rpartition(":")
         try:
-            parsed[key.strip()] = json.loads(raw)
+            value = json.loads(raw)
         except ValueError:  # not JSON (a plain string), or an integer of more digits than Python reads
-            parsed[key.strip()] = raw
+            value = raw
+        if scope:
+            if scope not in policies:
+                raise NbpError(f"--policy-option {item!r}: policy {scope!r} is not run here "
+                               f"(--policies {','.join(policies)})")
+            parsed.setdefault(scope, {})[key] = value
+            continue
+        targets = [name for name in policies if key in _option_names(policy_class, name)]
+        if not targets:
+            known = "; ".join(f"{name}: {', '.join(sorted(_option_names(policy_class, name))) or 'none'}"
+                              for name in policies)
+            raise NbpError(f"--policy-option {item!r}: no policy of this run has an option {key!r} ({known})")
+        for name in targets:
+            parsed.setdefault(name, {})[key] = value
     learned = learned_policies(policies)
-    if (parsed or checkpoint) and not learned:
-        raise NbpError("--checkpoint and --policy-option set the learned (nbp) policies, and none is run")
-    kwargs = {}
+    if checkpoint and not learned:
+        raise NbpError("--checkpoint sets the learned (nbp) policies, and none is run")
+    kwargs = {name: dict(parsed[name]) for name in policies if name in parsed and name not in learned}
     for name in policies:
         if name in learned:
-            kwargs[name] = dict(parsed)
+            kwargs[name] = dict(parsed.get(name, {}))
             family = checkpoint_family(name)
             if family != "nbp":  # its own family's shipped checkpoint where the run's is a shipped one or none
                 from nbp.model.checkpoint import family_checkpoint
@@ -59,6 +78,13 @@ def policy_kwargs(policies: list[str], options: list[str] = (), checkpoint: str 
             elif checkpoint:
                 kwargs[name]["checkpoint"] = checkpoint
     return kwargs
+
+
+def _option_names(policy_class, name: str) -> frozenset:
+    try:
+        return getattr(policy_class(name), "option_names", lambda: frozenset())()
+    except NbpError:  # an unknown name: the registry refuses it where the policy is made
+        return frozenset()
 
 
 def checkpoint_family(name: str) -> str:

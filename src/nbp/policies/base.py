@@ -41,6 +41,19 @@ class Policy:
     #: resets it per episode. ``False`` (a new object per episode) suits a policy that keeps, from
     #: its constructor, state that its episodes change.
     reusable = False
+    #: The frozen dataclass whose fields are the policy's options (its constructor's keywords,
+    #: ``--policy-option KEY=VALUE`` on the command line), and other constructor keywords that are
+    #: options too (``device``); a policy without them takes no unscoped ``--policy-option``.
+    options_config: type | None = None
+    extra_options: tuple[str, ...] = ()
+
+    @classmethod
+    def option_names(cls) -> frozenset:
+        """The names :meth:`__init__` takes as options."""
+        import dataclasses
+
+        fields = dataclasses.fields(cls.options_config) if cls.options_config is not None else ()
+        return frozenset(f.name for f in fields) | frozenset(cls.extra_options)
 
     def check_config(self, config: SimConfig) -> None:
         """Raise ``NbpError`` when the policy cannot run with ``config`` (called before any episode

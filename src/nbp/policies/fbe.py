@@ -56,6 +56,7 @@ class FBEConfig:
 class FrontierPolicy(Policy):
     name = "fbe"
     reusable = True
+    options_config = FBEConfig
 
     def __init__(self, config: FBEConfig | None = None, **options):
         """``config``, or single :class:`FBEConfig` fields as keywords (``goal_radius=2.0``)."""

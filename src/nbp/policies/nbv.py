@@ -268,6 +268,7 @@ class NBVPolicy(Policy):
 
     name = "nbv-ig"
     reusable = True
+    options_config = NBVConfig
 
     def __init__(self, config: NBVConfig | None = None, **options):
         self.cfg = with_options(config or NBVConfig(), options, self.name)

@@ -83,6 +83,7 @@ class OraclePolicy(Policy):
     name = "oracle"
     oracle = True
     reusable = True
+    options_config = OracleConfig
 
     def __init__(self, config: OracleConfig | None = None, **options):
         self.cfg = with_options(config or OracleConfig(), options, self.name)

@@ -70,6 +70,8 @@ class SconePolicy(NBVPolicy):
     needs_checkpoint = True
     reusable = True  # reset() makes all that an episode changes; the model is loaded once
     checkpoint_family = "scone"  # nbp.model.checkpoint.FAMILIES
+    options_config = SconeConfig
+    extra_options = ("device",)
 
     def __init__(self, checkpoint: str | Path | None = None, device: str | None = None, model=None,
                  config: SconeConfig | None = None, **options):

@@ -58,6 +58,8 @@ class NBPPolicy(Policy):
     needs_checkpoint = True
     reusable = True  # reset() makes all that an episode changes; the model is loaded once
     config = POLICY_CONFIGS["nbp"]
+    options_config = NBPConfig
+    extra_options = ("device", "preset")
     checkpoint_family = "nbp"  # the shipped checkpoints taken without one given (nbp.model.checkpoint.FAMILIES)
     value_labels: str | None = None  # the TrainConfig.value_labels its checkpoint should have (None: any)
 
