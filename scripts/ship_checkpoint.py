@@ -8,7 +8,9 @@ selection up to that iteration, from the run's ``state.json`` and ``log.csv``; C
 hours x ``--cores``, an upper bound: the run's processes shared that many cores; a run started with
 ``--init`` adds the compute in its starting checkpoint's meta), and writes the
 run's settings, log and curve beside it (``.config.json``, ``.log.csv``, ``.steps.csv``,
-``.training.png``). The checkpoint is refused above 20 MB.
+``.training.png``). ``--obstacle-threshold T --threshold-source TEXT`` replaces the obstacle
+threshold the run calibrated (best IoU on its validation samples) by one chosen by exploring
+validation maps, and says how in the meta. The checkpoint is refused above 20 MB.
 """
 
 from __future__ import annotations
@@ -34,7 +36,14 @@ def main(argv=None) -> int:
     p.add_argument("--selection", required=True, help="how the iteration was chosen (stored in the meta)")
     p.add_argument("--cores", type=int, default=2, help="cores the run had (CPU-hours = wall hours x cores)")
     p.add_argument("--machine", default="", help="the machine, in words (stored in the meta)")
+    p.add_argument("--obstacle-threshold", type=float, default=None,
+                   help="the obstacle threshold the policies plan with (meta['obstacle_threshold']) [default: the run's]")
+    p.add_argument("--threshold-source", default=None, help="how --obstacle-threshold was chosen (required with it)")
     args = p.parse_args(argv)
+    if (args.obstacle_threshold is None) != (args.threshold_source is None):
+        p.error("--obstacle-threshold and --threshold-source go together")
+    if args.obstacle_threshold is not None and not 0.0 <= args.obstacle_threshold <= 1.0:
+        p.error("--obstacle-threshold is a probability in [0, 1]")
     run, n = args.run, args.iteration
     payload = torch.load(run / f"model_iter{n}.pt", map_location="cpu", weights_only=True)
     timing = json.loads((run / "state.json").read_text()).get("timing", {})
@@ -59,6 +68,10 @@ def main(argv=None) -> int:
         "machine": args.machine or f"{args.cores} CPU cores",
         "run_iterations": len(rows),
     })
+    if args.obstacle_threshold is not None:
+        payload["meta"]["calibrated_obstacle_threshold"] = payload["meta"].get("obstacle_threshold")
+        payload["meta"]["obstacle_threshold"] = args.obstacle_threshold
+        payload["meta"]["obstacle_threshold_source"] = args.threshold_source
     dest = ROOT / "src" / "nbp" / "checkpoints" / f"nbp_cpu_{args.level}.pt"
     torch.save(payload, dest)
     size = dest.stat().st_size
