@@ -75,6 +75,22 @@ def test_shipped_checkpoint_per_level(tmp_path, monkeypatch):
     assert shipped_checkpoint("hard") == tmp_path / "nbp_cpu_hard.pt"
 
 
+def test_every_shipped_checkpoint_is_complete():
+    """Each shipped model: at most 20 MB, loads with weights_only, says what it cost and how it was
+    chosen, plans with a threshold that is a probability, and has its config, log and curve beside it."""
+    import torch
+
+    shipped = sorted(ckpt_module.CHECKPOINTS.glob("*.pt"))
+    assert {p.stem for p in shipped} >= {"nbp_cpu_simple", "nbp_cpu_normal", "nbp_cpu_hard"}
+    for path in shipped:
+        assert path.stat().st_size <= 20 * 2**20, path.name
+        meta = torch.load(path, map_location="cpu", weights_only=True)["meta"]
+        assert meta["cpu_hours"] > 0 and meta["selection"], path.name
+        assert 0.0 <= meta.get("obstacle_threshold", 0.5) <= 1.0, path.name
+        for suffix in (".config.json", ".log.csv", ".training.png"):
+            assert path.with_suffix(suffix).is_file(), path.name + suffix
+
+
 def test_evaluate_picks_the_scene_levels_checkpoint(tmp_path, monkeypatch):
     data = _dataset(tmp_path / "data")
     monkeypatch.setattr(ckpt_module, "CHECKPOINTS", tmp_path / "ck")
