@@ -19,6 +19,7 @@ from nbp.model.planning import map_graph, plan_greedy, window_lattice
 from nbp.scenes.builtin import rooms_mesh
 from nbp.sim.env import ExplorationEnv
 from nbp.train.collect import path_labels
+from test_train import _write_scene, assert_same_training, kill_in_iteration_2_training  # the training tests' scenes and resume check
 
 
 # -- labels ---------------------------------------------------------------------------------------
@@ -223,25 +224,8 @@ def test_macarons_takes_its_own_familys_checkpoint_of_the_level(tmp_path, monkey
 
 
 # -- training -------------------------------------------------------------------------------------
-def _write_scene(folder, mirror: bool):
-    mesh, meta = rooms_mesh("small")
-    if mirror:  # a second layout: the same rooms mirrored in x
-        m = np.eye(4)
-        m[0, 0] = -1
-        mesh = mesh.copy()
-        mesh.apply_transform(m)
-        mesh.invert()
-        mesh.apply_translation([12.0, 0, 0])
-        meta = dict(meta, start=[12.0 - meta["start"][0], meta["start"][1], meta["start"][2]])
-    folder.mkdir(parents=True)
-    mesh.export(folder / "mesh.obj")
-    (folder / "meta.json").write_text(json.dumps(meta))
-    return str(folder)
-
-
 def test_two_tiny_iterations_of_self_labels_train_and_resume(tmp_path, monkeypatch):
     from nbp.model.checkpoint import read_checkpoint
-    from nbp.model.loss import UncertaintyLoss
     from nbp.train.loop import train
     from nbp.train.memory import ReplayMemory
 
@@ -261,28 +245,14 @@ def test_two_tiny_iterations_of_self_labels_train_and_resume(tmp_path, monkeypat
 
     # The same run killed in the middle of iteration 2's training (after its first saved step), then resumed.
     part = tmp_path / "part"
-    orig = UncertaintyLoss.forward
-
-    def dying(self, *a, **k):
-        saved = json.loads((part / "state.json").read_text()) if (part / "state.json").is_file() else {}
-        if (saved.get("iteration"), saved.get("phase")) == (2, "train") and saved.get("opt_step", 0) >= 1:
-            raise KeyboardInterrupt
-        return orig(self, *a, **k)
-
-    monkeypatch.setattr(UncertaintyLoss, "forward", dying)
+    restore = kill_in_iteration_2_training(monkeypatch, part)
     with pytest.raises(KeyboardInterrupt):
         train(scenes, part, mcfg, tcfg, sim, device="cpu", progress=False)
-    monkeypatch.setattr(UncertaintyLoss, "forward", orig)
+    restore()
     assert not (part / "final.pt").exists()
     state2 = train(scenes, part, mcfg, tcfg, sim, resume=True, device="cpu", progress=False)
     assert state2["done"] and state2["iteration"] == 3
-    a = torch.load(full / "final.pt", weights_only=True)["state_dict"]
-    b = torch.load(part / "final.pt", weights_only=True)["state_dict"]
-    assert all(torch.allclose(a[k].float(), b[k].float(), atol=5e-3) for k in a)  # CPU convolutions: loosely
-    steps = np.genfromtxt(full / "steps.csv", delimiter=",", names=True)
-    steps2 = np.genfromtxt(part / "steps.csv", delimiter=",", names=True)
-    key = ["iteration", "epoch", "opt_step"]
-    assert [tuple(r[k] for k in key) for r in steps2] == [tuple(r[k] for k in key) for r in steps]
+    assert_same_training(full, part)
     mem2 = ReplayMemory(part / "memory", mem.sizes)
     for s, s2 in zip(mem.index["shards"], mem2.index["shards"]):  # the same self labels, collected once
         assert s["name"] == s2["name"]

@@ -18,9 +18,10 @@ from nbp.model import checkpoint as ckpt_module
 from nbp.model.config import TrainConfig, check_labels, replace
 from nbp.policies.base import EpisodeContext
 from nbp.pose import Pose
-from nbp.scenes.builtin import rooms_mesh
 from nbp.sim.env import ExplorationEnv
 from nbp.train.labels import dense_value_target, surface_labels
+from test_macarons import _scenes  # a one-map dataset folder of a level
+from test_train import _write_scene, assert_same_training, kill_in_iteration_2_training
 
 
 def _tiny_surface_model(p: float | None = 0.5, seed: int = 0) -> NbpNet:
@@ -162,15 +163,6 @@ def test_scone_runs_an_episode_on_a_tiny_scene(tmp_path, small_scene):
         make_policy("nbp", checkpoint=str(path), device="cpu")
 
 
-def _scenes(root, level="simple"):
-    mesh, meta = rooms_mesh("small")
-    d = root / level / "test" / f"{level}_000000"
-    d.mkdir(parents=True)
-    mesh.export(d / "mesh.obj")
-    (d / "meta.json").write_text(json.dumps({**meta, "level": level}))
-    return root / level
-
-
 def test_without_a_scone_checkpoint_evaluate_says_how_to_train_one(tmp_path, monkeypatch, capsys):
     from nbp.cli import main
     from nbp.eval.run import level_checkpoint
@@ -196,22 +188,6 @@ def test_without_a_scone_checkpoint_evaluate_says_how_to_train_one(tmp_path, mon
 
 
 # -- training -------------------------------------------------------------------------------------
-def _write_scene(folder, mirror: bool):
-    mesh, meta = rooms_mesh("small")
-    if mirror:  # a second layout: the same rooms mirrored in x
-        m = np.eye(4)
-        m[0, 0] = -1
-        mesh = mesh.copy()
-        mesh.apply_transform(m)
-        mesh.invert()
-        mesh.apply_translation([12.0, 0, 0])
-        meta = dict(meta, start=[12.0 - meta["start"][0], meta["start"][1], meta["start"][2]])
-    folder.mkdir(parents=True)
-    mesh.export(folder / "mesh.obj")
-    (folder / "meta.json").write_text(json.dumps(meta))
-    return str(folder)
-
-
 #: `nbp train --model-preset scone` at the tiny preset's sizes and schedule (seconds, not hours)
 TINY = ["--set", "model.input_size=32", "--set", "model.extent=20", "--set", "model.channels=[4,8,16]",
         "--set", "model.value_size=16", "--set", "model.obstacle_size=32", "--set", "model.surface_slices=4",
@@ -225,7 +201,6 @@ TINY = ["--set", "model.input_size=32", "--set", "model.extent=20", "--set", "mo
 def test_nbp_train_model_preset_scone_runs_two_tiny_iterations_and_resumes(tmp_path, monkeypatch):
     from nbp.cli import main
     from nbp.model.checkpoint import read_checkpoint
-    from nbp.model.loss import UncertaintyLoss
     from nbp.train.memory import ReplayMemory
 
     _write_scene(tmp_path / "scenes" / "a", False)
@@ -247,26 +222,12 @@ def test_nbp_train_model_preset_scone_runs_two_tiny_iterations_and_resumes(tmp_p
 
     # The same run killed in the middle of iteration 2's training (after its first saved step), then resumed.
     part = tmp_path / "part"
-    orig = UncertaintyLoss.forward
-
-    def dying(self, *a, **k):
-        saved = json.loads((part / "state.json").read_text()) if (part / "state.json").is_file() else {}
-        if (saved.get("iteration"), saved.get("phase")) == (2, "train") and saved.get("opt_step", 0) >= 1:
-            raise KeyboardInterrupt
-        return orig(self, *a, **k)
-
-    monkeypatch.setattr(UncertaintyLoss, "forward", dying)
+    restore = kill_in_iteration_2_training(monkeypatch, part)
     assert main([*args, "--out", str(part)]) == 130
-    monkeypatch.setattr(UncertaintyLoss, "forward", orig)
+    restore()
     assert not (part / "final.pt").exists()
     assert main(["train", "--out", str(part), "--resume", "--no-progress"]) == 0
-    a = torch.load(full / "final.pt", weights_only=True)["state_dict"]
-    b = torch.load(part / "final.pt", weights_only=True)["state_dict"]
-    assert all(torch.allclose(a[k].float(), b[k].float(), atol=5e-3) for k in a)  # CPU convolutions: loosely
-    steps = np.genfromtxt(full / "steps.csv", delimiter=",", names=True)
-    steps2 = np.genfromtxt(part / "steps.csv", delimiter=",", names=True)
-    key = ["iteration", "epoch", "opt_step"]
-    assert [tuple(r[k] for k in key) for r in steps2] == [tuple(r[k] for k in key) for r in steps]
+    assert_same_training(full, part)
 
 
 def test_scone_drives_a_robot_through_the_planner(tiny_sim):

@@ -96,6 +96,35 @@ def _write_scene(folder, mirror: bool):
     return str(folder)
 
 
+def kill_in_iteration_2_training(monkeypatch, run):
+    """Make the training pass raise KeyboardInterrupt, as a kill would, once run folder ``run`` has
+    saved a step of iteration 2's training; returns the function that puts the pass back."""
+    from nbp.model.loss import UncertaintyLoss
+
+    orig = UncertaintyLoss.forward
+
+    def dying(self, *a, **k):
+        saved = json.loads((run / "state.json").read_text()) if (run / "state.json").is_file() else {}
+        if (saved.get("iteration"), saved.get("phase")) == (2, "train") and saved.get("opt_step", 0) >= 1:
+            raise KeyboardInterrupt
+        return orig(self, *a, **k)
+
+    monkeypatch.setattr(UncertaintyLoss, "forward", dying)
+    return lambda: monkeypatch.setattr(UncertaintyLoss, "forward", orig)
+
+
+def assert_same_training(full, part):
+    """Run folder ``part`` (killed and resumed) ended with ``full``'s weights and optimiser steps."""
+    a = torch.load(full / "final.pt", weights_only=True)["state_dict"]
+    b = torch.load(part / "final.pt", weights_only=True)["state_dict"]
+    # CPU convolutions are not bit-reproducible run to run (about 1e-4 here): compare loosely.
+    assert all(torch.allclose(a[k].float(), b[k].float(), atol=5e-3) for k in a)
+    steps = np.genfromtxt(full / "steps.csv", delimiter=",", names=True)
+    steps2 = np.genfromtxt(part / "steps.csv", delimiter=",", names=True)
+    key = ["iteration", "epoch", "opt_step"]
+    assert [tuple(r[k] for k in key) for r in steps2] == [tuple(r[k] for k in key) for r in steps]
+
+
 @pytest.fixture(scope="module")
 def tiny_scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("scenes")
@@ -223,13 +252,7 @@ def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_sce
         train(tiny_scenes, part, mcfg, tcfg, sim, device="cpu", progress=False)
     state2 = train(tiny_scenes, part, mcfg, tcfg, sim, resume=True, device="cpu", progress=False)
     assert state2["done"]
-    a = torch.load(full / "final.pt", weights_only=True)["state_dict"]
-    b = torch.load(part / "final.pt", weights_only=True)["state_dict"]
-    # CPU convolutions are not bit-reproducible run to run (about 1e-4 here): compare loosely.
-    assert all(torch.allclose(a[k].float(), b[k].float(), atol=5e-3) for k in a)
-    steps2 = np.genfromtxt(part / "steps.csv", delimiter=",", names=True)
-    key = ["iteration", "epoch", "opt_step"]
-    assert [tuple(r[k] for k in key) for r in steps2] == [tuple(r[k] for k in key) for r in steps]
+    assert_same_training(full, part)
     idx2 = json.loads((part / "memory" / "index.json").read_text())
     assert [s["name"] for s in idx2["shards"]] == [s["name"] for s in mem.index["shards"]]
     # the log of the resumed iteration holds the means of all its steps, not only those after the kill

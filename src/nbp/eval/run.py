@@ -38,8 +38,6 @@ def policy_kwargs(policies: list[str], options: list[str] = (), checkpoint: str 
     string). ``POLICY:KEY=VALUE`` goes to that policy only; ``KEY=VALUE`` to every policy of the
     run that has an option ``KEY`` (:meth:`nbp.policies.base.Policy.option_names`), and is an error
     when none has."""
-    from nbp.policies.registry import policy_class
-
     parsed: dict[str, dict] = {}
     for item in options or []:
         if "=" not in item:
@@ -56,9 +54,9 @@ def policy_kwargs(policies: list[str], options: list[str] = (), checkpoint: str 
                                f"(--policies {','.join(policies)})")
             parsed.setdefault(scope, {})[key] = value
             continue
-        targets = [name for name in policies if key in _option_names(policy_class, name)]
+        targets = [name for name in policies if key in _option_names(name)]
         if not targets:
-            known = "; ".join(f"{name}: {', '.join(sorted(_option_names(policy_class, name))) or 'none'}"
+            known = "; ".join(f"{name}: {', '.join(sorted(_option_names(name))) or 'none'}"
                               for name in policies)
             raise NbpError(f"--policy-option {item!r}: no policy of this run has an option {key!r} ({known})")
         for name in targets:
@@ -66,21 +64,22 @@ def policy_kwargs(policies: list[str], options: list[str] = (), checkpoint: str 
     learned = learned_policies(policies)
     if checkpoint and not learned:
         raise NbpError("--checkpoint sets the learned (nbp) policies, and none is run")
-    kwargs = {name: dict(parsed[name]) for name in policies if name in parsed and name not in learned}
-    for name in policies:
-        if name in learned:
-            kwargs[name] = dict(parsed.get(name, {}))
-            family = checkpoint_family(name)
-            if family != "nbp":  # its own family's shipped checkpoint where the run's is a shipped one or none
-                from nbp.model.checkpoint import family_checkpoint
+    kwargs = {name: dict(parsed.get(name, {})) for name in policies if name in parsed or name in learned}
+    for name in learned:
+        family = checkpoint_family(name)
+        if family != "nbp":  # its own family's shipped checkpoint where the run's is a shipped one or none
+            from nbp.model.checkpoint import family_checkpoint
 
-                kwargs[name]["checkpoint"] = family_checkpoint(family, checkpoint)
-            elif checkpoint:
-                kwargs[name]["checkpoint"] = checkpoint
+            kwargs[name]["checkpoint"] = family_checkpoint(family, checkpoint)
+        elif checkpoint:
+            kwargs[name]["checkpoint"] = checkpoint
     return kwargs
 
 
-def _option_names(policy_class, name: str) -> frozenset:
+def _option_names(name: str) -> frozenset:
+    """The options policy ``name`` takes (none for a policy class without ``option_names``)."""
+    from nbp.policies.registry import policy_class
+
     try:
         return getattr(policy_class(name), "option_names", lambda: frozenset())()
     except NbpError:  # an unknown name: the registry refuses it where the policy is made

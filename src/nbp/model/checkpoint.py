@@ -71,6 +71,20 @@ def missing_checkpoint(family: str, level: str | None = None) -> NbpError:
                     f"--level {level or 'simple'} --out runs/{family}` and pass --checkpoint runs/{family}/final.pt")
 
 
+def policy_checkpoint(checkpoint: str | Path | None, family: str = "nbp") -> Path:
+    """The file a learned policy of ``family`` loads: ``checkpoint``, or without one the shipped
+    Simple checkpoint of ``family``; a one-line error when that is not there (for a family other
+    than ``nbp``, :func:`missing_checkpoint`: how to train one)."""
+    if checkpoint:
+        return Path(checkpoint)
+    path = shipped_checkpoint(None, family=family)
+    if not path.exists():
+        if family != "nbp":
+            raise missing_checkpoint(family)
+        raise NbpError(f"no checkpoint given and no shipped checkpoint at {path}: pass --checkpoint")
+    return path
+
+
 def family_checkpoint(family: str, checkpoint: str | Path | None) -> str:
     """The checkpoint a learned policy of ``family`` runs with when a run gives ``checkpoint``
     (``nbp evaluate``'s: ``--checkpoint``, or the level's shipped one of another family, or

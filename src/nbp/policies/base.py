@@ -9,6 +9,7 @@ scene.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,8 +51,6 @@ class Policy:
     @classmethod
     def option_names(cls) -> frozenset:
         """The names :meth:`__init__` takes as options."""
-        import dataclasses
-
         fields = dataclasses.fields(cls.options_config) if cls.options_config is not None else ()
         return frozenset(f.name for f in fields) | frozenset(cls.extra_options)
 

@@ -33,7 +33,7 @@ import torch
 
 from nbp.errors import NbpError
 from nbp.mapping.projection import surface_slice, window_index
-from nbp.model.checkpoint import load_checkpoint, missing_checkpoint, shipped_checkpoint
+from nbp.model.checkpoint import load_checkpoint, policy_checkpoint
 from nbp.policies.base import EpisodeContext
 from nbp.policies.nbp.config import NBPConfig
 from nbp.policies.nbp.maps import Knowledge
@@ -77,10 +77,7 @@ class SconePolicy(NBVPolicy):
                  config: SconeConfig | None = None, **options):
         super().__init__(config or SconeConfig(), **options)
         if model is None:
-            path = Path(checkpoint) if checkpoint else shipped_checkpoint(None, family=self.checkpoint_family)
-            if checkpoint is None and not path.exists():
-                raise missing_checkpoint(self.checkpoint_family)
-            model, _ = load_checkpoint(path, device=device)
+            model, _ = load_checkpoint(policy_checkpoint(checkpoint, self.checkpoint_family), device=device)
         if model.cfg.surface_slices < 1:
             raise NbpError(f"policy 'scone' needs a model with a surface-occupancy head (model preset scone, "
                            f"surface_slices > 0); {checkpoint or 'this model'} predicts a coverage-gain map "

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from nbp.errors import NbpError, NbpWarning
-from nbp.model.checkpoint import load_checkpoint, missing_checkpoint, shipped_checkpoint
+from nbp.model.checkpoint import load_checkpoint, policy_checkpoint
 from nbp.model.planning import node_values, observed_penalty_map, plan_greedy, window_frame, window_lattice
 from nbp.policies.base import EpisodeContext, Policy
 from nbp.policies.nbp.config import POLICY_CONFIGS, NBPConfig
@@ -72,12 +72,7 @@ class NBPPolicy(Policy):
                            "policies with those parts are named nbp-oracle-...")
         meta: dict = {}
         if model is None:
-            family = type(self).checkpoint_family
-            path = Path(checkpoint) if checkpoint else shipped_checkpoint(None, family=family)  # the Simple one
-            if checkpoint is None and not path.exists():
-                if family != "nbp":
-                    raise missing_checkpoint(family)
-                raise NbpError(f"no checkpoint given and no shipped checkpoint at {path}: pass --checkpoint")
+            path = policy_checkpoint(checkpoint, type(self).checkpoint_family)
             model, payload = load_checkpoint(path, preset=preset, device=device)
             meta = payload.get("meta") or {}
             self._check_labels(path, meta)
