@@ -41,15 +41,15 @@ from nbp.sim.env import ExplorationEnv
 class RecordingPolicy(NBPPolicy):
     """NBP that keeps, at each decision, its input and the unseen cells near it with their truth."""
 
-    oracle = True  # reads the scene's free space for the labels only; its decisions are NBP's
-
     def __init__(self, radius: float, **kwargs):
         super().__init__(**kwargs)
+        self.oracle = True  # the episode hands it the scene, for the labels only; its decisions are NBP's
         self.radius = radius
         self.states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def _graph(self, lat, pose, here, prob, allowed):
-        clear, known = self._clear_map(pose, here, prob, allowed, threshold=np.inf)  # clear = not seen blocked
+        clear, known = self.known.clear_map(pose, here, prob, allowed, np.inf,  # clear = not seen blocked
+                                            self.nbp.remember_allowed)
         size = prob.shape[0]
         centres = window_centres(here, self.cfg.extent, size)
         truly_free = true_free_window(self.context.scene.free, here, self.cfg.extent, size)

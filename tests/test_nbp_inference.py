@@ -326,3 +326,27 @@ def test_uniform_headings_draw_the_path_headings_seeded(small_scene, tiny_sim):
     assert np.array_equal(head1, poses("uniform")[0]) and not np.array_equal(head1, poses("uniform", seed=1)[0])
     with pytest.raises(NbpError, match="headings must be one of"):
         NBPPolicy(model=_NearFirst(preset("tiny")[0]), headings="random")
+
+
+def test_a_doorway_the_body_fits_through_stays_open_on_the_planning_map():
+    """Observed wall points block the cells within the body radius of them, not whole grown cells:
+    a 1 m doorway (0.5 m each side of the move, body radius 0.3 m) stays open at 31 cm cells (one
+    grown by a whole cell closed it)."""
+    from nbp.policies.nbp.maps import near_points
+
+    extent, size, radius = 40.0, 128, 0.3
+    centre = np.array([0.3, 0.1])  # the lattice is not aligned with the window's cells
+    ys = np.arange(-6.0, 6.0, 0.05)
+    wall = np.stack([np.full_like(ys, 2.25 + centre[0]), ys + centre[1]], axis=1)
+    wall = wall[np.abs(wall[:, 1] - centre[1]) > 0.5]  # the doorway: 1 m on the move's line
+    blocked = near_points(wall, window_centres(centre, extent, size), radius)
+    c = window_centres(centre, extent, size)
+    d = np.min(np.linalg.norm(c[..., None, :] - wall[None, None], axis=-1), axis=-1)
+    assert np.array_equal(blocked, d < radius)
+    lat = window_lattice(centre, 1.5, extent)
+    graph = map_graph(lat, ~blocked, extent)
+    a, b = lat.node_of(centre + [1.5, 0.0]), lat.node_of(centre + [3.0, 0.0])
+    assert graph[a, b] > 0  # through the doorway
+    a, b = lat.node_of(centre + [1.5, 1.5]), lat.node_of(centre + [3.0, 1.5])
+    assert graph[a, b] == 0  # through the wall
+    assert not near_points(np.zeros((0, 2)), c, radius).any()

@@ -219,6 +219,12 @@ class NBPPolicy(Policy):
         self.last_value, self.last_obstacle = v[0].float().cpu().numpy(), o[0].float().cpu().numpy()
         return self.last_value, self.last_obstacle
 
+    def _graph(self, lat, pose, here: np.ndarray, prob: np.ndarray, allowed: np.ndarray):
+        """The decision's planning graph on the window lattice ``lat`` (the traversability part);
+        the diagnostics in ``bench/`` record what it sees by overriding it."""
+        return planning_graph(self.nbp.traversability, self.known, lat, pose, here, prob, allowed, self.threshold,
+                              self.nbp.remember_allowed, self.context.scene)
+
     def _decide(self, pose, allowed: np.ndarray):
         n, known = self.nbp, self.known
         here = np.array([pose.x, pose.z])
@@ -226,8 +232,7 @@ class NBPPolicy(Policy):
         if self.truth is not None:
             value = self.truth.value_map(here, self.cfg)
         lat = window_lattice(here, self.step, self.cfg.extent)
-        graph = planning_graph(n.traversability, known, lat, pose, here, prob, allowed, self.threshold,
-                               n.remember_allowed, self.context.scene)
+        graph = self._graph(lat, pose, here, prob, allowed)
         self.timings["decisions"] += 1
         exclude = None
         if n.avoid_visited:

@@ -11,10 +11,10 @@ oracles, the scene's free space) into the graph of allowed moves of the window's
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from nbp.mapping.occupancy import FREE, OccupancyGrid
-from nbp.mapping.projection import SubVoxels, encode_state, window_centres, window_index
+from nbp.mapping.projection import SubVoxels, encode_state, window_centres
 from nbp.model.planning import clear_segments, freespace_graph, map_graph
 from nbp.sim.motion import MOVES
 
@@ -76,8 +76,10 @@ class Knowledge:
                   remember_allowed: bool) -> tuple[np.ndarray, np.ndarray]:
         """``(clear, known)`` ``(O, O)`` bool: where planning may go (predicted obstacle probability
         ``prob`` <= ``threshold``, or known free), and where the agent knows the floor is free (rays
-        crossed the cell at body height, it walked there, the bump sensor allows it). Cells holding
-        observed points in the body's height band, dilated by the body radius, are never clear."""
+        crossed the cell at body height, it walked there, the bump sensor allows it). A cell whose
+        centre lies within the body radius of an observed point in the body's height band is never
+        clear (cells holding such points, grown by the radius in whole cells, closed doorways the
+        body fits through: docs/experiments.md, "Hard")."""
         cfg, size = self.cfg, prob.shape[0]
         clear = prob <= threshold
         known = np.zeros((size, size), dtype=bool)
@@ -90,14 +92,7 @@ class Knowledge:
         pts = self.observed_points()
         if len(pts):
             band = (pts[:, 1] >= pose.y - self.agent.body_below) & (pts[:, 1] <= pose.y + self.agent.body_above)
-            idx = window_index(pts[band][:, [0, 2]], here, cfg.extent, size)
-            idx = idx[(idx >= 0).all(axis=1) & (idx < size).all(axis=1)]
-            hit = np.zeros((size, size), dtype=bool)
-            hit[idx[:, 0], idx[:, 1]] = True
-            r = int(np.ceil(self.agent.body_radius / (cfg.extent / size)))
-            if r > 0:
-                yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-                hit = ndimage.binary_dilation(hit, structure=(yy**2 + xx**2) <= r * r)
+            hit = near_points(pts[band][:, [0, 2]], window_centres(here, cfg.extent, size), self.agent.body_radius)
             clear &= ~hit
             known &= ~hit
         traj = np.array(self.trajectory)
@@ -127,6 +122,16 @@ class Knowledge:
             if not allowed[m]:
                 out.add((src, lat.node_of(here + MOVES[m] * self.step)))
         return out
+
+
+def near_points(points_xz: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
+    """``centres.shape[:-1]`` bool: whether each point of ``centres`` ``(..., 2)`` lies within
+    ``radius`` metres of one of ``points_xz`` ``(n, 2)`` (world x, z)."""
+    flat = centres.reshape(-1, 2)
+    if not len(points_xz):
+        return np.zeros(centres.shape[:-1], dtype=bool)
+    distance, _ = cKDTree(points_xz).query(flat, distance_upper_bound=radius)
+    return (distance < radius).reshape(centres.shape[:-1])
 
 
 def true_free_window(free, center_xz: np.ndarray, extent: float, size: int) -> np.ndarray:
