@@ -1,7 +1,7 @@
 r"""How well checkpoints predict the obstacle map where planning depends on the prediction.
 
     .venv/bin/python bench/obstacle_unseen.py --scenes data/aimdoom-val/simple --split test \
-        --checkpoints src/nbp/checkpoints/nbp_cpu_simple.pt,runs/train-simple/model_iter10.pt [--json out.json]
+        --checkpoints src/nbp/checkpoints/nbp_cpu_simple.pt,runs/train-simple/model_iter10.pt [--steps N] [--json out.json]
 
 Runs one NBP episode per scene (start 0, the scene's level budget) with the reference checkpoint
 (``--reference``, default the shipped one) and records, at every decision, the encoder input and
@@ -87,8 +87,11 @@ def main() -> None:
     ap.add_argument("--checkpoints", required=True, help="comma-separated checkpoints to score, required")
     ap.add_argument("--reference", default=None, help="checkpoint that drives the episodes [default: shipped]")
     ap.add_argument("--radius", type=float, default=12.0, help="metres around the agent [default: 12]")
+    ap.add_argument("--steps", type=int, default=None, help="episode steps [default: the level's budget]")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file [default: none]")
     args = ap.parse_args()
+    if args.steps is not None and args.steps < 1:
+        ap.error(f"--steps must be >= 1, got {args.steps}")
     if not args.radius > 0:
         ap.error(f"--radius must be > 0, got {args.radius}")
     if not [c for c in args.checkpoints.split(",") if c.strip()]:
@@ -98,7 +101,7 @@ def main() -> None:
     xs, masks, labels = [], [], []
     for path in discover_scenes(args.scenes, args.split):
         scene = load_scene(path, sim.agent, sim.coverage)
-        level_sim = sim.replace(max_steps=STEP_BUDGETS.get(scene.meta.get("level"), sim.max_steps))
+        level_sim = sim.replace(max_steps=args.steps or STEP_BUDGETS.get(scene.meta.get("level"), sim.max_steps))
         start = scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
         policy = RecordingPolicy(args.radius, checkpoint=args.reference, device="cpu")
         result = run_episode(ExplorationEnv(scene, level_sim), policy, start, seed=0, completeness_metrics=False)
