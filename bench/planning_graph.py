@@ -34,7 +34,7 @@ from nbp.errors import NbpError
 from nbp.eval.benchmark import discover_scenes
 from nbp.eval.episode import run_episode
 from nbp.model.checkpoint import shipped_checkpoint
-from nbp.model.planning import freespace_graph, window_frame, window_lattice
+from nbp.model.planning import freespace_graph, window_frame
 from nbp.policies.nbp import NBPPolicy
 from nbp.scenes.scene import load_scene
 from nbp.sim.env import ExplorationEnv
@@ -45,14 +45,6 @@ def reachable(graph, source: int) -> np.ndarray:
     out = np.zeros(graph.shape[0], dtype=bool)
     out[breadth_first_order(graph, source, directed=False, return_predecessors=False)] = True
     return out
-
-
-def move_cells(lat, frame, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The cells ``(m, k, 2)`` of ``frame`` on the moves ``i[m] -> j[m]`` and whether each is inside."""
-    t = np.linspace(0.0, 1.0, max(2, int(np.ceil(lat.step / (0.5 * frame.cell))) + 1))
-    pa, pb = lat.xz[i], lat.xz[j]
-    idx = frame.to_index(pa[:, None, :] + t[None, :, None] * (pb - pa)[:, None, :])
-    return idx, frame.inside(idx)
 
 
 class GraphRecordingPolicy(NBPPolicy):
@@ -78,7 +70,7 @@ class GraphRecordingPolicy(NBPPolicy):
         size = prob.shape[0]
         frame = window_frame(lat.origin, self.cfg.extent, size)
         seen_clear, _ = self.known.clear_map(pose, here, prob, allowed, 1.0, self.nbp.remember_allowed)
-        idx, inside = move_cells(lat, frame, i, j)
+        idx, inside = lat.move_cells(i, j, frame)
         causes = {"seen": 0, "predicted": 0}
         closing_prob = []
         for m in range(len(i)):
@@ -91,14 +83,13 @@ class GraphRecordingPolicy(NBPPolicy):
         self.records.append({"true": int(r_true.sum()), "planning": int(r_pred.sum()),
                              "both": int((r_pred & r_true).sum()), "planning_only": int((r_pred & ~r_true).sum()),
                              **causes, "closing_prob": closing_prob})
-        self._truth = r_true
+        self._lat, self._truth = lat, r_true
         return graph
 
     def _decide(self, pose, allowed):
         plan = super()._decide(pose, allowed)
         if plan.reachable:
-            lat = window_lattice(np.array([pose.x, pose.z]), self.step, self.cfg.extent)
-            self.records[-1]["goal_reachable"] = bool(self._truth[lat.node_of(plan.positions[-1])])
+            self.records[-1]["goal_reachable"] = bool(self._truth[self._lat.node_of(plan.positions[-1])])
         return plan
 
 

@@ -40,8 +40,6 @@ class Lattice:
         largest cost of a cell the segment crosses``."""
         side = self.side
         ids = np.arange(side * side).reshape(side, side)
-        n_samples = max(2, int(np.ceil(self.step / (0.5 * frame.cell))) + 1)
-        t = np.linspace(0.0, 1.0, n_samples)
         rows, cols, costs = [], [], []
         x_min, x_max, z_min, z_max = frame.extent()
         node_in = ((self.xz[:, 0] >= x_min) & (self.xz[:, 0] < x_max) & (self.xz[:, 1] >= z_min)
@@ -50,10 +48,7 @@ class Lattice:
             a_ids, b_ids = a_ids.ravel(), b_ids.ravel()
             both = node_in[a_ids] & node_in[b_ids]
             a_ids, b_ids = a_ids[both], b_ids[both]
-            pa, pb = self.xz[a_ids], self.xz[b_ids]
-            pts = pa[:, None, :] + t[None, :, None] * (pb - pa)[:, None, :]
-            idx = frame.to_index(pts)
-            inside = frame.inside(idx)
+            idx, inside = self.move_cells(a_ids, b_ids, frame)
             ok_cell = np.zeros(inside.shape, dtype=bool)
             ok_cell[inside] = clear[idx[inside][:, 0], idx[inside][:, 1]]
             ok = ok_cell.all(axis=1)
@@ -72,6 +67,15 @@ class Lattice:
             r, c, w = r[keep], c[keep], w[keep]
         n = side * side
         return csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
+
+    def move_cells(self, a_ids: np.ndarray, b_ids: np.ndarray, frame: GridFrame) -> tuple[np.ndarray, np.ndarray]:
+        """The cells of ``frame`` that :meth:`graph` checks on the moves ``a_ids[m] -> b_ids[m]``
+        (node ids): indices ``(m, k, 2)`` of ``k`` points sampled every half cell or closer, and
+        ``(m, k)`` bool whether each lies inside ``frame``."""
+        t = np.linspace(0.0, 1.0, max(2, int(np.ceil(self.step / (0.5 * frame.cell))) + 1))
+        pa, pb = self.xz[a_ids], self.xz[b_ids]
+        idx = frame.to_index(pa[:, None, :] + t[None, :, None] * (pb - pa)[:, None, :])
+        return idx, frame.inside(idx)
 
 
 def shortest_paths(graph: csr_matrix, source: int) -> tuple[np.ndarray, np.ndarray]:

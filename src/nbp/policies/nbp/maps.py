@@ -81,18 +81,19 @@ class Knowledge:
         clear (cells holding such points, grown by the radius in whole cells, closed doorways the
         body fits through: docs/experiments.md, "Hard")."""
         cfg, size = self.cfg, prob.shape[0]
+        centres = window_centres(here, cfg.extent, size)
         clear = prob <= threshold
         known = np.zeros((size, size), dtype=bool)
         if self.occupancy is not None:  # cells the rays crossed at body height
             occ = self.occupancy
-            idx = occ.frame.to_index(window_centres(here, cfg.extent, size))
+            idx = occ.frame.to_index(centres)
             inside = occ.frame.inside(idx)
             known[inside] = occ.state[idx[inside][:, 0], idx[inside][:, 1]] == FREE
         clear |= known
         pts = self.observed_points()
         if len(pts):
             band = (pts[:, 1] >= pose.y - self.agent.body_below) & (pts[:, 1] <= pose.y + self.agent.body_above)
-            hit = near_points(pts[band][:, [0, 2]], window_centres(here, cfg.extent, size), self.agent.body_radius)
+            hit = near_points(pts[band][:, [0, 2]], centres, self.agent.body_radius)
             clear &= ~hit
             known &= ~hit
         traj = np.array(self.trajectory)
@@ -128,6 +129,10 @@ def near_points(points_xz: np.ndarray, centres: np.ndarray, radius: float) -> np
     """``centres.shape[:-1]`` bool: whether each point of ``centres`` ``(..., 2)`` lies within
     ``radius`` metres of one of ``points_xz`` ``(n, 2)`` (world x, z)."""
     flat = centres.reshape(-1, 2)
+    # Only the points that can be that near one of the centres go into the tree (the map holds the
+    # whole episode's points, a window only those around the agent).
+    lo, hi = flat.min(axis=0) - radius, flat.max(axis=0) + radius
+    points_xz = points_xz[((points_xz >= lo) & (points_xz <= hi)).all(axis=1)]
     if not len(points_xz):
         return np.zeros(centres.shape[:-1], dtype=bool)
     distance, _ = cKDTree(points_xz).query(flat, distance_upper_bound=radius)
