@@ -89,8 +89,21 @@ class GraphRecordingPolicy(NBPPolicy):
     def _decide(self, pose, allowed):
         plan = super()._decide(pose, allowed)
         if plan.reachable:
-            self.records[-1]["goal_reachable"] = bool(self._truth[self._lat.node_of(plan.positions[-1])])
+            goal = np.asarray(plan.positions[-1], dtype=np.float64)
+            rec = self.records[-1]
+            rec["goal_reachable"] = bool(self._truth[self._lat.node_of(goal)])
+            rec["goal_free"] = bool(self.context.scene.free.is_free(goal[None])[0])
+            rec["goal_cell_blocked"] = bool(not self.context.scene.free.is_free(self._cell_points(goal, pose)).any())
         return plan
+
+    def _cell_points(self, goal: np.ndarray, pose) -> np.ndarray:
+        """``(16, 2)``: a 4 x 4 grid of points over the value-map cell that holds ``goal``."""
+        size, extent = self.cfg.value_size, self.cfg.extent
+        cell = extent / size
+        corner = np.array([pose.x, pose.z]) - extent / 2
+        lo = corner + np.floor((goal - corner) / cell) * cell
+        u = (np.arange(4) + 0.5) / 4 * cell
+        return lo + np.stack(np.meshgrid(u, u, indexing="ij"), axis=-1).reshape(-1, 2)
 
 
 def main() -> None:
@@ -130,6 +143,11 @@ def main() -> None:
     goals = [r["goal_reachable"] for r in records if "goal_reachable" in r]
     if goals:
         print(f"goals truly reachable: {np.mean(goals):.2f} of {len(goals)} decisions with a goal")
+        out = [r for r in records if "goal_reachable" in r and not r["goal_reachable"]]
+        if out:
+            print(f"of the goals not truly reachable ({len(out)}): in the scene's reachable free space (reached "
+                  f"from outside the window) {np.mean([r['goal_free'] for r in out]):.2f}; value-map cell wholly "
+                  f"blocked {np.mean([r['goal_cell_blocked'] for r in out]):.2f}")
     if len(probs):
         q = np.quantile(probs, [0.1, 0.25, 0.5, 0.75, 0.9])
         print(f"highest obstacle probability along the predicted closing edges ({len(probs)}): quantiles "
