@@ -204,8 +204,11 @@ def run_task(task: dict) -> dict:
     rng = np.random.default_rng(task["seed"])
     agent = sim.agent
     views = None
+    # Every label source starts on the lattice through the scene's first start, as the benchmark's
+    # episodes do: the generator's doorways lie on it, and the lattice through a random point of the
+    # floor may miss them (9 % of simple_000003's floor reachable) and confine the trajectory.
+    start = lattice_start(env.scene, rng, agent.n_headings, agent.move_step)
     if tcfg.value_labels == "oracle":
-        start = lattice_start(env.scene, rng, agent.n_headings, agent.move_step)
         views = _state.get("views")
         if views is None:  # every start of one scene lies on one lattice: its view sets are kept
             from nbp.oracle.views import LatticeViews
@@ -217,9 +220,6 @@ def run_task(task: dict) -> dict:
             if task.get("views_cache"):
                 views.load(task["views_cache"])
             _state["views"] = views
-    else:
-        start = env.scene.start_poses(len(env.scene.recorded_starts) + 1, int(rng.integers(2**31)),
-                                      agent.n_headings, agent.move_step)[-1]
     rendered = views.rendered if views is not None else 0
     samples, stats = collect_trajectory(env, model, model.cfg, tcfg, start, rng, "cpu", views)
     if views is not None and task.get("views_cache") and views.rendered > rendered:
