@@ -40,25 +40,6 @@ def test_labels_by_hand():
     assert mask.sum() == 3 and target[2, 2, 3] == pytest.approx(30.0)
 
 
-def test_wholly_blocked_value_cells_are_labelled_zero_in_every_channel():
-    from nbp.train.labels import blocked_value_cells
-
-    obstacle = np.zeros((8, 8), dtype=bool)  # a 4 x 4 value map, 2 x 2 obstacle cells each
-    obstacle[:2, :2] = True  # value cell (0, 0) wholly blocked
-    obstacle[2:4, 0] = True  # value cell (1, 0) half blocked: the agent may stand in it
-    obstacle[6:, 6:] = True  # value cell (3, 3) wholly blocked, but labelled: the label stays
-    zero = blocked_value_cells(obstacle, 4)
-    assert zero.tolist() == [[True, False, False, False], [False] * 4, [False] * 4, [False, False, False, True]]
-    flat = np.array([0 * 16 + 3 * 4 + 3, 1 * 16 + 2 * 4 + 2], np.int32)
-    target, mask = dense_value_target((flat, np.array([5.0, 7.0], np.float32)), 2, 4, zero=zero)
-    assert mask[:, 0, 0].all() and (target[:, 0, 0] == 0).all()  # both channels, labelled 0
-    assert not mask[:, 1, 0].any()
-    assert target[0, 3, 3] == 5.0 and mask[1, 3, 3] and target[1, 3, 3] == 0.0
-    assert target[1, 2, 2] == 7.0 and mask.sum() == 2 + 2 + 1
-    with pytest.raises(ValueError):
-        blocked_value_cells(np.zeros((6, 6), bool), 4)
-
-
 def test_obstacle_label_from_free_space():
     from nbp.scenes.scene import build_scene
 

@@ -154,9 +154,6 @@ VALUE_LABELS = ("paths", "oracle", "self", "surface")
 def check_labels(mcfg: ModelConfig, tcfg: "TrainConfig") -> None:
     """A one-line error when the value head and its label source do not fit: a surface-occupancy
     head (``surface_slices`` > 0) learns only ``value_labels="surface"``, a coverage-gain head any other."""
-    if mcfg.surface_slices > 0 and tcfg.label_blocked_cells:
-        raise NbpError("train: label_blocked_cells labels a coverage-gain head; a surface-occupancy head "
-                       "(surface_slices > 0) is labelled in every cell already")
     if (mcfg.surface_slices > 0) != (tcfg.value_labels == "surface"):
         raise NbpError(f"train: value_labels={tcfg.value_labels!r} does not fit a model with surface_slices="
                        f"{mcfg.surface_slices}: a surface-occupancy head (surface_slices > 0, the scone preset) "
@@ -229,10 +226,6 @@ class TrainConfig:
     # with "oracle" labels it makes the value map rank a point's headings, which the plain MSE
     # leaves at chance. It has no effect with "paths" labels (one heading per labelled cell).
     heading_contrast: float = 0.0
-    # Label the value-map cells the agent cannot stand in anywhere (every obstacle-map cell of them
-    # blocked in the stored obstacle target: walls, the void around the map) 0 in every channel, so
-    # the value head does not rate points beyond walls (nbp.train.labels). Not with a surface head.
-    label_blocked_cells: bool = False
     workers: int = 2  # collection processes (0 = in the main process)
     # Simulator settings for collection only ("section.key=value", see nbp.config.parse_overrides).
     sim_overrides: tuple[str, ...] = ()
@@ -277,8 +270,6 @@ class TrainConfig:
         if self.select_policy not in learned_policy_names():
             raise NbpError(f"train: select_policy must be one of {', '.join(learned_policy_names())}, "
                            f"got {self.select_policy!r}")
-        if not isinstance(self.label_blocked_cells, bool):
-            raise NbpError(f"train: label_blocked_cells must be true or false, got {self.label_blocked_cells!r}")
         if self.value_labels not in VALUE_LABELS:
             raise NbpError(f"train: value_labels must be one of {', '.join(VALUE_LABELS)}, got {self.value_labels!r}")
         if isinstance(self.self_label_voxels, bool) or not (self.self_label_voxels > 0

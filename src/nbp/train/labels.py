@@ -18,13 +18,6 @@ window and height slices is labelled, 1 x ``value_scale`` where one of the scene
 surface points lies in it, else 0 (:func:`surface_labels`; stored sparse as the occupied cells, read
 dense by :func:`dense_value_target`).
 
-Blocked cells (``TrainConfig.label_blocked_cells``): the value-map cells the agent cannot stand in
-anywhere (every obstacle-map cell inside them blocked: walls, and the void around the map) are
-labelled 0 for every channel, read from the stored obstacle target when a batch is made
-(:func:`blocked_value_cells`), so a replay memory of before holds them too. Without them the value
-head is unconstrained there (the oracle labels only the reachable lattice points) and rates points
-beyond walls high, and the goals planning picks lie there.
-
 Obstacle map: the scene's ground-truth free space at the agent's height (the mesh cut by the
 body's slab, dilated by the body radius: :class:`nbp.scenes.freespace.FreeSpace`), sampled at
 the cell centres of the window around the agent: 1 = the agent cannot stand there.
@@ -104,28 +97,14 @@ def obstacle_label(free, center_xz: np.ndarray, extent: float, size: int) -> np.
     return ~free.is_free(c.reshape(-1, 2)).reshape(size, size)
 
 
-def blocked_value_cells(obstacle: np.ndarray, value_size: int) -> np.ndarray:
-    """``(V, V)`` bool: the value-map cells whose every obstacle-map cell is blocked, from an obstacle
-    target ``(O, O)`` (True = the agent cannot stand there) of the same window, ``O`` a multiple of
-    ``V = value_size``."""
-    o = np.asarray(obstacle, dtype=bool)
-    f = o.shape[0] // value_size
-    if f < 1 or o.shape != (value_size * f, value_size * f):
-        raise ValueError(f"obstacle target {o.shape} is not a multiple of the value map's {value_size}")
-    return o.reshape(value_size, f, value_size, f).all(axis=(1, 3))
-
-
 def dense_value_target(labels: tuple[np.ndarray, np.ndarray], n_headings: int, size: int,
-                       dense: bool = False, zero: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                       dense: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Sparse labels -> ``(target (N_c, V, V) float32, mask (N_c, V, V) bool)``; a cell labelled
     twice keeps its last value. ``n_headings``: the value head's channels N_c. ``dense``: every cell
-    is labelled, 0 where the sparse labels list none (the surface labels). ``zero`` ``(V, V)`` bool:
-    cells labelled 0 in every channel where the sparse labels list none (:func:`blocked_value_cells`)."""
+    is labelled, 0 where the sparse labels list none (the surface labels)."""
     flat, val = labels
     target = np.zeros(n_headings * size * size, dtype=np.float32)
     mask = np.full(n_headings * size * size, dense, dtype=bool)
-    if zero is not None:
-        mask.reshape(n_headings, size, size)[:, np.asarray(zero, dtype=bool)] = True
     target[flat] = val
     mask[flat] = True
     return target.reshape(n_headings, size, size), mask.reshape(n_headings, size, size)

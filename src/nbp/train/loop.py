@@ -47,21 +47,17 @@ from nbp.model.network import NbpNet
 from nbp.progress import progress_bar
 from nbp.train import collect as collection
 from nbp.train.distributed import BatchNormSteps, Ranks, session
-from nbp.train.labels import blocked_value_cells, dense_value_target
+from nbp.train.labels import dense_value_target
 from nbp.train.memory import ReplayMemory
 from nbp.train.run import Run, open_run
 
 
-def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device,
-             label_blocked: bool = False) -> tuple[torch.Tensor, ...]:
+def to_batch(data: dict, idx: np.ndarray, cfg: ModelConfig, device) -> tuple[torch.Tensor, ...]:
     """Tensors of samples ``idx`` of gathered memory ``data``: inputs ``(B, K+1, S, S)``, value
-    target and mask ``(B, N_c, V, V)`` (N_c = ``value_channels``), obstacle target ``(B, O, O)``.
-    ``label_blocked``: the wholly blocked value cells are labelled 0 (``TrainConfig.label_blocked_cells``)."""
+    target and mask ``(B, N_c, V, V)`` (N_c = ``value_channels``), obstacle target ``(B, O, O)``."""
     x = torch.from_numpy(data["inputs"][idx].astype(np.float32))
     dense = cfg.surface_slices > 0  # a surface field: every cell labelled, the stored ones are the occupied
-    tm = [dense_value_target(data["labels"][i], cfg.value_channels, cfg.value_size, dense,
-                             blocked_value_cells(data["obstacle"][i], cfg.value_size) if label_blocked else None)
-          for i in idx]
+    tm = [dense_value_target(data["labels"][i], cfg.value_channels, cfg.value_size, dense) for i in idx]
     vt = torch.from_numpy(np.stack([t for t, _ in tm]))
     vm = torch.from_numpy(np.stack([m for _, m in tm]))
     ot = torch.from_numpy(data["obstacle"][idx].astype(np.float32))
@@ -82,17 +78,15 @@ def use_bf16(setting: str, device: torch.device) -> bool:
     return False
 
 
-def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConfig, batch: int, device,
-             label_blocked: bool = False) -> dict:
-    """Mean loss parts over a gathered set (eval mode); MSE averaged over labelled cells
-    (``label_blocked``: as :func:`to_batch`)."""
+def evaluate(model: NbpNet, loss_fn: UncertaintyLoss, data: dict, cfg: ModelConfig, batch: int, device) -> dict:
+    """Mean loss parts over a gathered set (eval mode); MSE averaged over labelled cells."""
     model.eval()
     n = len(data["step"])
     tot = se = n_lab = bce = correct = cells = contrast = 0.0
     with torch.no_grad():
         for a in range(0, n, batch):
             idx = np.arange(a, min(n, a + batch))
-            x, vt, vm, ot = to_batch(data, idx, cfg, device, label_blocked)
+            x, vt, vm, ot = to_batch(data, idx, cfg, device)
             v, o = model(x)
             total, parts = loss_fn(v, o, vt, vm, ot)
             k = len(idx)
@@ -386,7 +380,7 @@ def optimise(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig
                 if j % ranks.world != ranks.rank:  # another rank's pass
                     continue
                 idx = chunk[a:a + tcfg.batch_size]
-                x, vt, vm, ot = to_batch(data, idx, mcfg, device, tcfg.label_blocked_cells)
+                x, vt, vm, ot = to_batch(data, idx, mcfg, device)
                 if bn is not None:
                     bn.before()
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
@@ -429,8 +423,7 @@ def validate(run: Run, memory: ReplayMemory, learner: Learner, mcfg: ModelConfig
 
     tcfg, out, state = run.tcfg, run.out, run.state
     model, loss_fn, opt = learner.model, learner.loss_fn, learner.opt
-    val = evaluate(model, loss_fn, memory.gather(memory.val_rows()), mcfg, tcfg.batch_size, device,
-                   tcfg.label_blocked_cells)
+    val = evaluate(model, loss_fn, memory.gather(memory.val_rows()), mcfg, tcfg.batch_size, device)
     learner.sched.step(val["loss"])
     improved = state["best_val"] is None or val["loss"] < state["best_val"]
     meta = {"iteration": n, "val": val, "config": run.config["train"]}
