@@ -242,6 +242,15 @@ def test_two_tiny_iterations_of_self_labels_train_and_resume(tmp_path, monkeypat
     assert len(mem.index["shards"]) == 4
     values = np.concatenate([mem.load(s["name"])["label_value"] for s in mem.index["shards"]])
     assert len(values) and (values >= 0).all() and values.max() > 0
+    # Every trajectory starts on the lattice through its scene's first start, as the episodes do.
+    from nbp.scenes.scene import load_scene
+
+    for s in mem.index["shards"]:
+        meta = json.loads(str(mem.load(s["name"])["meta"]))
+        scene = load_scene(meta["scene"], sim.agent, sim.coverage)
+        first = scene.start_poses(1, 0, sim.agent.n_headings, sim.agent.move_step)[0]
+        offset = (np.array([meta["start"]["x"], meta["start"]["z"]]) - first.xz) / sim.agent.move_step
+        assert np.allclose(offset, np.round(offset), atol=1e-6)
 
     # The same run killed in the middle of iteration 2's training (after its first saved step), then resumed.
     part = tmp_path / "part"
