@@ -1,8 +1,9 @@
 """Ship one iteration of a training run as the package's checkpoint of a level.
 
-    python scripts/ship_checkpoint.py RUN ITERATION LEVEL --selection "why this iteration" [--cores 2]
+    python scripts/ship_checkpoint.py RUN ITERATION LEVEL --selection "why this iteration" [--cores 2] [--family nbp]
 
-Copies ``RUN/model_iter<ITERATION>.pt`` to ``src/nbp/checkpoints/nbp_cpu_<LEVEL>.pt`` with, in its
+Copies ``RUN/model_iter<ITERATION>.pt`` to ``src/nbp/checkpoints/<prefix>_<LEVEL>.pt`` (the prefix of the
+checkpoint ``--family``: ``nbp_cpu``, ``macarons_cpu``, ``scone_cpu``; ``nbp.model.checkpoint.FAMILIES``) with, in its
 meta, the selection note and the compute it took (wall seconds of collection, training and
 selection up to that iteration, from the run's ``state.json`` and ``log.csv``; CPU-hours = wall
 hours x ``--cores``, an upper bound: the run's processes shared that many cores; a run started with
@@ -24,6 +25,8 @@ from pathlib import Path
 
 import torch
 
+from nbp.model.checkpoint import CHECKPOINTS, FAMILIES
+
 ROOT = Path(__file__).resolve().parents[1]
 LIMIT = 20 * 2**20
 
@@ -35,6 +38,8 @@ def main(argv=None) -> int:
     p.add_argument("level")
     p.add_argument("--selection", required=True, help="how the iteration was chosen (stored in the meta)")
     p.add_argument("--cores", type=int, default=2, help="cores the run had (CPU-hours = wall hours x cores)")
+    p.add_argument("--family", default="nbp", choices=sorted(FAMILIES),
+                   help="the checkpoint family, whose file prefix the shipped name takes [default: nbp]")
     p.add_argument("--machine", default="", help="the machine, in words (stored in the meta)")
     p.add_argument("--obstacle-threshold", type=float, default=None,
                    help="the obstacle threshold the policies plan with (meta['obstacle_threshold']) [default: the run's]")
@@ -72,7 +77,7 @@ def main(argv=None) -> int:
         payload["meta"]["calibrated_obstacle_threshold"] = payload["meta"].get("obstacle_threshold")
         payload["meta"]["obstacle_threshold"] = args.obstacle_threshold
         payload["meta"]["obstacle_threshold_source"] = args.threshold_source
-    dest = ROOT / "src" / "nbp" / "checkpoints" / f"nbp_cpu_{args.level}.pt"
+    dest = CHECKPOINTS / f"{FAMILIES[args.family][0]}_{args.level}.pt"
     torch.save(payload, dest)
     size = dest.stat().st_size
     if size > LIMIT:
