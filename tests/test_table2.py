@@ -91,6 +91,17 @@ def test_every_shipped_checkpoint_is_complete():
             assert path.with_suffix(suffix).is_file(), path.name + suffix
 
 
+def test_the_baselines_shipped_simple_checkpoints_fit_their_policies(recwarn):
+    """``scone`` and ``macarons`` load their own family's shipped Simple model, of the head and labels
+    their rule needs (no warning of another model's labels)."""
+    from nbp.policies.registry import make_policy
+
+    scone, macarons = make_policy("scone"), make_policy("macarons")
+    assert scone.model.cfg.surface_slices > 0
+    assert macarons.model.cfg.surface_slices == 0 and macarons.model.cfg.value_channels == macarons.model.cfg.n_headings
+    assert not [w for w in recwarn if "expects a model" in str(w.message)]
+
+
 def test_evaluate_picks_the_scene_levels_checkpoint(tmp_path, monkeypatch):
     data = _dataset(tmp_path / "data")
     monkeypatch.setattr(ckpt_module, "CHECKPOINTS", tmp_path / "ck")

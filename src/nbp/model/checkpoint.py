@@ -30,8 +30,8 @@ VERSION = 1
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 #: Checkpoint family (a learned policy's ``checkpoint_family``) -> (file prefix of its shipped
 #: checkpoints, the model preset that trains one). The NBP policies take ``nbp``; ``macarons`` needs a
-#: model trained on its self-supervised labels, ``scone`` one with a surface-occupancy head (none of
-#: either is shipped yet).
+#: model trained on its self-supervised labels, ``scone`` one with a surface-occupancy head (each
+#: ships a Simple one).
 FAMILIES = {"nbp": ("nbp_cpu", "cpu"), "macarons": ("macarons_cpu", "macarons"), "scone": ("scone_cpu", "scone")}
 
 

@@ -59,8 +59,8 @@ class SconeConfig(NBVConfig):
 
 class SconePolicy(NBVPolicy):
     """``scone``: the module docstring. ``checkpoint``: a model of the ``scone`` preset (a
-    surface-occupancy head; default: the shipped ``scone_cpu_simple.pt``, of which none is shipped
-    yet); ``model``: a model object instead; ``device``: torch device (default CUDA when present);
+    surface-occupancy head; default: the shipped ``scone_cpu_<level>.pt``, of which
+    the Simple one exists); ``model``: a model object instead; ``device``: torch device (default CUDA when present);
     ``config`` or single :class:`SconeConfig` fields as keywords.
 
     After a decision, ``last_field`` holds the predicted field ``(surface_slices, V, V)``
