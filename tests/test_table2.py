@@ -91,6 +91,20 @@ def test_every_shipped_checkpoint_is_complete():
             assert path.with_suffix(suffix).is_file(), path.name + suffix
 
 
+def test_every_shipped_checkpoints_run_config_reads_back():
+    """A shipped model's run config (beside it and in its meta) is one this code reads: its run can be
+    resumed and the model used as ``--init``, also when it was trained with a setting removed since."""
+    import torch
+
+    from nbp.model.config import ModelConfig, TrainConfig
+
+    for path in sorted(ckpt_module.CHECKPOINTS.glob("*.pt")):
+        saved = json.loads(path.with_suffix(".config.json").read_text())
+        TrainConfig.from_dict(saved["train"])
+        ModelConfig.from_dict(saved["model"])
+        TrainConfig.from_dict(torch.load(path, map_location="cpu", weights_only=True)["meta"]["config"])
+
+
 def test_the_baselines_shipped_simple_checkpoints_fit_their_policies(recwarn):
     """``scone`` and ``macarons`` load their own family's shipped Simple model, of the head and labels
     their rule needs (no warning of another model's labels)."""

@@ -162,7 +162,7 @@ def check_labels(mcfg: ModelConfig, tcfg: "TrainConfig") -> None:
 
 #: Training settings measured and removed, with the default at which a saved run config may hold them.
 REMOVED_TRAIN_SETTINGS = {"collect_greedy": 0.0, "collect_rate_offset": 3.0, "obstacle_focus": 1.0,
-                          "obstacle_focus_radius": 12.0, "augment": "none"}
+                          "obstacle_focus_radius": 12.0, "augment": "none", "label_blocked_cells": False}
 
 
 @dataclass(frozen=True)
