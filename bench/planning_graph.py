@@ -33,6 +33,7 @@ from nbp.config import STEP_BUDGETS, sim_preset
 from nbp.errors import NbpError
 from nbp.eval.benchmark import discover_scenes
 from nbp.eval.episode import run_episode
+from nbp.mapping.projection import window_centres, window_index
 from nbp.model.checkpoint import shipped_checkpoint
 from nbp.model.planning import freespace_graph, window_frame
 from nbp.policies.nbp import NBPPolicy
@@ -99,11 +100,10 @@ class GraphRecordingPolicy(NBPPolicy):
     def _cell_points(self, goal: np.ndarray, pose) -> np.ndarray:
         """``(16, 2)``: a 4 x 4 grid of points over the value-map cell that holds ``goal``."""
         size, extent = self.cfg.value_size, self.cfg.extent
-        cell = extent / size
-        corner = np.array([pose.x, pose.z]) - extent / 2
-        lo = corner + np.floor((goal - corner) / cell) * cell
-        u = (np.arange(4) + 0.5) / 4 * cell
-        return lo + np.stack(np.meshgrid(u, u, indexing="ij"), axis=-1).reshape(-1, 2)
+        here = np.array([pose.x, pose.z])
+        iz, ix = window_index(goal, here, extent, size)
+        fine = window_centres(here, extent, 4 * size)  # 4 x 4 sub-cells per value-map cell
+        return fine[4 * iz:4 * iz + 4, 4 * ix:4 * ix + 4].reshape(-1, 2)
 
 
 def main() -> None:
