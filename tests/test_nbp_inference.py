@@ -328,6 +328,44 @@ def test_uniform_headings_draw_the_path_headings_seeded(small_scene, tiny_sim):
         NBPPolicy(model=_NearFirst(preset("tiny")[0]), headings="random")
 
 
+def test_gain_headings_face_the_view_of_most_unknown_voxels_on_the_way(small_scene, tiny_sim):
+    """``headings="gain"``: at every point on the way to a goal the camera faces the heading whose
+    view crosses most unknown voxels of the agent's voxel map as it is when the move is made (the
+    gains nbv-ig's tests check against a brute-force count); the goals keep the model's heading."""
+    env = ExplorationEnv(small_scene, tiny_sim)
+    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
+    policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), headings="gain")
+    asked = []
+    original = type(policy).act
+
+    def act(obs, info):
+        move, heading = original(policy, obs, info)
+        if asked and asked[-1][0] is None:  # gains were asked this step
+            asked[-1][0] = heading
+        return move, heading
+
+    def reset(context, reset=policy.reset):
+        reset(context)
+        gains = policy.views.gains
+
+        def spy(positions, weights=None):
+            out = gains(positions, weights)
+            asked.append([None, positions.copy(), out.copy()])
+            return out
+
+        policy.views.gains = spy
+
+    policy.reset, policy.act = reset, act
+    traj = np.array(run_episode(env, policy, start, seed=0).trajectory)
+    assert len(asked) >= 5 and policy.stats["path_moves"] > policy.stats["decisions"]
+    for heading, positions, gains in asked:
+        assert positions.shape == (1, 3) and heading == int(np.argmax(gains[0]))
+    assert len({h for h, _, _ in asked}) >= 2
+    on_the_way = {tuple(np.round(p[0, [0, 2]], 3)) for _, p, _ in asked}
+    goals = [i for i, row in enumerate(traj[1:], 1) if tuple(np.round(row[:2], 3)) not in on_the_way]
+    assert goals and all(traj[i, 2] == 0 for i in goals)  # _NearFirst: every heading the same, the first wins
+
+
 def test_a_doorway_the_body_fits_through_stays_open_on_the_planning_map():
     """Observed wall points block the cells within the body radius of them, not whole grown cells:
     a 1 m doorway (0.5 m each side of the move, body radius 0.3 m) stays open at 31 cm cells (one

@@ -72,7 +72,7 @@ def test_a_candidate_views_gain_is_the_brute_force_count_of_unknown_voxels_its_r
     start = Pose(0.0, sim.agent.camera_height, 0.0, 0, sim.agent.n_headings)
     policy = NBVPolicy(extent=24.0, gain_rays=100, gain_range=6.0, min_gain=0)
     policy.reset(EpisodeContext(config=sim, start=start, seed=0))
-    vmap = policy.map
+    vmap = policy.views.map
     # A hand-made map: a room with walls 4 m out (a doorway in one), a pillar, known free space
     # around the agent, and beyond it a random mix of unknown and free voxels.
     rng = np.random.default_rng(3)
@@ -95,7 +95,7 @@ def test_a_candidate_views_gain_is_the_brute_force_count_of_unknown_voxels_its_r
     views = [(nodes[0], 3), (policy.lattice.node_of(start.xz), 1), (nodes[-1], 6), (nodes[5], 4)]
     for node, heading in views:
         position = np.array([policy.lattice.xz[node, 0], start.y, policy.lattice.xz[node, 1]])
-        expected = _fine_step_gain(vmap, position, policy.directions[heading], policy.gain_range, 1e-4)
+        expected = _fine_step_gain(vmap, position, policy.views.directions[heading], policy.views.gain_range, 1e-4)
         assert policy.last_gains[node][heading] == expected > 0
 
 
@@ -104,7 +104,7 @@ def test_it_moves_towards_the_best_view_and_faces_it(tiny_sim):
     start = Pose(0.0, sim.agent.camera_height, 0.0, 0, sim.agent.n_headings)
     policy = NBVPolicy(extent=24.0, horizon=1)
     policy.reset(EpisodeContext(config=sim, start=start, seed=0))
-    vmap = policy.map
+    vmap = policy.views.map
     vmap.state[:] = FREE
     # All known and free but one unknown block 6 m along -Z, behind a wall for views from here.
     lo, hi = vmap.index(np.array([-1.0, 0.5, -7.0])), vmap.index(np.array([1.0, 3.0, -5.0]))

@@ -99,7 +99,7 @@ def test_a_views_weighted_gain_is_the_brute_force_sum_of_the_field_over_its_rays
     start = Pose(0.0, sim.agent.camera_height, 0.0, 0, sim.agent.n_headings)
     policy = SconePolicy(model=_tiny_surface_model(None), extent=24.0, gain_rays=100, gain_range=6.0, min_gain=0)
     policy.reset(EpisodeContext(config=sim, start=start, seed=0))
-    cfg, vmap = policy.mcfg, policy.map
+    cfg, vmap = policy.mcfg, policy.views.map
     rng = np.random.default_rng(5)
     field = rng.random((cfg.surface_slices, cfg.value_size, cfg.value_size)).astype(np.float32)
     policy.predict = lambda pose: field  # a field of many values: each voxel must take its own cell's
@@ -125,14 +125,14 @@ def test_a_views_weighted_gain_is_the_brute_force_sum_of_the_field_over_its_rays
     assert np.allclose(policy.weights, weight)
     for node, heading in [(nodes[0], 3), (policy.lattice.node_of(start.xz), 1), (nodes[-1], 6), (nodes[5], 4)]:
         position = np.array([policy.lattice.xz[node, 0], start.y, policy.lattice.xz[node, 1]])
-        voxels = _rays_voxels(vmap, position, policy.directions[heading], policy.gain_range, 1e-4)
+        voxels = _rays_voxels(vmap, position, policy.views.directions[heading], policy.views.gain_range, 1e-4)
         expected = sum(float(weight[v]) for v in voxels)
         assert len(voxels) > 0 and policy.last_gains[node][heading] == pytest.approx(expected, rel=1e-5)
     # nbv-ig's own gains: the counts, as before (no weights)
-    counts = vmap.gains(np.array([[0.0, start.y, 0.0]]), policy.directions, policy.gain_range)
+    counts = vmap.gains(np.array([[0.0, start.y, 0.0]]), policy.views.directions, policy.views.gain_range)
     assert counts.dtype == np.int64
-    assert counts[0, 1] == len(_rays_voxels(vmap, np.array([0.0, start.y, 0.0]), policy.directions[1],
-                                            policy.gain_range, 1e-4))
+    assert counts[0, 1] == len(_rays_voxels(vmap, np.array([0.0, start.y, 0.0]), policy.views.directions[1],
+                                            policy.views.gain_range, 1e-4))
 
 
 # -- the policy -----------------------------------------------------------------------------------

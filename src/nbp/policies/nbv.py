@@ -263,6 +263,47 @@ class VoxelMap:
         return out if weighted else out.astype(np.int64)  # counts: exact in float64
 
 
+class ViewGains:
+    """The information gain of candidate views from the agent's own frames: ``nbv-ig``'s voxel map
+    (:class:`VoxelMap`, of ``cfg``'s extent, voxel and height band, centred on the episode's start)
+    and its view rays (about ``cfg.gain_rays`` of the camera's pixels, turned to each of the agent's
+    headings), for any policy that ranks views by the unknown voxels they would see (``nbv-ig``,
+    ``scone``, NBP's ``headings="gain"``).
+
+    ``map``: the :class:`VoxelMap`; ``directions``: ``(n_headings, R, 3)`` world directions of the
+    view rays (z-depth 1 per unit); ``gain_range``: z-depth (m) up to which a ray counts."""
+
+    def __init__(self, cfg: NBVConfig, context: EpisodeContext):
+        agent, cam = context.config.agent, context.config.camera
+        self.clear_no_return = cfg.clear_no_return
+        self.map = VoxelMap(context.start.xz, context.start.y - agent.camera_height, cfg.extent, cfg.voxel,
+                            cfg.band_below, cfg.band_above)
+        n_pixels = cam.width * cam.height
+        self._stride = max(1, n_pixels // cfg.rays_per_frame)
+        self._miss_pixels = np.arange(0, n_pixels, self._stride)
+        rays = pixel_rays(cam)
+        self._miss_rays = rays[self._miss_pixels]
+        self._max_range = cam.max_range
+        sub = view_rays(rays.reshape(cam.height, cam.width, 3), cfg.gain_rays)
+        turns = [camera_to_world(np.zeros(3), 2 * np.pi * h / agent.n_headings)[:3, :3]
+                 for h in range(agent.n_headings)]
+        self.directions = np.stack([sub @ r.T for r in turns])
+        self.gain_range = min(cfg.gain_range, cam.max_range)
+
+    def observe(self, frames) -> None:
+        """Integrate a step's frames (their ``points``, ``cam_to_world`` and ``depth``)."""
+        for frame in frames:
+            ends = None
+            if self.clear_no_return and frame.depth is not None:
+                ends = no_return_ends(frame.depth.reshape(-1)[self._miss_pixels], self._miss_rays,
+                                      frame.cam_to_world, self._max_range)
+            self.map.integrate(frame.cam_to_world[:3, 3], frame.points, self._stride, ends)
+
+    def gains(self, positions: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+        """``(V, n_headings)``: :meth:`VoxelMap.gains` of the views at ``positions`` ``(V, 3)`` world."""
+        return self.map.gains(positions, self.directions, self.gain_range, weights)
+
+
 class NBVPolicy(Policy):
     """``nbv-ig``: the module docstring; ``config`` or single :class:`NBVConfig` fields as keywords."""
 
@@ -275,7 +316,7 @@ class NBVPolicy(Policy):
 
     def reset(self, context: EpisodeContext) -> None:
         super().reset(context)
-        cfg, agent, cam = self.cfg, context.config.agent, context.config.camera
+        cfg, agent = self.cfg, context.config.agent
         self.step = agent.move_step
         self.n_headings = agent.n_headings
         self.radius = agent.body_radius
@@ -285,19 +326,7 @@ class NBVPolicy(Policy):
                                             use_allowed_moves=cfg.use_allowed_moves))
         self.fbe.reset(context)
         self.lattice = self.fbe.lattice
-        self.map = VoxelMap(context.start.xz, context.start.y - agent.camera_height, cfg.extent, cfg.voxel,
-                            cfg.band_below, cfg.band_above)
-        n_pixels = cam.width * cam.height
-        self._stride = max(1, n_pixels // cfg.rays_per_frame)
-        self._miss_pixels = np.arange(0, n_pixels, self._stride)
-        rays = pixel_rays(cam)
-        self._miss_rays = rays[self._miss_pixels]
-        self._max_range = cam.max_range
-        self.view_rays = view_rays(rays.reshape(cam.height, cam.width, 3), cfg.gain_rays)
-        # (n_headings, R, 3) world directions of the view rays for each heading
-        turns = [camera_to_world(np.zeros(3), 2 * np.pi * h / self.n_headings)[:3, :3] for h in range(self.n_headings)]
-        self.directions = np.stack([self.view_rays @ r.T for r in turns])
-        self.gain_range = min(cfg.gain_range, cam.max_range)
+        self.views = ViewGains(cfg, context)
         self.path: list[int] = []
         self.fallback = False
         self.last_gains: dict[int, np.ndarray] = {}  # node -> (n_headings,) gains of the last decision
@@ -310,12 +339,7 @@ class NBVPolicy(Policy):
 
     def observe(self, obs: dict, info: dict) -> None:
         """Both maps from a step's frames; the bump sensor and refused moves into FBE's memory."""
-        for frame in obs["frames"]:
-            ends = None
-            if self.cfg.clear_no_return and frame.depth is not None:
-                ends = no_return_ends(frame.depth.reshape(-1)[self._miss_pixels], self._miss_rays,
-                                      frame.cam_to_world, self._max_range)
-            self.map.integrate(frame.cam_to_world[:3, 3], frame.points, self._stride, ends)
+        self.views.observe(obs["frames"])
         self.fbe.observe(obs, info)
 
     def choose(self, pose) -> tuple[int, int]:
@@ -356,7 +380,7 @@ class NBVPolicy(Policy):
         """``(C, n_headings)``: the gain of every candidate view (``positions`` ``(C, 3)`` world, each
         heading): the unknown voxels their rays cross (:meth:`VoxelMap.gains`). A subclass weighs
         them (``scone``)."""
-        return self.map.gains(positions, self.directions, self.gain_range)
+        return self.views.gains(positions)
 
     def _fall_back(self, pose) -> tuple[int, int]:
         """FBE's nearest frontier (or its turn on the spot / stay when it has none)."""

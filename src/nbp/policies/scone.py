@@ -90,7 +90,7 @@ class SconePolicy(NBVPolicy):
         super().reset(context)
         # the encoder's view of the episode: NBP's (sub-voxels of the observed points, trajectory)
         self.known = Knowledge(self.mcfg, context, observed_free=False, max_frame_points=self.cfg.max_frame_points)
-        self.weights = np.zeros(self.map.state.shape, dtype=np.float32)
+        self.weights = np.zeros(self.views.map.state.shape, dtype=np.float32)
         self._box: tuple[int, int, int, int] | None = None  # the voxel columns weighted last
         self.last_field: np.ndarray | None = None
 
@@ -110,13 +110,13 @@ class SconePolicy(NBVPolicy):
     def view_gains(self, positions: np.ndarray, pose) -> np.ndarray:
         """nbv-ig's gains weighted by the predicted field: ``(C, n_headings)`` float64."""
         self.weigh(self.predict(pose), pose)
-        return self.map.gains(positions, self.directions, self.gain_range, self.weights)
+        return self.views.gains(positions, self.weights)
 
     def weigh(self, field: np.ndarray, pose) -> None:
         """Set ``weights`` to ``field``'s probability at the centre of every voxel of the window
         around ``pose`` (its cell, :func:`nbp.mapping.projection.window_index`, and height slice,
         :func:`nbp.mapping.projection.surface_slice`); 0 elsewhere."""
-        vmap, cfg, size = self.map, self.mcfg, field.shape[1]
+        vmap, cfg, size = self.views.map, self.mcfg, field.shape[1]
         here = np.array([pose.x, pose.z], dtype=np.float64)
         if self._box is not None:  # only the last window's columns hold weights
             z0, z1, x0, x1 = self._box

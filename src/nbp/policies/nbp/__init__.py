@@ -10,7 +10,9 @@ once, and plans on the pose lattice of its window. The parts (:mod:`nbp.policies
 - **goal**: the reachable point and heading of highest value (minus the observed penalty, never a
   point already stood on while another is reachable), or of highest value per move, or of highest
   value among the points a few moves away (``neighbour``, the ``macarons`` policy's);
-- **headings** along the path: the value map's best at each point, or uniform;
+- **headings** along the path: the value map's best at each point, or uniform, or the view of most
+  information gain in the agent's own voxel map when the point is reached
+  (:class:`nbp.policies.nbv.ViewGains`, ``nbv-ig``'s with its default settings);
 - **fallback**: none, or FBE's nearest frontier of the whole map when the best goal is worth
   less than ``fallback_gain``;
 - **replan**: at the end of the path (a refused move halts it), or after every move.
@@ -134,6 +136,11 @@ class NBPPolicy(Policy):
             self.frontier = FrontierPolicy()
             self.frontier.reset(context)
         self.truth = _TrueValues(context, n.truth_stride) if n.value == "truth" else None
+        self.views = None
+        if n.headings == "gain":
+            from nbp.policies.nbv import NBVConfig, ViewGains
+
+            self.views = ViewGains(NBVConfig(), context)
 
     def act(self, obs: dict, info: dict) -> tuple[int, int]:
         pose = obs["pose"]
@@ -141,6 +148,8 @@ class NBPPolicy(Policy):
         allowed = self.known.observe(obs, info, self.nbp.remember_allowed)
         if self.truth is not None:
             self.truth.observe(obs)
+        if self.views is not None:
+            self.views.observe(obs["frames"])
         if info.get("blocked") and self.expected is not None:
             self.known.blocked.append((here.copy(), self.expected.copy()))
             self.plan = None
@@ -175,6 +184,10 @@ class NBPPolicy(Policy):
         else:
             move = 0
         heading = int(self.plan.headings[self.k]) if self.plan is not None else pose.heading
+        if self.views is not None and self.plan is not None and self.k < len(self.plan.positions) - 1:
+            # on the way (the goal keeps its own): the view of most gain from what is known now
+            xz = self.plan.positions[self.k]
+            heading = int(np.argmax(self.views.gains(np.array([[xz[0], pose.y, xz[1]]]))[0]))
         self.expected = here + MOVES[move] * self.step
         self.k += 1
         if self.frontier is not None:

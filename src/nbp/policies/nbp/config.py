@@ -28,7 +28,9 @@ GOALS = {"max": "the highest value (the paper)",
          "neighbour": "the highest value among the points within neighbour_moves moves (MACARONS' greedy rule)"}
 #: headings: where the camera looks at the points along the path (the goal keeps its own).
 HEADINGS = {"value": "each point's best heading of the value map (the paper)",
-            "uniform": "drawn uniformly, seeded by the episode (our addition)"}
+            "uniform": "drawn uniformly, seeded by the episode (our addition)",
+            "gain": "on reaching each point, the heading whose view crosses most voxels still unknown in the agent's "
+                    "own 3D voxel map, nbv-ig's information gain (our addition)"}
 #: fallback: what a decision does when the best goal is worth less than fallback_gain.
 FALLBACKS = {"none": "nothing: the best goal is taken (the paper)",
              "frontier": "walk to the nearest frontier of the agent's whole map, FBE's rule (our addition)"}
