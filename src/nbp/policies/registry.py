@@ -20,6 +20,7 @@ POLICIES = {
     "nbp-frontier": "nbp.policies.nbp:NBPFrontierPolicy",
     "nbp-rate": "nbp.policies.nbp:NBPRatePolicy",
     "nbp-rate-random-headings": "nbp.policies.nbp:NBPRateRandomHeadingsPolicy",
+    "nbp-rate-gain-headings": "nbp.policies.nbp:NBPRateGainHeadingsPolicy",
     "oracle": "nbp.policies.oracle:OraclePolicy",
     "nbp-oracle-obstacles": "nbp.policies.nbp:NBPOracleObstaclesPolicy",
     "nbp-oracle-no-false-free": "nbp.policies.nbp:NBPOracleNoFalseFreePolicy",

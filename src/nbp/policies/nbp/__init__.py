@@ -315,6 +315,9 @@ def named_policy(name: str, doc: str, **attrs) -> type:
 NBPRatePolicy = named_policy("nbp-rate", "NBP ranking goals by predicted gain per move (goal=rate; our addition).")
 NBPRateRandomHeadingsPolicy = named_policy(
     "nbp-rate-random-headings", "nbp-rate with uniform headings along its paths (headings=uniform; our addition).")
+NBPRateGainHeadingsPolicy = named_policy(
+    "nbp-rate-gain-headings", "nbp-rate facing, on the way, the view of most unknown voxels in the agent's own "
+    "voxel map (headings=gain, nbv-ig's information gain; our addition).")
 NBPFrontierPolicy = named_policy("nbp-frontier", "NBP with FBE's nearest frontier when the best goal is worth less "
                                  "than 0.10 coverage (fallback=frontier; our addition).")
 NBPOracleObstaclesPolicy = named_policy("nbp-oracle-obstacles", "NBP planning on the true free space (an oracle).")

@@ -100,6 +100,7 @@ POLICY_CONFIGS = {
     "nbp": NBPConfig(),
     "nbp-rate": NBPConfig(goal="rate"),
     "nbp-rate-random-headings": NBPConfig(goal="rate", headings="uniform"),
+    "nbp-rate-gain-headings": NBPConfig(goal="rate", headings="gain"),
     "nbp-frontier": NBPConfig(fallback="frontier"),
     "nbp-oracle-obstacles": NBPConfig(traversability="true"),
     "nbp-oracle-no-false-free": NBPConfig(traversability="no-false-free"),
