@@ -205,7 +205,8 @@ def test_macarons_takes_its_own_familys_checkpoint_of_the_level(tmp_path, monkey
     for name in ("nbp_cpu_simple", "nbp_cpu_normal", "macarons_cpu_simple", "macarons_cpu_normal"):
         _checkpoint(ck / f"{name}.pt", "self" if name.startswith("macarons") else "oracle")
     assert shipped_checkpoint("normal", family="macarons") == ck / "macarons_cpu_normal.pt"
-    assert shipped_checkpoint("hard", family="macarons") == ck / "macarons_cpu_simple.pt"
+    assert shipped_checkpoint("hard", family="macarons") == ck / "macarons_cpu_normal.pt"  # the nearest easier level's
+    assert shipped_checkpoint(None, family="macarons") == ck / "macarons_cpu_simple.pt"
     assert shipped_checkpoint("hard", fallback=False, family="macarons") is None
     assert shipped_family(ck / "macarons_cpu_normal.pt") == ("macarons", "normal")
     assert shipped_family(tmp_path / "macarons_cpu_normal.pt") is None  # not shipped: a file of the user's
@@ -213,6 +214,7 @@ def test_macarons_takes_its_own_familys_checkpoint_of_the_level(tmp_path, monkey
         shipped_checkpoint("simple", family="nope")
     # Alone, by level; beside nbp, nbp's level checkpoint stands for the level; a file of the user's is for all.
     assert level_checkpoint(None, ["macarons"], {"normal"}) == str(ck / "macarons_cpu_normal.pt")
+    assert level_checkpoint(None, ["macarons"], {"insane"}) == str(ck / "macarons_cpu_normal.pt")
     ckpt = level_checkpoint(None, ["fbe", "nbp", "macarons"], {"normal"})
     assert ckpt == str(ck / "nbp_cpu_normal.pt")
     kwargs = policy_kwargs(["fbe", "nbp", "macarons"], [], ckpt)

@@ -73,6 +73,9 @@ def test_shipped_checkpoint_per_level(tmp_path, monkeypatch):
     assert shipped_checkpoint("hard") == tmp_path / "nbp_cpu_simple.pt"
     (tmp_path / "nbp_cpu_hard.pt").write_bytes((tmp_path / "nbp_cpu_simple.pt").read_bytes())
     assert shipped_checkpoint("hard") == tmp_path / "nbp_cpu_hard.pt"
+    assert shipped_checkpoint("insane") == tmp_path / "nbp_cpu_hard.pt"  # the nearest easier level's
+    assert shipped_checkpoint("insane", fallback=False) is None
+    assert shipped_checkpoint(None) == tmp_path / "nbp_cpu_simple.pt"
 
 
 def test_every_shipped_checkpoint_is_complete():

@@ -97,9 +97,10 @@ def checkpoint_family(name: str) -> str:
 def level_checkpoint(checkpoint: str | None, policies: list[str], levels: set) -> str | None:
     """``checkpoint``, or with none given and learned policies on scenes of one level, that level's
     shipped checkpoint (``nbp_cpu_<level>.pt``; when no NBP policy is run, that of the learned
-    policies' family, e.g. ``macarons_cpu_<level>.pt``); the Simple one where the level has none
-    (said in a line, returning ``None``: the policies' own default); a one-line error when the
-    family ships none at all. :func:`policy_kwargs` gives a policy of another family its own."""
+    policies' family, e.g. ``macarons_cpu_<level>.pt``); where the level has none, the nearest easier
+    level's (said in a line; the Simple one is the policies' own default, returned as ``None``); a
+    one-line error when the family ships none at all. :func:`policy_kwargs` gives a policy of another
+    family its own."""
     from nbp.model.checkpoint import missing_checkpoint, shipped_checkpoint
 
     learned = learned_policies(policies)
@@ -111,13 +112,14 @@ def level_checkpoint(checkpoint: str | None, policies: list[str], levels: set) -
     path = shipped_checkpoint(level, fallback=False, family=family)
     if path is not None:
         return str(path)
-    simple = shipped_checkpoint(None, family=family)
-    if family != "nbp" and not simple.is_file():
+    nearest = shipped_checkpoint(level, family=family)
+    if family != "nbp" and not nearest.is_file():
         raise missing_checkpoint(family, level)
     if level is not None:
-        print(f"note: no checkpoint is shipped for level {level}: the learned policies use the Simple one "
-              f"({simple.name}); --checkpoint chooses another")
-    return None
+        print(f"note: no checkpoint is shipped for level {level}: the learned policies use {nearest.name}, the "
+              "nearest easier level's; --checkpoint chooses another")
+    simple = shipped_checkpoint(None, family=family)
+    return None if nearest == simple else str(nearest)
 
 
 def load_policy_modules(specs: list[str]) -> None:

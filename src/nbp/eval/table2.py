@@ -86,8 +86,13 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
     for level in levels:
         ckpt = (checkpoints or {}).get(level) or (shipped_checkpoint(level, fallback=False) if learned else None)
         if learned and ckpt is None:
-            raise NbpError(f"no checkpoint for level {level} (none is shipped): give one, or leave out "
-                           f"{', '.join(learned)}")
+            nearest = shipped_checkpoint(level)
+            if not nearest.is_file():
+                raise NbpError(f"no checkpoint for level {level} (none is shipped): give one, or leave out "
+                               f"{', '.join(learned)}")
+            print(f"note: no checkpoint is shipped for level {level}: its learned policies use {nearest.name}, the "
+                  "nearest easier level's; --checkpoint LEVEL=PATH chooses another")
+            ckpt = nearest
         _ensure_level(data, level, workers if executor.is_local else None, progress)  # --workers: the cluster's
         runs = [("test", trajectories)] + ([("train", seen_trajectories)] if seen else [])
         for split, n in runs:

@@ -21,6 +21,7 @@ from nbp.errors import NbpError
 from nbp.io import atomic_write_torch
 from nbp.model.config import ModelConfig
 from nbp.model.network import NbpNet
+from nbp.scenes.generator.params import LEVELS
 
 FORMAT = "nbp-checkpoint"
 VERSION = 1
@@ -43,13 +44,21 @@ def _family(family: str) -> tuple[str, str]:
 
 def shipped_checkpoint(level: str | None, fallback: bool = True, family: str = "nbp") -> Path | None:
     """The shipped checkpoint of ``family`` trained on ``level``'s maps (``simple``, ``normal``,
-    ``hard``, ``insane``); for a level without one (or ``None``: scenes of no known level), the
-    Simple one's path when ``fallback`` (it may not exist: see :func:`missing_checkpoint`), else ``None``."""
+    ``hard``, ``insane``). For a level without one, when ``fallback``: that of the nearest easier level
+    that has one (Insane takes the Hard model: the curriculum's order), else the Simple one's path
+    (for ``None``, scenes of no known level, too; it may not exist: see :func:`missing_checkpoint`);
+    without ``fallback``, ``None``."""
     prefix = _family(family)[0]
     path = CHECKPOINTS / f"{prefix}_{level}.pt"
     if level and path.is_file():
         return path
-    return CHECKPOINTS / f"{prefix}_simple.pt" if fallback else None
+    if not fallback:
+        return None
+    easier = LEVELS[:LEVELS.index(level)] if level in LEVELS else ()
+    for lower in reversed(easier):
+        if (CHECKPOINTS / f"{prefix}_{lower}.pt").is_file():
+            return CHECKPOINTS / f"{prefix}_{lower}.pt"
+    return CHECKPOINTS / f"{prefix}_simple.pt"
 
 
 def shipped_family(path: str | Path) -> tuple[str, str] | None:
@@ -89,7 +98,8 @@ def family_checkpoint(family: str, checkpoint: str | Path | None) -> str:
     """The checkpoint a learned policy of ``family`` runs with when a run gives ``checkpoint``
     (``nbp evaluate``'s: ``--checkpoint``, or the level's shipped one of another family, or
     ``None``): a file of the user's as it is; a shipped one, or none, stands for its level: the
-    shipped one of ``family`` for that level (the Simple one for a level without its own).
+    shipped one of ``family`` for that level (:func:`shipped_checkpoint`: the nearest easier level's for a
+    level without its own).
     :func:`missing_checkpoint` when ``family`` ships none."""
     shipped = shipped_family(checkpoint) if checkpoint else None
     if checkpoint and shipped is None:
