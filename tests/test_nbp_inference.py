@@ -366,36 +366,6 @@ def test_gain_headings_face_the_view_of_most_unknown_voxels_on_the_way(small_sce
     assert goals and all(traj[i, 2] == 0 for i in goals)  # _NearFirst: every heading the same, the first wins
 
 
-def test_local_nbv_takes_the_best_nearby_view_and_the_value_map_when_none_gains(small_scene, tiny_sim):
-    """``local="nbv"``: while a view within two moves gains ``min_gain`` unknown voxels the move is
-    nbv-ig's (:meth:`NBVPolicy.best_view_move`); when none does, the value map decides, and nbv-ig's
-    frontier is never walked; both share one voxel map."""
-    from nbp.policies.nbv import NBVPolicy
-
-    env = ExplorationEnv(small_scene, tiny_sim.replace(max_steps=40))
-    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
-    policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), local="nbv", goal="rate", headings="gain")
-    taken = []
-    original = NBVPolicy.best_view_move
-
-    def spy(self, pose):
-        action = original(self, pose)
-        taken.append(action)
-        return action
-
-    NBVPolicy.best_view_move = spy
-    try:
-        run_episode(env, policy, start, seed=0)
-    finally:
-        NBVPolicy.best_view_move = original
-    st = policy.stats
-    assert st["local_moves"] == sum(a is not None for a in taken) > 0
-    assert st["decisions"] > 0 and any(a is None for a in taken)  # the value map decided too
-    assert policy.local.stats["fallbacks"] == 0 and policy.views is policy.local.views
-    with pytest.raises(NbpError, match="local must be one of"):
-        NBPPolicy(model=_NearFirst(preset("tiny")[0]), local="frontier")
-
-
 def test_a_doorway_the_body_fits_through_stays_open_on_the_planning_map():
     """Observed wall points block the cells within the body radius of them, not whole grown cells:
     a 1 m doorway (0.5 m each side of the move, body radius 0.3 m) stays open at 31 cm cells (one

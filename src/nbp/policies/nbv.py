@@ -343,14 +343,7 @@ class NBVPolicy(Policy):
         self.fbe.observe(obs, info)
 
     def choose(self, pose) -> tuple[int, int]:
-        """The action from the current maps: the first move of the best candidate view's path, or
-        FBE's towards its nearest frontier when no view gains ``min_gain``."""
-        action = self.best_view_move(pose)
-        return self._fall_back(pose) if action is None else action
-
-    def best_view_move(self, pose) -> tuple[int, int] | None:
-        """The first move of the best candidate view's path and its heading; ``None`` when no view
-        gains ``min_gain`` (nothing is moved: a policy composing this one decides otherwise)."""
+        """The action from the current maps: the first move of the best candidate view's path."""
         here = self.lattice.node_of(pose.xz)
         self.stats["decisions"] += 1
         nodes, moves, pred = self._candidates(here)
@@ -366,7 +359,7 @@ class NBVPolicy(Policy):
         best = np.unravel_index(int(np.argmax(score)), score.shape)
         goal, heading = int(nodes[best[0]]), int(best[1])
         if gains[best] < self.cfg.min_gain:
-            return None
+            return self._fall_back(pose)
         self.fallback = False
         self.fbe.idle_turns = 0
         self.stats["best_gain_sum"] += gains[best].item()  # an int for counts, a float for weighted gains

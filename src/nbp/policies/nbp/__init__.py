@@ -15,9 +15,6 @@ once, and plans on the pose lattice of its window. The parts (:mod:`nbp.policies
   (:class:`nbp.policies.nbv.ViewGains`, ``nbv-ig``'s with its default settings);
 - **fallback**: none, or FBE's nearest frontier of the whole map when the best goal is worth
   less than ``fallback_gain``;
-- **local**: none, or ``nbv-ig``'s best view within two moves before each move, whenever one gains
-  enough (:meth:`nbp.policies.nbv.NBVPolicy.best_view_move`): the value map's goals then stand in
-  for ``nbv-ig``'s frontier;
 - **replan**: at the end of the path (a refused move halts it), or after every move.
 
 Every built-in NBP policy is one config of parts (:data:`POLICY_CONFIGS`); :func:`named_policy`
@@ -56,7 +53,7 @@ class NBPPolicy(Policy):
 
     ``stats`` counts, per episode: ``decisions``, ``no_path`` (decisions with no reachable point),
     ``path_moves`` (moves of the plans followed, summed), ``visited_goal`` (goals on visited points),
-    ``fallbacks`` (frontier legs started), ``fallback_moves``, ``local_moves`` (moves of ``local="nbv"``)."""
+    ``fallbacks`` (frontier legs started), ``fallback_moves``."""
 
     name = "nbp"
     oracle = False
@@ -129,7 +126,7 @@ class NBPPolicy(Policy):
         self.expected: np.ndarray | None = None  # where the last move should have taken us
         self.last_value = self.last_obstacle = None
         self.stats = {"decisions": 0, "no_path": 0, "path_moves": 0, "visited_goal": 0, "fallbacks": 0,
-                      "fallback_moves": 0, "local_moves": 0}
+                      "fallback_moves": 0}
         self.rng = np.random.default_rng(context.seed)  # headings="uniform" only
         self.frontier = None
         self.leg_goal: int | None = None  # the frontier goal (FBE lattice node) being walked to
@@ -139,16 +136,11 @@ class NBPPolicy(Policy):
             self.frontier = FrontierPolicy()
             self.frontier.reset(context)
         self.truth = _TrueValues(context, n.truth_stride) if n.value == "truth" else None
-        self.views = self.local = None
-        if n.local == "nbv" or n.headings == "gain":
-            from nbp.policies.nbv import NBVConfig, NBVPolicy, ViewGains
+        self.views = None
+        if n.headings == "gain":
+            from nbp.policies.nbv import NBVConfig, ViewGains
 
-            if n.local == "nbv":  # its voxel map serves the gain headings too
-                self.local = NBVPolicy(NBVConfig())
-                self.local.reset(context)
-                self.views = self.local.views
-            else:
-                self.views = ViewGains(NBVConfig(), context)
+            self.views = ViewGains(NBVConfig(), context)
 
     def act(self, obs: dict, info: dict) -> tuple[int, int]:
         pose = obs["pose"]
@@ -156,20 +148,11 @@ class NBPPolicy(Policy):
         allowed = self.known.observe(obs, info, self.nbp.remember_allowed)
         if self.truth is not None:
             self.truth.observe(obs)
-        if self.local is not None:
-            self.local.observe(obs, info)  # its voxel map, FBE's grid and bump-sensor memory
-        elif self.views is not None:
+        if self.views is not None:
             self.views.observe(obs["frames"])
         if info.get("blocked") and self.expected is not None:
             self.known.blocked.append((here.copy(), self.expected.copy()))
             self.plan = None
-        if self.local is not None:
-            action = self.local.best_view_move(pose)  # it tells its FBE where the move goes
-            if action is not None and allowed[action[0]]:
-                self.plan, self.leg_goal = None, None
-                self.expected = here + MOVES[action[0]] * self.step
-                self.stats["local_moves"] += 1
-                return int(action[0]), int(action[1])
         if self.frontier is not None:
             self.frontier.observe(obs, info)
             if self.leg_goal is not None:
@@ -207,9 +190,8 @@ class NBPPolicy(Policy):
             heading = int(np.argmax(self.views.gains(np.array([[xz[0], pose.y, xz[1]]]))[0]))
         self.expected = here + MOVES[move] * self.step
         self.k += 1
-        for other in (self.frontier, self.local and self.local.fbe):
-            if other is not None:
-                other.moved_to(self.expected if move else None)
+        if self.frontier is not None:
+            self.frontier.moved_to(self.expected if move else None)
         return int(move), heading
 
     def planned_path(self) -> np.ndarray:
@@ -236,8 +218,6 @@ class NBPPolicy(Policy):
         self.plan = None
         self.stats["fallback_moves"] += 1
         self.expected = here + MOVES[move] * self.step
-        if self.local is not None:
-            self.local.fbe.moved_to(self.expected)
         return int(move), int(heading)
 
     # -- one decision -------------------------------------------------------------------------

@@ -34,11 +34,6 @@ HEADINGS = {"value": "each point's best heading of the value map (the paper)",
 #: fallback: what a decision does when the best goal is worth less than fallback_gain.
 FALLBACKS = {"none": "nothing: the best goal is taken (the paper)",
              "frontier": "walk to the nearest frontier of the agent's whole map, FBE's rule (our addition)"}
-#: local: a nearby next-best view taken before the value map's goals.
-LOCALS = {"none": "none: every move follows the value map's goal (the paper)",
-          "nbv": "before each move, nbv-ig's best view within its horizon (2 moves) when it gains at least its "
-                 "min_gain unknown voxels; the value map's goals when none does, in place of nbv-ig's frontier "
-                 "(our addition)"}
 #: replan: when a new decision is taken.
 REPLANS = {"path": "when the path is walked or a move is refused (the paper's original strategy)",
            "step": "after every move (Table 10's alternative)"}
@@ -68,7 +63,6 @@ class NBPConfig:
     headings: str = "value"
     fallback: str = "none"
     fallback_gain: float = 0.10
-    local: str = "none"
     replan: str = "path"
     observed_penalty: float | None = None
     obstacle_threshold: float | None = None
@@ -80,8 +74,7 @@ class NBPConfig:
 
     def __post_init__(self):
         for part, choices in (("value", VALUES), ("traversability", TRAVERSABILITY), ("goal", GOALS),
-                              ("headings", HEADINGS), ("fallback", FALLBACKS), ("local", LOCALS),
-                              ("replan", REPLANS)):
+                              ("headings", HEADINGS), ("fallback", FALLBACKS), ("replan", REPLANS)):
             if getattr(self, part) not in choices:
                 raise NbpError(f"NBP {part} must be one of {', '.join(choices)}, got {getattr(self, part)!r}")
         if not self.rate_offset >= 0:
