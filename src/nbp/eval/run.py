@@ -101,7 +101,7 @@ def level_checkpoint(checkpoint: str | None, policies: list[str], levels: set) -
     level's (said in a line; the Simple one is the policies' own default, returned as ``None``); a
     one-line error when the family ships none at all. :func:`policy_kwargs` gives a policy of another
     family its own."""
-    from nbp.model.checkpoint import missing_checkpoint, shipped_checkpoint
+    from nbp.model.checkpoint import missing_checkpoint, shipped_checkpoint, stand_in_note
 
     learned = learned_policies(policies)
     if checkpoint or not learned:
@@ -116,8 +116,7 @@ def level_checkpoint(checkpoint: str | None, policies: list[str], levels: set) -
     if family != "nbp" and not nearest.is_file():
         raise missing_checkpoint(family, level)
     if level is not None:
-        print(f"note: no checkpoint is shipped for level {level}: the learned policies use {nearest.name}, the "
-              "nearest easier level's; --checkpoint chooses another")
+        print(stand_in_note(level, nearest) + "; --checkpoint chooses another")
     simple = shipped_checkpoint(None, family=family)
     return None if nearest == simple else str(nearest)
 

@@ -72,7 +72,7 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
     level's folder is :func:`nbp.eval.run.run_evaluate`'s. Returns ``out``."""
     from nbp.config import SimOptions
     from nbp.eval.run import run_evaluate
-    from nbp.model.checkpoint import shipped_checkpoint
+    from nbp.model.checkpoint import shipped_checkpoint, stand_in_note
     from nbp.policies.registry import policy_class
     from nbp.workers import current_executor
 
@@ -84,15 +84,14 @@ def reproduce(out: str | Path, data: str | Path, levels=LEVELS, policies=DEFAULT
     learned = [p for p in policies if getattr(policy_class(p), "needs_checkpoint", False)]
     sim = SimOptions(preset=preset or "aimdoom", steps=steps, sets=tuple(sets))
     for level in levels:
-        ckpt = (checkpoints or {}).get(level) or (shipped_checkpoint(level, fallback=False) if learned else None)
+        ckpt = (checkpoints or {}).get(level)
         if learned and ckpt is None:
-            nearest = shipped_checkpoint(level)
-            if not nearest.is_file():
+            ckpt = shipped_checkpoint(level)
+            if not ckpt.is_file():
                 raise NbpError(f"no checkpoint for level {level} (none is shipped): give one, or leave out "
                                f"{', '.join(learned)}")
-            print(f"note: no checkpoint is shipped for level {level}: its learned policies use {nearest.name}, the "
-                  "nearest easier level's; --checkpoint LEVEL=PATH chooses another")
-            ckpt = nearest
+            if ckpt != shipped_checkpoint(level, fallback=False):
+                print(stand_in_note(level, ckpt) + "; --checkpoint LEVEL=PATH chooses another")
         _ensure_level(data, level, workers if executor.is_local else None, progress)  # --workers: the cluster's
         runs = [("test", trajectories)] + ([("train", seen_trajectories)] if seen else [])
         for split, n in runs:

@@ -61,6 +61,13 @@ def shipped_checkpoint(level: str | None, fallback: bool = True, family: str = "
     return CHECKPOINTS / f"{prefix}_simple.pt"
 
 
+def stand_in_note(level: str, path: str | Path) -> str:
+    """The line that says ``level`` ships no checkpoint and its learned policies take ``path``, the
+    nearest easier level's (:func:`shipped_checkpoint`)."""
+    return (f"note: no checkpoint is shipped for level {level}: the learned policies use {Path(path).name}, the "
+            "nearest easier level's")
+
+
 def shipped_family(path: str | Path) -> tuple[str, str] | None:
     """``(family, level)`` of a shipped checkpoint's file ``path``; ``None`` for any other file."""
     p = Path(path)
