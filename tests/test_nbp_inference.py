@@ -259,6 +259,9 @@ def test_named_policies_are_configs_of_parts():
     rh = make_policy("nbp-rate-random-headings", device="cpu").nbp
     assert (rh.goal, rh.headings, rh.rate_offset) == ("rate", "uniform", 3.0)
     assert make_policy("nbp", device="cpu", goal="rate", headings="uniform").nbp == rh
+    gf = make_policy("nbp-rate-gain-headings-frontier", device="cpu")
+    assert gf.nbp == NBPConfig(goal="rate", headings="gain", fallback="frontier", fallback_gain=0.02)
+    assert gf.fallback_below == pytest.approx(2.0)
     for name, config in POLICY_CONFIGS.items():  # an oracle is a swapped part, declared by its config
         assert is_oracle(name) == config.oracle == name.startswith("nbp-oracle")
 

@@ -34,7 +34,8 @@ def _drive(env, planner, start, use_points=False, give_allowed=True):
     return [[p.x, p.z, p.heading] for p in env.trajectory]
 
 
-@pytest.mark.parametrize("name", ["fbe", "random", "nbp", "nbp-rate-gain-headings"])
+@pytest.mark.parametrize("name", ["fbe", "random", "nbp", "nbp-rate-gain-headings",
+                                  "nbp-rate-gain-headings-frontier"])
 def test_planner_fed_the_simulators_frames_makes_the_episodes_decisions(small_scene, tiny_sim, name):
     sim = tiny_sim.replace(max_steps=25)
     env = ExplorationEnv(small_scene, sim)

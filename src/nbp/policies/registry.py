@@ -21,6 +21,7 @@ POLICIES = {
     "nbp-rate": "nbp.policies.nbp:NBPRatePolicy",
     "nbp-rate-random-headings": "nbp.policies.nbp:NBPRateRandomHeadingsPolicy",
     "nbp-rate-gain-headings": "nbp.policies.nbp:NBPRateGainHeadingsPolicy",
+    "nbp-rate-gain-headings-frontier": "nbp.policies.nbp:NBPRateGainHeadingsFrontierPolicy",
     "oracle": "nbp.policies.oracle:OraclePolicy",
     "nbp-oracle-obstacles": "nbp.policies.nbp:NBPOracleObstaclesPolicy",
     "nbp-oracle-no-false-free": "nbp.policies.nbp:NBPOracleNoFalseFreePolicy",

@@ -318,6 +318,10 @@ NBPRateRandomHeadingsPolicy = named_policy(
 NBPRateGainHeadingsPolicy = named_policy(
     "nbp-rate-gain-headings", "nbp-rate facing, on the way, the view of most unknown voxels in the agent's own "
     "voxel map (headings=gain, nbv-ig's information gain; our addition).")
+NBPRateGainHeadingsFrontierPolicy = named_policy(
+    "nbp-rate-gain-headings-frontier", "nbp-rate-gain-headings walking to FBE's nearest frontier when the best goal "
+    "is worth less than 0.02 coverage, which is how it leaves rooms whose exits the obstacle map closes "
+    "(fallback=frontier, fallback_gain=0.02; our addition).")
 NBPFrontierPolicy = named_policy("nbp-frontier", "NBP with FBE's nearest frontier when the best goal is worth less "
                                  "than 0.10 coverage (fallback=frontier; our addition).")
 NBPOracleObstaclesPolicy = named_policy("nbp-oracle-obstacles", "NBP planning on the true free space (an oracle).")

@@ -101,6 +101,7 @@ POLICY_CONFIGS = {
     "nbp-rate": NBPConfig(goal="rate"),
     "nbp-rate-random-headings": NBPConfig(goal="rate", headings="uniform"),
     "nbp-rate-gain-headings": NBPConfig(goal="rate", headings="gain"),
+    "nbp-rate-gain-headings-frontier": NBPConfig(goal="rate", headings="gain", fallback="frontier", fallback_gain=0.02),
     "nbp-frontier": NBPConfig(fallback="frontier"),
     "nbp-oracle-obstacles": NBPConfig(traversability="true"),
     "nbp-oracle-no-false-free": NBPConfig(traversability="no-false-free"),
