@@ -4,7 +4,7 @@ In the benchmark the simulator (:class:`nbp.sim.env.ExplorationEnv`) renders the
 sees. On a robot, in another simulator or on a recorded sequence, something else captures them;
 :class:`Planner` takes the simulator's place between that source and any policy that needs no
 ground truth (``random``, ``fbe``, ``nbv-ig``, ``nbp``, ``nbp-rate``, ``nbp-rate-random-headings``,
-``nbp-rate-gain-headings``, ``nbp-frontier``)::
+``nbp-rate-gain-headings``, ``nbp-rate-gain-headings-frontier``, ``nbp-frontier``)::
 
     from nbp.config import sim_preset
     from nbp.planner import Planner
