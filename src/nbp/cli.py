@@ -222,8 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job on a built-in default: baselines (and NBP) on a few "
                        "generated Simple maps, with tables and pictures",
                        description="Generate the first two maps of the Simple test split (never trained on), run "
-                       "random, fbe and the shipped checkpoint's nbp, nbp-rate, nbp-rate-random-headings and "
-                       "nbp-frontier on them from the same 2 start poses each (100 steps), and write the summary table, per-episode rows, "
+                       "random, fbe and, with the shipped checkpoint, nbp, nbp-rate-gain-headings and "
+                       "nbp-rate-gain-headings-frontier on them from the same 2 start poses each (100 steps), and write the summary table, per-episode rows, "
                        "coverage curves and one top-down picture per policy into --out. Resumable.")
     p.add_argument("--out", default="results/demo", help="results folder [default: results/demo]")
     p.add_argument("--workers", type=int, default=None, help="worker processes [default: all cores]")

@@ -3,10 +3,10 @@
 It generates the first two maps of the Simple *test* split of the standard dataset
 (``nbp dataset generate --level simple --count 100 --seed 0``: maps ``simple_000070`` and
 ``simple_000071``, which the shipped model never trained on), then benchmarks ``random``, ``fbe``
-and, when the shipped checkpoint is present, ``nbp`` (the paper's rule), ``nbp-rate-random-headings``
-(goals ranked by gain per move, uniform headings along the paths) and ``nbp-rate-gain-headings`` (the
-same facing the view of most unknown voxels on the way) on them from the same start poses (100 steps,
-the paper's Simple budget), and writes the table, the coverage curves, one top-down picture per
+and, when the shipped checkpoint is present, ``nbp`` (the paper's rule), ``nbp-rate-gain-headings``
+(goals ranked by gain per move, facing the view of most unknown voxels on the way) and
+``nbp-rate-gain-headings-frontier`` (the same walking to FBE's nearest frontier when no goal is worth it) on them from the same start
+poses (100 steps, the paper's Simple budget), and writes the table, the coverage curves, one top-down picture per
 policy and the HTML report of them all (``report/index.html``, :mod:`nbp.eval.html`).
 """
 
@@ -50,7 +50,7 @@ def run_demo(out: Path, workers: int | None = None) -> int:
     policy_kwargs = {}
     ckpt = shipped_checkpoint()
     if ckpt is not None:
-        for name in ("nbp", "nbp-rate-random-headings", "nbp-rate-gain-headings"):
+        for name in ("nbp", "nbp-rate-gain-headings", "nbp-rate-gain-headings-frontier"):
             policies.append(name)
             policy_kwargs[name] = {"checkpoint": str(ckpt)}
     else:
