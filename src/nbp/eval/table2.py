@@ -46,7 +46,8 @@ PAPER = {
             "insane": {"test": (0.472, 0.095, 0.312, 0.073), "train": (0.486, None, 0.315, None)}},
 }
 
-DEFAULT_POLICIES = ("random", "fbe", "nbp", "nbp-rate")
+#: random, FBE, the paper's rule and the policy chosen on validation maps (docs/nbp.md)
+DEFAULT_POLICIES = ("random", "fbe", "nbp", "nbp-rate-gain-headings-frontier")
 
 
 def folder(out: Path, level: str, split: str) -> Path:
