@@ -5,9 +5,10 @@ It generates the first two maps of the Simple *test* split of the standard datas
 ``simple_000071``, which the shipped model never trained on), then benchmarks ``random``, ``fbe``
 and, when the shipped checkpoint is present, ``nbp`` (the paper's rule), ``nbp-rate-gain-headings``
 (goals ranked by gain per move, facing the view of most unknown voxels on the way) and
-``nbp-rate-gain-headings-frontier`` (the same walking to FBE's nearest frontier when no goal is worth it) on them from the same start
-poses (100 steps, the paper's Simple budget), and writes the table, the coverage curves, one top-down picture per
-policy and the HTML report of them all (``report/index.html``, :mod:`nbp.eval.html`).
+``nbp-rate-gain-headings-frontier`` (the same, walking to FBE's nearest frontier when no goal is
+worth it) on them from the same start poses (100 steps, the paper's Simple budget), and writes the
+table, the coverage curves, one top-down picture per policy and the HTML report of them all
+(``report/index.html``, :mod:`nbp.eval.html`).
 """
 
 from __future__ import annotations
