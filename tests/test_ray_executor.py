@@ -19,7 +19,11 @@ ray = pytest.importorskip("ray")
 # the workers cannot import this file: its functions travel by value
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
-TINY = ["--sim-preset", "tiny", "--steps", "4", "--no-progress"]
+TINY = ["--sim-preset", "tiny", "--no-progress"]
+# 4-step episodes take 0.03-0.16 s; the killed driver's run takes 30-step ones (0.3-0.8 s), so the
+# window between its 2nd and its last episode is seconds long, not a fraction of one (a loaded machine
+# that descheduled the test's polling for half a second let the driver finish all 8 before the kill)
+KILLED_STEPS = 30
 
 
 def _die_once(item):
@@ -103,8 +107,16 @@ def local_episodes(two_scenes, tmp_path_factory):
     return _episodes(out)
 
 
-def _args(scenes: Path, out: Path) -> list[str]:
-    return ["evaluate", "--scenes", str(scenes), "--policies", "random,fbe", "--starts", "2", "--out", str(out)] + TINY
+@pytest.fixture(scope="module")
+def local_long_episodes(two_scenes, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local-long") / "res"
+    assert main(_args(two_scenes, out, KILLED_STEPS) + ["--workers", "1"]) == 0
+    return _episodes(out)
+
+
+def _args(scenes: Path, out: Path, steps: int = 4) -> list[str]:
+    return ["evaluate", "--scenes", str(scenes), "--policies", "random,fbe", "--starts", "2", "--out", str(out),
+            "--steps", str(steps)] + TINY
 
 
 def _episodes(out: Path) -> dict:
@@ -156,11 +168,11 @@ def test_evaluate_on_ray_gives_the_local_episodes(ray_address, two_scenes, local
 
 
 @pytest.mark.slow
-def test_a_killed_ray_driver_resumes_with_no_episode_lost_or_run_twice(ray_address, two_scenes, local_episodes,
+def test_a_killed_ray_driver_resumes_with_no_episode_lost_or_run_twice(ray_address, two_scenes, local_long_episodes,
                                                                        tmp_path):
     out = tmp_path / "res"
-    cmd = [sys.executable, "-m", "nbp.cli", *_args(two_scenes, out), "--workers", "1", "--executor", "ray",
-           "--ray-address", ray_address]
+    cmd = [sys.executable, "-m", "nbp.cli", *_args(two_scenes, out, KILLED_STEPS), "--workers", "1",
+           "--executor", "ray", "--ray-address", ray_address]
     driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 240
@@ -182,10 +194,10 @@ def test_a_killed_ray_driver_resumes_with_no_episode_lost_or_run_twice(ray_addre
     from nbp.workers import Executor, use_executor
 
     with use_executor(Executor("ray", send="always")):
-        run_evaluate(two_scenes, out, ["random", "fbe"], SimOptions(preset="tiny", steps=4), trajectories=2,
-                     workers=2, progress=False)
+        run_evaluate(two_scenes, out, ["random", "fbe"], SimOptions(preset="tiny", steps=KILLED_STEPS),
+                     trajectories=2, workers=2, progress=False)
     assert {f: f.stat().st_mtime_ns for f in kept} == kept  # the finished ones untouched
-    _same(_episodes(out), local_episodes)
+    _same(_episodes(out), local_long_episodes)
     copies = sorted(p.name for p in Path(os.environ["NBP_RAY_FILES"]).glob("*/*") if p.is_dir())
     assert copies == ["a", "b"]  # each scene unpacked once on this machine, by content
 
