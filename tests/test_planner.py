@@ -360,3 +360,20 @@ def test_allowed_moves_of_a_z_up_robot_convert():
     assert np.allclose(MOVES[4], north[[0, 2]])
     with pytest.raises(ValueError, match="5 booleans"):
         allowed_moves_from_z_up([True, False])
+
+
+def test_the_planner_docs_name_every_policy_it_takes():
+    """The lists of ground-truth-free policies in the planner's docstring and docs/usage.md are
+    written by hand: a new built-in policy must reach both."""
+    from pathlib import Path
+
+    import nbp.planner
+    from nbp.policies.registry import POLICIES
+
+    usage = (Path(__file__).parents[1] / "docs" / "usage.md").read_text()
+    section = usage[usage.index("## On your own robot or simulator"):]
+    section = section[:section.index("```")]
+    for name in (n for n in POLICIES if "oracle" not in n):
+        assert f"`{name}`" in section, f"docs/usage.md's planner section does not name {name}"
+        if name not in ("macarons", "scone"):  # the docstring lists those that run with the shipped checkpoints
+            assert f"``{name}``" in nbp.planner.__doc__, f"nbp.planner's docstring does not name {name}"
