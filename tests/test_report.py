@@ -24,6 +24,22 @@ def test_paired_differences_by_hand():
     assert r["auc_diff_mean"] == pytest.approx(0.0)
     assert (r["episodes_higher"], r["episodes_lower"]) == (2, 1)
     assert r["scenes_higher"] == 2  # a: mean +0.05, b: +0.1
+    # over scenes (a's two starts are one sample): scene means +0.05 and +0.1; AUC +0.05 and -0.1
+    assert r["final_coverage_diff_se_scenes"] == pytest.approx(0.05 / 2 ** 0.5 / 2 ** 0.5)
+    assert r["auc_diff_se_scenes"] == pytest.approx(0.15 / 2 ** 0.5 / 2 ** 0.5)
+    one_start = [x for x in rows if x["trajectory_index"] == 0]
+    (r,) = paired_differences(one_start, ["fbe", "nbp"], "fbe")
+    assert r["final_coverage_diff_se_scenes"] is None and r["final_coverage_diff_se"] is not None
+
+
+def test_the_paired_table_gives_the_standard_error_over_scenes_when_a_scene_has_several_starts(tmp_path):
+    rows = [_row(sc, k, pol, cov + (0.1 if pol == "nbp" else 0) + 0.05 * k, 0.2)
+            for sc, cov in (("a", 0.4), ("b", 0.5), ("c", 0.45)) for k in (0, 1) for pol in ("fbe", "nbp")]
+    rows[-1]["final_coverage"] += 0.1  # c, start 1: nbp +0.2
+    md = write_reports(tmp_path, rows, ["fbe", "nbp"], 0.5, 10)
+    assert "over the scenes, whose starts are not independent" in md
+    # differences +0.1 x 5 and +0.2: se over pairs 0.0167; scene means 0.1, 0.1, 0.15: se 0.0167 as well
+    assert "| nbp | 6 | +0.117 (0.017; 0.017) |" in md
 
 
 def test_default_reference():
@@ -38,6 +54,7 @@ def test_reports_hold_the_paired_table_and_policy_counters(tmp_path):
             _row("b", 0, "fbe", 0.4, 0.2), _row("b", 0, "nbp", 0.35, 0.25, {"decisions": 6})]
     md = write_reports(tmp_path, rows, ["random", "fbe", "nbp"], 0.5, 10)
     assert "Paired against fbe" in md and "| nbp | 2 | +0.025 (0.075) |" in md and "| random | 2 |" in md
+    assert "over the scenes" not in md  # one start a scene: the pairs are the scenes
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert [p["policy"] for p in summary["paired"]] == ["random", "nbp"]
     assert summary["policies"][2]["policy_stats_mean"] == {"decisions": 5.0}

@@ -52,7 +52,11 @@ def paired_differences(results: list[dict], policies: list[str], reference: str,
     """One row per policy other than ``reference``: over the (scene, start pose) pairs both ran, the mean
     difference ``policy - reference`` of final coverage and AUC with its standard error (sample std /
     sqrt(pairs); ``None`` for one pair), the episodes where the policy's final coverage is higher / lower, and
-    the scenes where its mean over the scene's starts is higher; ``oracle`` as in :func:`summarize`."""
+    the scenes where its mean over the scene's starts is higher; ``oracle`` as in :func:`summarize`.
+
+    With several starts on a scene the pairs of one scene are not independent (its layout helps or hurts
+    both starts alike), so ``*_diff_se_scenes`` is the standard error over scenes: the sample std of the
+    per-scene mean differences / sqrt(scenes) (``None`` when no scene has two pairs, or one scene only)."""
     def by_pair(pol):
         return {(r["scene"], r["trajectory_index"]): r for r in results if r["policy"] == pol}
 
@@ -68,15 +72,18 @@ def paired_differences(results: list[dict], policies: list[str], reference: str,
         row = {"policy": pol, "reference": reference, "pairs": len(keys), "scenes": len({k[0] for k in keys})}
         diffs = {key: np.array([mine[k][key] - ref[k][key] for k in keys], dtype=np.float64)
                  for key in ("final_coverage", "auc")}
+        scene_of = np.array([k[0] for k in keys])
+        scenes = sorted(set(scene_of))
+        clustered = len(scenes) > 1 and len(scenes) < len(keys)
         for key, d in diffs.items():
             row[f"{key}_diff_mean"] = float(d.mean())
             row[f"{key}_diff_se"] = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None
+            means = np.array([d[scene_of == s].mean() for s in scenes])
+            row[f"{key}_diff_se_scenes"] = float(means.std(ddof=1) / np.sqrt(len(means))) if clustered else None
+            if key == "final_coverage":
+                row["scenes_higher"] = int((means > 0).sum())
         d = diffs["final_coverage"]
         row["episodes_higher"], row["episodes_lower"] = int((d > 0).sum()), int((d < 0).sum())
-        per_scene: dict[str, list[float]] = {}
-        for k, v in zip(keys, d):
-            per_scene.setdefault(k[0], []).append(float(v))
-        row["scenes_higher"] = int(sum(np.mean(v) > 0 for v in per_scene.values()))
         row["oracle"] = pol in oracles
         rows.append(row)
     return rows
@@ -86,15 +93,23 @@ def paired_markdown(paired: list[dict]) -> str:
     if not paired:
         return ""
     ref = paired[0]["reference"]
-    lines = [f"Paired against {ref} (same scene and start pose): mean difference (standard error); "
-             f"episodes and scenes where the policy's final coverage is higher than {ref}'s.", "",
+    by_scene = any(r.get("final_coverage_diff_se_scenes") is not None for r in paired)
+    lines = [f"Paired against {ref} (same scene and start pose): mean difference (standard error over the pairs"
+             + ("; over the scenes, whose starts are not independent" if by_scene else "")
+             + f"); episodes and scenes where the policy's final coverage is higher than {ref}'s.", "",
              "| Policy | Pairs | Final Cov. - ref | AUC - ref | Episodes higher / lower | Scenes higher |",
              "|---|---|---|---|---|---|"]
     for r in paired:
         lines.append(f"| {_label(r)} | {r['pairs']} | {r['final_coverage_diff_mean']:+.3f} "
-                     f"({_se(r['final_coverage_diff_se'])}) | {r['auc_diff_mean']:+.3f} ({_se(r['auc_diff_se'])}) | "
+                     f"({_ses(r, 'final_coverage')}) | {r['auc_diff_mean']:+.3f} ({_ses(r, 'auc')}) | "
                      f"{r['episodes_higher']} / {r['episodes_lower']} | {r['scenes_higher']} of {r['scenes']} |")
     return "\n".join(lines) + "\n"
+
+
+def _ses(row: dict, key: str) -> str:
+    """``se`` or ``se; se over scenes`` of a paired row's ``key``."""
+    by_scene = row.get(f"{key}_diff_se_scenes")
+    return _se(row[f"{key}_diff_se"]) + ("" if by_scene is None else f"; {by_scene:.3f}")
 
 
 def _se(value: float | None) -> str:

@@ -154,7 +154,9 @@ def table_rows(out: Path, levels) -> list[dict]:
                     "final_mean": p["final_coverage_mean"], "final_std": p["final_coverage_std"],
                     "auc_mean": p["auc_mean"], "auc_std": p["auc_std"],
                     "final_minus_fbe": d.get("final_coverage_diff_mean"), "final_minus_fbe_se": d.get("final_coverage_diff_se"),
+                    "final_minus_fbe_se_scenes": d.get("final_coverage_diff_se_scenes"),
                     "auc_minus_fbe": d.get("auc_diff_mean"), "auc_minus_fbe_se": d.get("auc_diff_se"),
+                    "auc_minus_fbe_se_scenes": d.get("auc_diff_se_scenes"),
                     "ratio_to_fbe": p["final_coverage_mean"] / fbe["final_coverage_mean"] if fbe else None,
                     "paper_final": paper[0] if paper else None, "paper_auc": paper[2] if paper else None,
                     "paper_ratio_to_fbe": (paper[0] / PAPER["fbe"][level][split][0]) if paper else None,
@@ -168,10 +170,11 @@ def _ms(mean, std) -> str:
     return f"{mean:.3f}" + (f" ± {std:.3f}" if std is not None else "")
 
 
-def _diff(mean, se) -> str:
+def _diff(mean, se, se_scenes=None) -> str:
     if mean is None:
         return ""
-    return f"{mean:+.3f}" + (f" ({se:.3f})" if se is not None else "")
+    ses = "; ".join(f"{v:.3f}" for v in (se, se_scenes) if v is not None)
+    return f"{mean:+.3f}" + (f" ({ses})" if ses else "")
 
 
 def _num(x, fmt: str = ".2f") -> str:
@@ -188,7 +191,8 @@ def write_table(out: str | Path, levels=LEVELS) -> str:
           "",
           "Ours: mean ± sample std over the episodes (maps x starts); the paper's figures (Table 2 for test = unseen "
           "maps, Tables 7-8 for train = seen maps) beside. Paired: our policy minus FBE on the same map and start, "
-          "mean (standard error). Ratio: our final coverage over our FBE's; the paper's ratio over its FBE.", ""]
+          "mean (standard error; with several starts a map, then the standard error over maps, whose starts are not "
+          "independent). Ratio: our final coverage over our FBE's; the paper's ratio over its FBE.", ""]
     for level in levels:
         for split in ("test", "train"):
             rs = [r for r in rows if r["level"] == level and r["split"] == split]
@@ -202,8 +206,8 @@ def write_table(out: str | Path, levels=LEVELS) -> str:
                 name = r["policy"] + (" (oracle)" if r["oracle"] else "")
                 md.append(f"| {name} | {r['episodes']} | {_ms(r['final_mean'], r['final_std'])} | "
                           f"{_ms(r['auc_mean'], r['auc_std'])} | {_ms(r['paper_final'], None)} | "
-                          f"{_ms(r['paper_auc'], None)} | {_diff(r['final_minus_fbe'], r['final_minus_fbe_se'])} | "
-                          f"{_diff(r['auc_minus_fbe'], r['auc_minus_fbe_se'])} | "
+                          f"{_ms(r['paper_auc'], None)} | {_diff(r['final_minus_fbe'], r['final_minus_fbe_se'], r['final_minus_fbe_se_scenes'])} | "
+                          f"{_diff(r['auc_minus_fbe'], r['auc_minus_fbe_se'], r['auc_minus_fbe_se_scenes'])} | "
                           f"{_num(r['ratio_to_fbe'])} | {_num(r['paper_ratio_to_fbe'])} |")
             md += ["", f"Coverage curves: [{level}-{split}/coverage.png]({level}-{split}/coverage.png)", ""]
     text = "\n".join(md) + "\n"
