@@ -69,21 +69,20 @@ def paired_differences(results: list[dict], policies: list[str], reference: str,
         keys = sorted(set(mine) & set(ref))
         if not keys:
             continue
-        row = {"policy": pol, "reference": reference, "pairs": len(keys), "scenes": len({k[0] for k in keys})}
-        diffs = {key: np.array([mine[k][key] - ref[k][key] for k in keys], dtype=np.float64)
-                 for key in ("final_coverage", "auc")}
         scene_of = np.array([k[0] for k in keys])
         scenes = sorted(set(scene_of))
-        clustered = len(scenes) > 1 and len(scenes) < len(keys)
-        for key, d in diffs.items():
+        clustered = 1 < len(scenes) < len(keys)
+        row = {"policy": pol, "reference": reference, "pairs": len(keys), "scenes": len(scenes)}
+        scene_means = {}
+        for key in ("final_coverage", "auc"):
+            d = np.array([mine[k][key] - ref[k][key] for k in keys], dtype=np.float64)
+            means = scene_means[key] = np.array([d[scene_of == s].mean() for s in scenes])
             row[f"{key}_diff_mean"] = float(d.mean())
             row[f"{key}_diff_se"] = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None
-            means = np.array([d[scene_of == s].mean() for s in scenes])
             row[f"{key}_diff_se_scenes"] = float(means.std(ddof=1) / np.sqrt(len(means))) if clustered else None
             if key == "final_coverage":
-                row["scenes_higher"] = int((means > 0).sum())
-        d = diffs["final_coverage"]
-        row["episodes_higher"], row["episodes_lower"] = int((d > 0).sum()), int((d < 0).sum())
+                row["episodes_higher"], row["episodes_lower"] = int((d > 0).sum()), int((d < 0).sum())
+        row["scenes_higher"] = int((scene_means["final_coverage"] > 0).sum())
         row["oracle"] = pol in oracles
         rows.append(row)
     return rows
@@ -101,19 +100,16 @@ def paired_markdown(paired: list[dict]) -> str:
              "|---|---|---|---|---|---|"]
     for r in paired:
         lines.append(f"| {_label(r)} | {r['pairs']} | {r['final_coverage_diff_mean']:+.3f} "
-                     f"({_ses(r, 'final_coverage')}) | {r['auc_diff_mean']:+.3f} ({_ses(r, 'auc')}) | "
+                     f"({se_text(r['final_coverage_diff_se'], r['final_coverage_diff_se_scenes']) or 'n/a'}) | "
+                     f"{r['auc_diff_mean']:+.3f} ({se_text(r['auc_diff_se'], r['auc_diff_se_scenes']) or 'n/a'}) | "
                      f"{r['episodes_higher']} / {r['episodes_lower']} | {r['scenes_higher']} of {r['scenes']} |")
     return "\n".join(lines) + "\n"
 
 
-def _ses(row: dict, key: str) -> str:
-    """``se`` or ``se; se over scenes`` of a paired row's ``key``."""
-    by_scene = row.get(f"{key}_diff_se_scenes")
-    return _se(row[f"{key}_diff_se"]) + ("" if by_scene is None else f"; {by_scene:.3f}")
-
-
-def _se(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.3f}"
+def se_text(se: float | None, se_scenes: float | None = None) -> str:
+    """A paired difference's standard errors as the tables print them: ``"0.007"``, ``"0.007; 0.009"``
+    with the one over scenes (:func:`paired_differences`), ``""`` without any."""
+    return "; ".join(f"{v:.3f}" for v in (se, se_scenes) if v is not None)
 
 
 def _label(row: dict) -> str:

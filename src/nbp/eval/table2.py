@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 from nbp.errors import NbpError
+from nbp.eval.report import se_text
 from nbp.io import atomic_write_text, write_json
 
 LEVELS = ("simple", "normal", "hard", "insane")
@@ -170,10 +171,10 @@ def _ms(mean, std) -> str:
     return f"{mean:.3f}" + (f" ± {std:.3f}" if std is not None else "")
 
 
-def _diff(mean, se, se_scenes=None) -> str:
+def _diff(mean, se, se_scenes) -> str:
     if mean is None:
         return ""
-    ses = "; ".join(f"{v:.3f}" for v in (se, se_scenes) if v is not None)
+    ses = se_text(se, se_scenes)
     return f"{mean:+.3f}" + (f" ({ses})" if ses else "")
 
 
@@ -206,7 +207,8 @@ def write_table(out: str | Path, levels=LEVELS) -> str:
                 name = r["policy"] + (" (oracle)" if r["oracle"] else "")
                 md.append(f"| {name} | {r['episodes']} | {_ms(r['final_mean'], r['final_std'])} | "
                           f"{_ms(r['auc_mean'], r['auc_std'])} | {_ms(r['paper_final'], None)} | "
-                          f"{_ms(r['paper_auc'], None)} | {_diff(r['final_minus_fbe'], r['final_minus_fbe_se'], r['final_minus_fbe_se_scenes'])} | "
+                          f"{_ms(r['paper_auc'], None)} | "
+                          f"{_diff(r['final_minus_fbe'], r['final_minus_fbe_se'], r['final_minus_fbe_se_scenes'])} | "
                           f"{_diff(r['auc_minus_fbe'], r['auc_minus_fbe_se'], r['auc_minus_fbe_se_scenes'])} | "
                           f"{_num(r['ratio_to_fbe'])} | {_num(r['paper_ratio_to_fbe'])} |")
             md += ["", f"Coverage curves: [{level}-{split}/coverage.png]({level}-{split}/coverage.png)", ""]
