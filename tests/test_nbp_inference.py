@@ -208,6 +208,22 @@ def test_frontier_fallback_below_the_values_changes_nothing(small_scene, tiny_si
     assert policy.stats["fallbacks"] == 0 and policy.stats["decisions"] > 0
 
 
+def test_frontier_fallback_on_the_measured_unknown_voxels(small_scene, tiny_sim):
+    """A voxel count no view reaches hands every decision over, whatever the values say: the
+    walk of the infinite value threshold, move for move; the paper's headings stay (the voxel map
+    is kept for the test only)."""
+    env = ExplorationEnv(small_scene, tiny_sim)
+    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
+    by_value = NBPPolicy(model=_NearFirst(preset("tiny")[0]), fallback="frontier", fallback_gain=float("inf"))
+    expected = run_episode(env, by_value, start, seed=0).trajectory
+    policy = NBPPolicy(model=_NearFirst(preset("tiny")[0]), fallback="frontier", fallback_gain=-1e9,
+                       fallback_min_unknown=10**9)
+    assert np.allclose(run_episode(env, policy, start, seed=0).trajectory, expected)
+    assert policy.stats["fallbacks"] == by_value.stats["fallbacks"] > 0
+    with pytest.raises(NbpError, match="fallback_min_unknown"):
+        NBPPolicy(model=_NearFirst(preset("tiny")[0]), fallback="frontier", fallback_min_unknown=-1)
+
+
 class _Alternating(_NearFirst):
     """``_NearFirst`` whose values drop by 5 at every other call: decisions of two score levels."""
 

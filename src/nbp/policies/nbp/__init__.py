@@ -14,7 +14,8 @@ once, and plans on the pose lattice of its window. The parts (:mod:`nbp.policies
   information gain in the agent's own voxel map when the point is reached
   (:class:`nbp.policies.nbv.ViewGains`, ``nbv-ig``'s with its default settings);
 - **fallback**: none, or FBE's nearest frontier of the whole map when the best goal is worth
-  less than ``fallback_gain``;
+  less than ``fallback_gain`` (or its best view would see fewer than ``fallback_min_unknown``
+  unknown voxels of the agent's own voxel map);
 - **replan**: at the end of the path (a refused move halts it), or after every move.
 
 Every built-in NBP policy is one config of parts (:data:`POLICY_CONFIGS`); :func:`named_policy`
@@ -137,7 +138,7 @@ class NBPPolicy(Policy):
             self.frontier.reset(context)
         self.truth = _TrueValues(context, n.truth_stride) if n.value == "truth" else None
         self.views = None
-        if n.headings == "gain":
+        if n.headings == "gain" or (n.fallback == "frontier" and n.fallback_min_unknown > 0):
             from nbp.policies.nbv import NBVConfig, ViewGains
 
             self.views = ViewGains(NBVConfig(), context)
@@ -167,7 +168,8 @@ class NBPPolicy(Policy):
                 self.plan = self._decide(pose, allowed)
                 self.k = 1
                 if self.frontier is not None and (self.plan.reachable == 0
-                                                  or self.plan.goal_value < self.fallback_below):
+                                                  or self.plan.goal_value < self.fallback_below
+                                                  or self._goal_unknown(pose) < self.nbp.fallback_min_unknown):
                     dropped = self.plan
                     action = self._frontier_move(pose, here, allowed, keep_goal=False)
                     if action is not None:
@@ -184,7 +186,7 @@ class NBPPolicy(Policy):
         else:
             move = 0
         heading = int(self.plan.headings[self.k]) if self.plan is not None else pose.heading
-        if self.views is not None and self.plan is not None and self.k < len(self.plan.positions) - 1:
+        if self.nbp.headings == "gain" and self.plan is not None and self.k < len(self.plan.positions) - 1:
             # on the way (the goal keeps its own): the view of most gain from what is known now
             xz = self.plan.positions[self.k]
             heading = int(np.argmax(self.views.gains(np.array([[xz[0], pose.y, xz[1]]]))[0]))
@@ -193,6 +195,14 @@ class NBPPolicy(Policy):
         if self.frontier is not None:
             self.frontier.moved_to(self.expected if move else None)
         return int(move), heading
+
+    def _goal_unknown(self, pose) -> int:
+        """Unknown voxels the plan's goal point's best view would cross (0 when no view part is
+        kept; only asked with ``fallback_min_unknown`` > 0, which keeps one)."""
+        if self.views is None or self.nbp.fallback_min_unknown <= 0:
+            return 0
+        xz = self.plan.positions[-1]
+        return int(self.views.gains(np.array([[xz[0], pose.y, xz[1]]])).max())
 
     def planned_path(self) -> np.ndarray:
         if self.leg_goal is not None:

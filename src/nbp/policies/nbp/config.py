@@ -31,7 +31,8 @@ HEADINGS = {"value": "each point's best heading of the value map (the paper)",
             "uniform": "drawn uniformly, seeded by the episode (our addition)",
             "gain": "on reaching each point, the heading whose view crosses most voxels still unknown in the agent's "
                     "own 3D voxel map, nbv-ig's information gain (our addition)"}
-#: fallback: what a decision does when the best goal is worth less than fallback_gain.
+#: fallback: what a decision does when the best goal is worth less than fallback_gain (or, with
+#: fallback_min_unknown, when its view would see fewer unknown voxels than that).
 FALLBACKS = {"none": "nothing: the best goal is taken (the paper)",
              "frontier": "walk to the nearest frontier of the agent's whole map, FBE's rule (our addition)"}
 #: replan: when a new decision is taken.
@@ -45,7 +46,11 @@ class NBPConfig:
 
     ``rate_offset`` (moves) of ``goal="rate"``; ``neighbour_moves`` (moves on the planning graph,
     >= 1) of ``goal="neighbour"``; ``fallback_gain`` (coverage gain, a fraction; in
-    label units it is x the model's ``value_scale``) of ``fallback="frontier"``;
+    label units it is x the model's ``value_scale``) of ``fallback="frontier"``, and
+    ``fallback_min_unknown`` (voxels; 0: off): it also falls back when the goal point's best view
+    crosses fewer unknown voxels of the agent's own voxel map (``headings="gain"``'s
+    :class:`nbp.policies.nbv.ViewGains`) than this, a test measured on what the agent saw rather
+    than predicted as a share of the scene;
     ``observed_penalty`` (label units) and ``obstacle_threshold`` (probability): ``None`` = the
     checkpoint's (its config's penalty; its calibrated ``meta["obstacle_threshold"]``, else its
     config's threshold); ``avoid_visited``: no goal on a point already stood on while another is
@@ -63,6 +68,7 @@ class NBPConfig:
     headings: str = "value"
     fallback: str = "none"
     fallback_gain: float = 0.10
+    fallback_min_unknown: int = 0
     replan: str = "path"
     observed_penalty: float | None = None
     obstacle_threshold: float | None = None
@@ -84,6 +90,9 @@ class NBPConfig:
             raise NbpError(f"neighbour_moves must be an integer >= 1, got {self.neighbour_moves!r}")
         if self.obstacle_threshold is not None and not 0.0 <= self.obstacle_threshold <= 1.0:
             raise NbpError(f"obstacle_threshold is a probability in [0, 1], got {self.obstacle_threshold}")
+        if isinstance(self.fallback_min_unknown, bool) or not isinstance(self.fallback_min_unknown, int) \
+                or self.fallback_min_unknown < 0:
+            raise NbpError(f"fallback_min_unknown is a number of voxels >= 0, got {self.fallback_min_unknown!r}")
         if self.max_frame_points < 1 or self.truth_stride < 1:
             raise NbpError("max_frame_points and truth_stride must be >= 1")
 
