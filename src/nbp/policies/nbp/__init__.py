@@ -167,9 +167,7 @@ class NBPPolicy(Policy):
             if self.plan is None:
                 self.plan = self._decide(pose, allowed)
                 self.k = 1
-                if self.frontier is not None and (self.plan.reachable == 0
-                                                  or self.plan.goal_value < self.fallback_below
-                                                  or self._goal_unknown(pose) < self.nbp.fallback_min_unknown):
+                if self.frontier is not None and self._goal_not_worth_it(pose):
                     dropped = self.plan
                     action = self._frontier_move(pose, here, allowed, keep_goal=False)
                     if action is not None:
@@ -188,21 +186,24 @@ class NBPPolicy(Policy):
         heading = int(self.plan.headings[self.k]) if self.plan is not None else pose.heading
         if self.nbp.headings == "gain" and self.plan is not None and self.k < len(self.plan.positions) - 1:
             # on the way (the goal keeps its own): the view of most gain from what is known now
-            xz = self.plan.positions[self.k]
-            heading = int(np.argmax(self.views.gains(np.array([[xz[0], pose.y, xz[1]]]))[0]))
+            heading = int(np.argmax(self._view_gains(self.plan.positions[self.k], pose)))
         self.expected = here + MOVES[move] * self.step
         self.k += 1
         if self.frontier is not None:
             self.frontier.moved_to(self.expected if move else None)
         return int(move), heading
 
-    def _goal_unknown(self, pose) -> int:
-        """Unknown voxels the plan's goal point's best view would cross (0 when no view part is
-        kept; only asked with ``fallback_min_unknown`` > 0, which keeps one)."""
-        if self.views is None or self.nbp.fallback_min_unknown <= 0:
-            return 0
-        xz = self.plan.positions[-1]
-        return int(self.views.gains(np.array([[xz[0], pose.y, xz[1]]])).max())
+    def _goal_not_worth_it(self, pose) -> bool:
+        """The fallback's test of the decision just taken: no reachable goal, a goal predicted below
+        ``fallback_gain``, or (``fallback_min_unknown``) one whose best view sees too few unknown voxels."""
+        plan, least = self.plan, self.nbp.fallback_min_unknown
+        return (plan.reachable == 0 or plan.goal_value < self.fallback_below
+                or (least > 0 and self._view_gains(plan.positions[-1], pose).max() < least))
+
+    def _view_gains(self, xz: np.ndarray, pose) -> np.ndarray:
+        """``(n_headings,)`` unknown voxels of the agent's voxel map that each view from lattice point
+        ``xz`` (at the camera's height) would cross."""
+        return self.views.gains(np.array([[xz[0], pose.y, xz[1]]]))[0]
 
     def planned_path(self) -> np.ndarray:
         if self.leg_goal is not None:
