@@ -1,10 +1,24 @@
-"""The fixed benchmark scene shared by the bench scripts."""
+"""What the bench scripts share: the fixed benchmark scene and how a script runs as a command."""
 
 from __future__ import annotations
 
+import sys
+
 import trimesh
 
+from nbp.errors import NbpError
 from nbp.scenes.generator.level import generate_map
+
+
+def run_main(main) -> None:
+    """Run a bench script's ``main()`` as a command: a user's mistake (:class:`NbpError`) is one
+    ``error:`` line and exit status 2, not a traceback; ``main``'s own return value is the status."""
+    try:
+        status = main()
+    except NbpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        status = 2
+    sys.exit(status)
 
 
 def add_scene_options(ap) -> None:

@@ -19,7 +19,6 @@ import argparse
 import math
 import os
 import resource
-import sys
 import time
 
 import numpy as np
@@ -248,10 +247,6 @@ def main():
 
 
 if __name__ == "__main__":
-    from nbp.errors import NbpError
+    from common import run_main
 
-    try:
-        main()
-    except NbpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    run_main(main)

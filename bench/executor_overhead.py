@@ -26,14 +26,12 @@ import argparse
 import json
 import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from nbp.errors import NbpError  # noqa: E402
 
 
 def _episodes(out: Path) -> dict:
@@ -133,8 +131,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except NbpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from common import run_main
+
+    run_main(main)

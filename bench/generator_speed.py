@@ -12,13 +12,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from nbp.errors import NbpError  # noqa: E402
 from nbp.scenes.generator import level as level_mod  # noqa: E402
 from nbp.scenes.generator.level import generate_map  # noqa: E402
 from nbp.scenes.generator.params import LEVELS  # noqa: E402
@@ -68,8 +66,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except NbpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from common import run_main
+
+    run_main(main)

@@ -16,14 +16,12 @@ import argparse
 import io
 import json
 import resource
-import sys
 import time
 
 import numpy as np
 import torch
 
 from nbp.config import parse_overrides, sim_preset
-from nbp.errors import NbpError
 from nbp.eval.episode import run_episode
 from nbp.model import NbpNet, UncertaintyLoss, preset
 from nbp.model.config import PRESETS
@@ -191,8 +189,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except NbpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from common import run_main
+
+    run_main(main)

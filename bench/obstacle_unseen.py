@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 import numpy as np
 import torch
@@ -29,7 +28,6 @@ from scipy.stats import rankdata
 
 from nbp.config import STEP_BUDGETS, sim_preset
 from nbp.eval.benchmark import discover_scenes
-from nbp.errors import NbpError
 from nbp.eval.episode import run_episode
 from nbp.mapping.projection import window_centres
 from nbp.model.checkpoint import load_checkpoint
@@ -121,8 +119,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except NbpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from common import run_main
+
+    run_main(main)

@@ -15,7 +15,6 @@ agreement with the full one).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 import numpy as np
@@ -115,4 +114,6 @@ def agreement(strides: list[int], seed: int, steps: int) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from common import run_main
+
+    run_main(main)

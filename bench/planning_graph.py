@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 import numpy as np
 from scipy.sparse.csgraph import breadth_first_order
@@ -159,8 +158,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except NbpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from common import run_main
+
+    run_main(main)

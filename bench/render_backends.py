@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -20,7 +19,6 @@ import numpy as np  # noqa: E402
 from common import add_scene_options, bench_mesh, check_scene_options  # noqa: E402
 
 from nbp.config import CameraConfig  # noqa: E402
-from nbp.errors import NbpError  # noqa: E402
 from nbp.pose import camera_to_world  # noqa: E402
 from nbp.render.raycast import RayCaster, available_backends  # noqa: E402
 
@@ -70,8 +68,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except NbpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from common import run_main
+
+    run_main(main)

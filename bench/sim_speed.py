@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -25,7 +24,6 @@ import numpy as np  # noqa: E402
 from common import add_scene_options, bench_mesh, box_rooms_mesh, check_scene_options  # noqa: E402
 
 from nbp.config import sim_preset  # noqa: E402
-from nbp.errors import NbpError  # noqa: E402
 from nbp.eval.episode import run_episode  # noqa: E402
 from nbp.policies.fbe import FrontierPolicy  # noqa: E402
 from nbp.scenes.scene import build_scene  # noqa: E402
@@ -118,8 +116,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except NbpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from common import run_main
+
+    run_main(main)
