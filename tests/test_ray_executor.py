@@ -148,14 +148,34 @@ def test_ordered_map_on_ray_keeps_the_order_and_retries_a_lost_worker(ray_addres
     assert list(ordered_map(_die_once, [(x, marker) for x in (5, 1, 3, 4, 2)], 2, executor=ex)) == [25, 1, 9, 16, 4]
     assert (tmp_path / "marker").exists()
     # An item that kills every worker it runs on: an error naming it, after the retries (1 here: each
-    # costs a worker's start).
+    # costs a worker's start). One item queued at a time, so that no finished item's reply can be lost
+    # with the process and make two candidates (see test_failed_with_leaves_out_what_came_back).
     monkeypatch.setattr(workers_ray, "RETRIES", 1)
+    monkeypatch.setattr(workers_ray, "DEPTH", 1)
     with pytest.raises(NbpError, match=r"died during a test item \(item 3\), and again after 1 restart\(s\)"):
         list(ordered_map(_die_always, [1, 2, 3, 4], 1, executor=ex, what="test item",
                          describe=lambda x: f"item {x}"))
     # An NbpError of an item is that error, one line, not Ray's wrapping of it.
     with pytest.raises(NbpError, match=r"^item 1 refused$"):
         list(ordered_map(_refuse, [1, 2], 1, executor=ex))
+
+
+def test_failed_with_leaves_out_what_came_back():
+    from nbp.workers_ray import _failed_with
+
+    class FakeRay:  # ray.get of a ref: its value, or the actor's death
+        @staticmethod
+        def get(ref, timeout=None):
+            if ref.startswith("dead"):
+                raise RuntimeError("the actor died")
+            return 1
+
+    a, b = object(), object()
+    # item 4 failed; of the others the dead actor held, item 1 came back, item 2 died with it;
+    # item 0 belongs to another actor
+    running = {"ok-1": (1, a), "dead-2": (2, a), "dead-0": (0, b), "dead-5": (5, a)}
+    assert _failed_with(FakeRay, 4, a, running) == [2, 4, 5]
+    assert _failed_with(FakeRay, 3, b, {}) == [3]
 
 
 def test_evaluate_on_ray_gives_the_local_episodes(ray_address, two_scenes, local_episodes, tmp_path):

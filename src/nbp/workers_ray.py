@@ -232,6 +232,22 @@ class RayWorker:
         return self.fn(item)
 
 
+def _failed_with(ray, i: int, actor, running: dict) -> list[int]:
+    """The indices of the items that a dead worker took down with it: ``i`` (one of them) and those
+    of the others it held (``running``: ref -> (index, actor)) that give no result. An actor runs
+    its items in order, so the first of them is the likeliest culprit; one that finished before the
+    death gives its result and is left out. It is not always the culprit: the reply of an item that
+    finished just before the death can be lost with the process, and that item fails too."""
+    failed = [i]
+    for ref, (j, holder) in running.items():
+        if holder is actor and j != i:
+            try:
+                ray.get(ref, timeout=30)
+            except Exception:  # died with the worker (or never came back)
+                failed.append(j)
+    return sorted(failed)
+
+
 def ray_ordered_map(fn, items, workers: int, initializer, initargs, what: str, executor, describe, files):
     """:func:`nbp.workers.ordered_map` on Ray (see there)."""
     ray = connect(executor.address)
@@ -288,9 +304,11 @@ def ray_ordered_map(fn, items, workers: int, initializer, initargs, what: str, e
                     raise NbpError(str(cause)) from None
                 raise
             except RayActorError:
-                # the items queued behind the one it was running fail with it: that one is the first
-                i = min([i] + [j for j, b in running.values() if b is actor])
-                raise NbpError(f"a Ray worker died during a {what}{name(i)}, and again after {RETRIES} "
+                failed = _failed_with(ray, i, actor, running)
+                during = f"a {what}{name(i)}" if len(failed) == 1 else (
+                    f"one of {len(failed)} {what}s queued at it"
+                    + (f" ({', '.join(describe(items[j]) for j in failed)})" if describe is not None else ""))
+                raise NbpError(f"a Ray worker died during {during}, and again after {RETRIES} "
                                "restart(s) (a lost machine, killed, or out of memory?); run the same command again to "
                                "resume") from None
     finally:
