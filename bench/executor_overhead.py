@@ -33,7 +33,6 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
-
 def _episodes(out: Path) -> dict:
     found = {}
     for f in sorted((out / "episodes").rglob("*.json")):
