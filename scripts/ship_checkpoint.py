@@ -9,7 +9,8 @@ selection up to that iteration, from the run's ``state.json`` and ``log.csv``; C
 hours x ``--cores``, an upper bound: the run's processes shared that many cores; a run started with
 ``--init`` adds the compute in its starting checkpoint's meta), and writes the
 run's settings, log and curve beside it (``.config.json``, ``.log.csv``, ``.steps.csv``,
-``.training.png``). ``--obstacle-threshold T --threshold-source TEXT`` replaces the obstacle
+``.training.png``; the config's paths under the repository written relative to it, as in the
+meta's copy). ``--obstacle-threshold T --threshold-source TEXT`` replaces the obstacle
 threshold the run calibrated (best IoU on its validation samples) by one chosen by exploring
 validation maps, and says how in the meta. The checkpoint is refused above 20 MB.
 """
@@ -29,6 +30,18 @@ from nbp.model.checkpoint import CHECKPOINTS, FAMILIES
 
 ROOT = Path(__file__).resolve().parents[1]
 LIMIT = 20 * 2**20
+
+
+def repo_relative(value, root: Path = ROOT):
+    """``value`` (a JSON-like tree) with every string path under ``root`` made relative to it: a shipped
+    config names ``data/aimdoom/simple/train/...``, which means the same in any clone, not the
+    absolute path of the machine that trained it."""
+    if isinstance(value, dict):
+        return {k: repo_relative(v, root) for k, v in value.items()}
+    if isinstance(value, list):
+        return [repo_relative(v, root) for v in value]
+    prefix = str(root).rstrip("/") + "/"
+    return value[len(prefix):] if isinstance(value, str) and value.startswith(prefix) else value
 
 
 def main(argv=None) -> int:
@@ -64,6 +77,8 @@ def main(argv=None) -> int:
         before = {"init_checkpoint": Path(init).name, "init_wall_hours": start.get("wall_hours", 0.0),
                   "init_cpu_hours": start.get("cpu_hours", 0.0), "init_selection": start.get("selection")}
         hours += float(before["init_wall_hours"] or 0.0)
+    if isinstance(payload["meta"].get("config"), dict):
+        payload["meta"]["config"] = repo_relative(payload["meta"]["config"])
     payload["meta"].update({
         **before,
         "selection": args.selection,
@@ -84,7 +99,8 @@ def main(argv=None) -> int:
         dest.unlink()
         sys.exit(f"error: {dest.name} is {size / 2**20:.1f} MB, above the 20 MB of a shipped checkpoint")
     stem = dest.with_suffix("")
-    shutil.copyfile(run / "config.json", f"{stem}.config.json")
+    config = repo_relative(json.loads((run / "config.json").read_text()))
+    Path(f"{stem}.config.json").write_text(json.dumps(config, indent=1))
     with open(f"{stem}.log.csv", "w", newline="") as f:  # the iterations up to the shipped one
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
