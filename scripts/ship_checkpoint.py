@@ -70,7 +70,8 @@ def main(argv=None) -> int:
     select = sum(float(r.get("select_seconds") or 0.0) for r in kept)
     work = sum(v for k, v in timing.items() if int(k.rsplit("_", 1)[1]) <= n)
     hours = (work + select) / 3600
-    init = json.loads((run / "config.json").read_text()).get("train", {}).get("init_checkpoint")
+    run_config = json.loads((run / "config.json").read_text())
+    init = run_config.get("train", {}).get("init_checkpoint")
     before = {}
     if init:  # a fine-tune costs what its starting weights cost too
         start = torch.load(init, map_location="cpu", weights_only=True).get("meta", {})
@@ -99,8 +100,7 @@ def main(argv=None) -> int:
         dest.unlink()
         sys.exit(f"error: {dest.name} is {size / 2**20:.1f} MB, above the 20 MB of a shipped checkpoint")
     stem = dest.with_suffix("")
-    config = repo_relative(json.loads((run / "config.json").read_text()))
-    Path(f"{stem}.config.json").write_text(json.dumps(config, indent=1))
+    Path(f"{stem}.config.json").write_text(json.dumps(repo_relative(run_config), indent=1))
     with open(f"{stem}.log.csv", "w", newline="") as f:  # the iterations up to the shipped one
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
