@@ -109,6 +109,50 @@ def test_neighbour_goal_stays_within_its_moves_on_the_planning_graph():
         plan_greedy(lat, graph, value, extent, max_moves=0)
 
 
+def test_collection_draws_among_the_neighbours_with_collect_moves():
+    from nbp.model.planning import plan_boltzmann
+
+    extent, step = 20.0, 1.5
+    lat = window_lattice(np.zeros(2), step, extent)
+    graph = map_graph(lat, np.ones((40, 40), dtype=bool), extent)
+    value = np.zeros((8, 20, 20), dtype=np.float32)
+    _put(value, (-7.5, 0.0), 50.0, extent)  # far and worth most: the whole window's draw takes it
+    _put(value, (0.0, 1.5), 20.0, extent, heading=4)
+    _put(value, (1.5, 0.0), 19.0, extent, heading=6)
+    rng = np.random.default_rng(0)
+    assert np.allclose(plan_boltzmann(lat, graph, value, extent, 0.5, 0.6, rng).positions[-1], (-7.5, 0.0))
+    goals = [tuple(plan_boltzmann(lat, graph, value, extent, 0.5, 0.6, rng, max_moves=1).positions[-1])
+             for _ in range(40)]
+    assert set(goals) <= {(0.0, 1.5), (1.5, 0.0)} and goals.count((0.0, 1.5)) > goals.count((1.5, 0.0)) > 0
+    visited = np.linalg.norm(lat.xz - np.array([0.0, 1.5]), axis=1) < 1e-6
+    plan = plan_boltzmann(lat, graph, value, extent, 0.5, 0.6, rng, max_moves=1, exclude=visited)
+    assert np.allclose(plan.positions[-1], (1.5, 0.0)) and plan.headings[-1] == 6 and len(plan.positions) == 2
+    with pytest.raises(ValueError):
+        plan_boltzmann(lat, graph, value, extent, 0.5, 0.6, rng, max_moves=0)
+    for bad in (0, True, -2):
+        with pytest.raises(NbpError, match="collect_moves"):
+            replace(TrainConfig(), collect_moves=bad)
+
+
+def test_on_policy_collection_walks_one_move_a_decision_to_unvisited_points(small_scene, tiny_sim):
+    from nbp.train.collect import collect_trajectory
+
+    mcfg, tcfg = preset("tiny")
+    tcfg = replace(tcfg, value_labels="self", collect_moves=1, episode_steps=12)
+    torch.manual_seed(0)
+    model = NbpNet(mcfg).eval()
+    env = ExplorationEnv(small_scene, tiny_sim)
+    start = small_scene.start_poses(1, 0, tiny_sim.agent.n_headings, tiny_sim.agent.move_step)[0]
+    samples, stats = collect_trajectory(env, model, mcfg, tcfg, start, np.random.default_rng(0))
+    assert stats["steps"] == 12 and stats["decisions"] == 12  # one move a decision
+    xz = np.array([[p.x, p.z] for p in env.trajectory])
+    assert np.allclose(np.linalg.norm(np.diff(xz, axis=0), axis=1), tiny_sim.agent.move_step)
+    # a point already stood on only when every neighbour was: the small scene's rooms are larger than 12 moves
+    assert len({tuple(np.round(p / tiny_sim.agent.move_step).astype(int)) for p in xz}) >= 10
+    # every sample but the last is labelled at the next pose only (a one-move path)
+    assert [len(f) for f, _ in samples["labels"][:-1]] == [1] * 12 and len(samples["labels"][-1][0]) == 0
+
+
 def test_neighbour_is_a_goal_part_and_macarons_a_config_of_parts():
     from nbp.policies.nbp import POLICY_CONFIGS, NBPConfig
     from nbp.policies.registry import make_policy, policy_class

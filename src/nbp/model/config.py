@@ -202,6 +202,11 @@ class TrainConfig:
     max_train_samples: int | None = None  # cap on new samples per iteration (None = all)
     beta: float = 0.5  # Boltzmann temperature over the value map (label units)
     heading_random: float = 0.6  # share of path headings drawn uniformly instead of from the value map
+    # Collection goals only among the points within this many moves on the true free space, the
+    # points already stood on left out while another is left: the Boltzmann draw explores around
+    # the choice of a greedy rule of that horizon (1: macarons' own rule, on-policy, so the samples
+    # include the states where every neighbour was visited). None = the whole window (the paper).
+    collect_moves: int | None = None
     # Value labels: "paths" (the paper's: along each executed path, every sub-path's coverage gain at
     # its end point and heading), "oracle" (every reachable lattice point of the window and every
     # heading labelled with the true gain of walking there, nbp.oracle.value, from view sets rendered on
@@ -259,6 +264,8 @@ class TrainConfig:
             raise NbpError("train: heading_random must be in [0, 1]")
         if self.beta <= 0:
             raise NbpError("train: beta must be positive")
+        if self.collect_moves is not None and (isinstance(self.collect_moves, bool) or self.collect_moves < 1):
+            raise NbpError(f"train: collect_moves must be an integer >= 1 or None, got {self.collect_moves!r}")
         if self.autocast not in ("auto", "bf16", "off"):
             raise NbpError(f"train: autocast must be 'auto', 'bf16' or 'off', got {self.autocast!r}")
         if self.select_trajectories < 1 or self.select_seed < 0:

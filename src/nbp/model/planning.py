@@ -123,6 +123,23 @@ def _reachable(lat: Lattice, graph) -> tuple[np.ndarray, np.ndarray, int, np.nda
     return ok, pred, source, dist
 
 
+def _check_moves(max_moves: int | None) -> None:
+    if max_moves is not None and max_moves < 1:
+        raise ValueError(f"max_moves must be >= 1, got {max_moves}")
+
+
+def _candidates(lat: Lattice, ok: np.ndarray, dist: np.ndarray, max_moves: int | None,
+                exclude: np.ndarray | None) -> np.ndarray:
+    """``(n_nodes,)`` bool goal candidates: the reachable points ``ok``, within ``max_moves`` moves
+    of ``dist`` (metres on the graph) if given, less ``exclude`` unless it excludes every one."""
+    cand = ok
+    if max_moves is not None:
+        cand = ok & (dist <= (max_moves + 0.5) * lat.step)  # whole moves: half a move of slack for rounding
+    if exclude is not None and (cand & ~exclude).any():
+        cand = cand & ~exclude
+    return cand
+
+
 def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_heading: int = 0,
                 penalty: np.ndarray | None = None, exclude: np.ndarray | None = None,
                 rate_offset: float | None = None, max_moves: int | None = None) -> Plan:
@@ -140,8 +157,7 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
     (its edges are one move, ``lat.step`` metres, each), not in a straight line: a point behind a wall
     is as far as the way round it. A point is reachable only through a neighbour, so with any point
     reachable there is a candidate; with none the plan turns on the spot, as always."""
-    if max_moves is not None and max_moves < 1:
-        raise ValueError(f"max_moves must be >= 1, got {max_moves}")
+    _check_moves(max_moves)
     ok, pred, source, dist = _reachable(lat, graph)
     vals = node_values(lat, value, extent)
     score = vals.max(axis=1)
@@ -150,11 +166,7 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
     if not ok.any():
         h = int(np.argmax(vals[source]))
         return Plan(np.stack([lat.xz[source]] * 2), np.array([current_heading, h]), float(vals[source, h]), 0)
-    cand = ok
-    if max_moves is not None:
-        cand = ok & (dist <= (max_moves + 0.5) * lat.step)  # whole moves: half a move of slack for rounding
-    if exclude is not None and (cand & ~exclude).any():
-        cand = cand & ~exclude
+    cand = _candidates(lat, ok, dist, max_moves, exclude)
     rank = score
     if rate_offset is not None and (score[cand] > 0).any():
         moves = np.where(ok, dist, np.inf) / lat.step
@@ -167,16 +179,20 @@ def plan_greedy(lat: Lattice, graph, value: np.ndarray, extent: float, current_h
 
 
 def plan_boltzmann(lat: Lattice, graph, value: np.ndarray, extent: float, beta: float, heading_random: float,
-                   rng: np.random.Generator, current_heading: int = 0) -> Plan:
+                   rng: np.random.Generator, current_heading: int = 0, max_moves: int | None = None,
+                   exclude: np.ndarray | None = None) -> Plan:
     """Training: goal (point, heading) drawn by Boltzmann exploration (Eq. 1) over reachable
-    points; intermediate headings from the value map (uniform with probability ``heading_random``)."""
-    ok, pred, source, _ = _reachable(lat, graph)
+    points; intermediate headings from the value map (uniform with probability ``heading_random``).
+    ``max_moves`` and ``exclude`` restrict the candidates as in :func:`plan_greedy` (the draw then
+    explores around a greedy rule's choice: ``macarons``' neighbours, on-policy)."""
+    _check_moves(max_moves)
+    ok, pred, source, dist = _reachable(lat, graph)
     vals = node_values(lat, value, extent)
     n_c = vals.shape[1]
     if not ok.any():
         h = int(rng.integers(n_c))
         return Plan(np.stack([lat.xz[source]] * 2), np.array([current_heading, h]), float(vals[source, h]), 0)
-    cand = np.flatnonzero(ok)
+    cand = np.flatnonzero(_candidates(lat, ok, dist, max_moves, exclude))
     flat = _softmax_sample(vals[cand].ravel() / beta, rng)
     goal, goal_h = int(cand[flat // n_c]), int(flat % n_c)
     nodes = path_to(pred, source, goal)

@@ -4,6 +4,8 @@ in explore mode and every visited pose becomes a training sample.
 Explore mode (section 4.3, training phase): at each decision the goal is drawn by Boltzmann
 exploration over the predicted value map, the path to it is the shortest one on the ground-truth
 free space (scipy Dijkstra on the lattice), the headings along it are drawn from the value map.
+With ``TrainConfig.collect_moves`` the goals are drawn among the unvisited points that many moves
+away only (a greedy next-best-view rule's candidates, ``macarons``' on-policy collection).
 The path is followed to its end, then the next decision is taken. Labels (``TrainConfig.value_labels``):
 :mod:`nbp.train.labels` (the paper's, or the same pairs counted on the agent's own reconstruction:
 ``"self"``), the oracle's true value map, or (``"surface"``, a model whose value head is a
@@ -74,7 +76,14 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
         t_model += time.perf_counter() - tm
         lat = window_lattice(env.pose.xz, step, mcfg.extent)
         graph = freespace_graph(lat, scene.free)
-        plan = plan_boltzmann(lat, graph, value, mcfg.extent, tcfg.beta, tcfg.heading_random, rng, env.pose.heading)
+        exclude = None
+        if tcfg.collect_moves is not None:  # as the policy's avoid_visited
+            def keys(xz):  # lattice coordinates from the start: no rounding at half a step
+                return map(tuple, np.round((np.asarray(xz) - pos[0]) / step).astype(np.int64))
+            visited = set(keys(pos))
+            exclude = np.fromiter((k in visited for k in keys(lat.xz)), dtype=bool, count=len(lat.xz))
+        plan = plan_boltzmann(lat, graph, value, mcfg.extent, tcfg.beta, tcfg.heading_random, rng, env.pose.heading,
+                              max_moves=tcfg.collect_moves, exclude=exclude)
         decisions += 1
         path = [t]
         for k in range(1, len(plan.positions)):
