@@ -349,6 +349,12 @@ def test_checkpoints_chosen_by_exploration_on_selection_scenes(tmp_path, tiny_sc
     assert (run / "final.pt").read_bytes() == (run / "best_explore.pt").read_bytes()
     meta = read_checkpoint(run / "final.pt")["meta"]
     assert meta["iteration"] == best["iteration"] and meta["select"]["coverage"] == pytest.approx(best["coverage"])
+    # each iteration's selection folder pairs with others in nbp compare (one policy, two labels)
+    from nbp.eval.compare import run_compare
+
+    run_compare([run / "select" / "it001", run / "select" / "it002"], tmp_path / "cmp", reference="nbp-rate@it001")
+    paired = (tmp_path / "cmp" / "paired.csv").read_text()
+    assert "nbp-rate@it002" in paired and len((tmp_path / "cmp" / "episodes.csv").read_text().splitlines()) == 5
 
 
 def test_train_refuses_bad_settings_and_broken_run_folders_in_one_line(tmp_path, tiny_scenes, capsys):
