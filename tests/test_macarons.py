@@ -62,6 +62,7 @@ def test_self_labels_are_a_train_setting_and_the_macarons_preset_uses_them():
     mcfg, tcfg = preset("macarons")
     cpu_m, cpu_t = preset("cpu")
     assert tcfg.value_labels == "self" and tcfg.heading_contrast == 0 and tcfg.select_policy == "macarons"
+    assert tcfg.collect_moves == 1 and cpu_t.collect_moves is None  # on-policy collection, the rule's neighbours
     assert (mcfg.channels, mcfg.input_size, mcfg.value_size, mcfg.obstacle_size, mcfg.norm) == \
         (cpu_m.channels, cpu_m.input_size, cpu_m.value_size, cpu_m.obstacle_size, cpu_m.norm)
     assert mcfg.preset == "macarons" and tcfg.sim_overrides == cpu_t.sim_overrides

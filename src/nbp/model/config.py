@@ -359,10 +359,13 @@ def _macarons() -> tuple[ModelConfig, TrainConfig]:
     # optimiser, with the self-supervised value labels (no ground truth in them). One heading is
     # labelled per cell, as with "paths", so no heading contrast; no observed penalty: a label
     # already counts only what the agent had not reconstructed. The in-run selection explores with
-    # the macarons rule. Not trained yet: its recipe is the cpu one, unmeasured with these labels.
+    # the macarons rule, and so does the collection (collect_moves=1, on-policy: its samples hold the
+    # states the rule meets, every neighbour visited among them; run S-macarons-onpolicy,
+    # docs/baselines.md: val9 0.441 -> 0.579 in four iterations from the Boltzmann-collected model).
     mcfg, tcfg = _cpu()
     return (dataclasses.replace(mcfg, preset="macarons", observed_penalty=0.0),
-            dataclasses.replace(tcfg, value_labels="self", heading_contrast=0.0, select_policy="macarons"))
+            dataclasses.replace(tcfg, value_labels="self", heading_contrast=0.0, select_policy="macarons",
+                                collect_moves=1))
 
 
 def _scone() -> tuple[ModelConfig, TrainConfig]:
