@@ -32,6 +32,16 @@ class Lattice:
         a = int(np.clip(np.round((xz[1] - self.origin[1]) / self.step) + self.half, 0, self.side - 1))
         return a * self.side + b
 
+    def mask_of(self, xz: np.ndarray) -> np.ndarray:
+        """``(n_nodes,)`` bool: True at the nodes nearest to the world points ``xz`` ``(n, 2)``
+        (points of the same lattice, e.g. the poses stood on); points off the lattice's square are left out."""
+        ba = np.round((np.asarray(xz, dtype=np.float64).reshape(-1, 2) - self.origin) / self.step).astype(np.int64)
+        ba += self.half
+        inside = ((ba >= 0) & (ba < self.side)).all(axis=1)
+        mask = np.zeros(self.side * self.side, dtype=bool)
+        mask[ba[inside, 1] * self.side + ba[inside, 0]] = True
+        return mask
+
     def graph(self, clear: np.ndarray, frame: GridFrame, blocked_edges: set | None = None,
               cell_cost: np.ndarray | None = None, length_weight: float = 1.0) -> csr_matrix:
         """4-connected graph whose edges are the moves whose straight segment crosses only

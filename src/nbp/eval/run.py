@@ -12,7 +12,7 @@ import json
 import warnings
 from pathlib import Path
 
-from nbp.config import SimOptions
+from nbp.config import SimConfig, SimOptions
 from nbp.errors import NbpError, NbpWarning
 
 
@@ -207,6 +207,15 @@ def _write_ply(path: Path, points) -> None:
 
 
 # -- nbp evaluate ------------------------------------------------------------------------------
+def results_config(sim: SimConfig, scenes: str | Path, split: str | None, policies: list[str], trajectories: int,
+                   seed: int, checkpoint: str | None, policy_options=()) -> dict:
+    """The settings a results folder's ``config.json`` records of its episodes (what
+    :func:`_reconcile` and ``nbp compare`` read back)."""
+    return {"sim": sim.to_dict(), "scenes": str(scenes), "split": split, "policies": list(policies),
+            "trajectories": trajectories, "seed": seed, "checkpoint": checkpoint,
+            "policy_options": sorted(policy_options)}
+
+
 def run_evaluate(scenes: str | Path, out: str | Path, policies: list[str], sim_options: SimOptions = SimOptions(),
                  split: str | None = None, trajectories: int = 5, seed: int = 0, reference: str | None = None,
                  workers: int | None = None, checkpoint: str | None = None, policy_options: list[str] = (),
@@ -253,9 +262,7 @@ def run_evaluate(scenes: str | Path, out: str | Path, policies: list[str], sim_o
     check_run(policies, trajectories, workers, policy_kwargs(policies, policy_options, checkpoint), sim)
     out = output_folder(out)
     with folder_lock(out, "nbp evaluate"):  # a second evaluate on the folder would interleave its writes
-        run_config = {"sim": sim.to_dict(), "scenes": str(root), "split": split, "policies": policies,
-                      "trajectories": trajectories, "seed": seed, "checkpoint": checkpoint,
-                      "policy_options": sorted(policy_options)}
+        run_config = results_config(sim, root, split, policies, trajectories, seed, checkpoint, policy_options)
         run_config.update({k: v for k, v in (("up", up), ("scale", scale)) if v is not None})
         run_config["nbp"] = code_record()  # of this run; each episode file records its own
         _reconcile(out, run_config, metas)

@@ -76,12 +76,7 @@ def collect_trajectory(env, model, mcfg: ModelConfig, tcfg: TrainConfig, start, 
         t_model += time.perf_counter() - tm
         lat = window_lattice(env.pose.xz, step, mcfg.extent)
         graph = freespace_graph(lat, scene.free)
-        exclude = None
-        if tcfg.collect_moves is not None:  # as the policy's avoid_visited
-            def keys(xz):  # lattice coordinates from the start: no rounding at half a step
-                return map(tuple, np.round((np.asarray(xz) - pos[0]) / step).astype(np.int64))
-            visited = set(keys(pos))
-            exclude = np.fromiter((k in visited for k in keys(lat.xz)), dtype=bool, count=len(lat.xz))
+        exclude = lat.mask_of(np.array(pos)) if tcfg.collect_moves is not None else None  # as avoid_visited
         plan = plan_boltzmann(lat, graph, value, mcfg.extent, tcfg.beta, tcfg.heading_random, rng, env.pose.heading,
                               max_moves=tcfg.collect_moves, exclude=exclude)
         decisions += 1

@@ -474,16 +474,15 @@ def exploration_score(checkpoint: Path, scenes, trajectories: int, seed: int, ou
     (a killed selection resumes; episodes of another checkpoint content there are redone), with a
     ``config.json`` as ``nbp evaluate`` writes one, so that ``nbp compare`` pairs it with other folders."""
     from nbp.eval.benchmark import evaluate as run_benchmark
+    from nbp.eval.run import results_config
     from nbp.io import write_json
 
     paths = [Path(p) for p in scenes]
     root = Path(os.path.commonpath([str(p) for p in paths])) if len(paths) > 1 else paths[0].parent
     results = run_benchmark(paths, root, [policy], trajectories, seed, out, sim, workers=max(1, workers),
                             policy_kwargs={policy: {"checkpoint": str(checkpoint)}}, progress=False, on_change="redo")
-    write_json(Path(out) / "config.json", {"sim": sim.to_dict(), "scenes": str(root), "split": None,
-                                           "policies": [policy], "trajectories": trajectories, "seed": seed,
-                                           "checkpoint": str(checkpoint), "policy_options": [],
-                                           "select_scenes": [str(p) for p in paths]})
+    config = results_config(sim, root, None, [policy], trajectories, seed, str(checkpoint))
+    write_json(Path(out) / "config.json", {**config, "select_scenes": [str(p) for p in paths]})
     return {"coverage": float(np.mean([r["final_coverage"] for r in results])),
             "auc": float(np.mean([r["auc"] for r in results])), "episodes": len(results)}
 
