@@ -5,7 +5,7 @@ from nbp.eval.episode import run_episode
 from nbp.eval.metrics import coverage_auc, final_coverage, padded_curve
 from nbp.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from nbp.policies.fbe import FrontierPolicy
-from nbp.lattice import Lattice, path_to, shortest_paths
+from nbp.lattice import Lattice, lattice_coords, path_to, shortest_paths
 from nbp.policies.random_walk import RandomPolicy
 from nbp.policies.registry import make_policy, policy_class
 from nbp.errors import NbpError
@@ -35,6 +35,19 @@ def test_lattice_planning_goes_around_a_wall():
     assert path[0] == a and path[-1] == b
     assert max(lat.xz[i][1] for i in path) >= 3.0  # it had to go round the end of the wall
     assert dist[b] == pytest.approx(4 + 2 * 3)  # 4 m across, plus up to z = 3 (the free row) and back
+
+
+def test_lattice_coordinates_are_the_nearest_point_and_node_ids_follow_them():
+    anchor = np.array([0.3, -1.2])
+    xz = np.array([[0.3, -1.2], [1.7, -1.2], [0.3 - 2.3, -1.2 + 4.4], [-0.5, 0.0]])
+    assert lattice_coords(xz, anchor, 1.5).tolist() == [[0, 0], [1, 0], [-2, 3], [-1, 1]]
+    assert lattice_coords(xz[1], anchor, 1.5).shape == (1, 2)
+    lat = Lattice(anchor, 1.5, 2)
+    assert lat.xz[lat.node_of(xz[2])].tolist() == pytest.approx([0.3 - 3.0, -1.2 + 3.0])  # clipped to the square
+    mask = lat.mask_of(xz)
+    assert mask.sum() == 3  # the third point lies off the 5 x 5 square
+    assert [lat.node_of(p) for p in xz[[0, 1, 3]]] == [12, 13, 16]  # row (Z) * 5 + column (X)
+    assert np.flatnonzero(mask).tolist() == [12, 13, 16]
 
 
 def test_occupancy_grid_marks_free_and_occupied():

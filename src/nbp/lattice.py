@@ -10,6 +10,14 @@ from scipy.sparse.csgraph import dijkstra
 from nbp.grid import GridFrame
 
 
+def lattice_coords(xz: np.ndarray, anchor_xz: np.ndarray, step: float) -> np.ndarray:
+    """``(n, 2)`` int64 coordinates (i along X, j along Z, in ``step`` units) of the lattice point nearest to
+    each world point ``xz`` ``(n, 2)`` (or ``(2,)``) metres, on the lattice of spacing ``step`` through
+    ``anchor_xz``. The one rule every planner, the oracle's view sets and the motion model share."""
+    d = np.asarray(xz, dtype=np.float64).reshape(-1, 2) - np.asarray(anchor_xz, dtype=np.float64).reshape(1, 2)
+    return np.round(d / float(step)).astype(np.int64)
+
+
 class Lattice:
     """A square lattice of ``(2 * half + 1)^2`` points spaced ``step`` around ``origin_xz``.
 
@@ -28,15 +36,13 @@ class Lattice:
 
     def node_of(self, xz: np.ndarray) -> int:
         """Flat id of the lattice node nearest to world ``xz`` (clipped to the lattice)."""
-        b = int(np.clip(np.round((xz[0] - self.origin[0]) / self.step) + self.half, 0, self.side - 1))
-        a = int(np.clip(np.round((xz[1] - self.origin[1]) / self.step) + self.half, 0, self.side - 1))
-        return a * self.side + b
+        b, a = np.clip(lattice_coords(xz, self.origin, self.step)[0] + self.half, 0, self.side - 1)
+        return int(a) * self.side + int(b)
 
     def mask_of(self, xz: np.ndarray) -> np.ndarray:
         """``(n_nodes,)`` bool: True at the nodes nearest to the world points ``xz`` ``(n, 2)``
         (points of the same lattice, e.g. the poses stood on); points off the lattice's square are left out."""
-        ba = np.round((np.asarray(xz, dtype=np.float64).reshape(-1, 2) - self.origin) / self.step).astype(np.int64)
-        ba += self.half
+        ba = lattice_coords(xz, self.origin, self.step) + self.half
         inside = ((ba >= 0) & (ba < self.side)).all(axis=1)
         mask = np.zeros(self.side * self.side, dtype=bool)
         mask[ba[inside, 1] * self.side + ba[inside, 0]] = True

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from nbp.config import SimConfig
+from nbp.lattice import lattice_coords
 from nbp.mapping.coverage import CoverageTracker
 from nbp.mapping.reconstruction import VoxelReconstruction
 from nbp.pose import camera_to_world
@@ -97,7 +98,7 @@ class LatticeViews:
     # -- lattice coordinates ------------------------------------------------------------------
     def keys(self, xz: np.ndarray) -> np.ndarray:
         """``(n, 2)`` int64 lattice coordinates of world points ``xz`` ``(n, 2)`` (nearest point)."""
-        return np.round((np.asarray(xz, dtype=np.float64).reshape(-1, 2) - self.anchor) / self.step).astype(np.int64)
+        return lattice_coords(xz, self.anchor, self.step)
 
     def world(self, keys: np.ndarray) -> np.ndarray:
         """``(n, 2)`` world x, z of lattice coordinates ``keys``."""

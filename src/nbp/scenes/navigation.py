@@ -53,6 +53,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from nbp.lattice import lattice_coords
 from nbp.scenes.freespace import FreeSpace
 
 __all__ = ["floor_space", "navigation_complexity", "lattice_locations", "lattice_reachable", "geodesic_grid",
@@ -174,7 +175,7 @@ def lattice_reachable(free: FreeSpace, origin: tuple[float, float], step: float 
     nodes = lattice_locations(free, step, origin)
     if len(nodes) == 0:
         return nodes, np.zeros(0, dtype=bool)
-    ij = np.round((nodes - np.asarray(origin, dtype=np.float64)) / step).astype(np.int64)
+    ij = lattice_coords(nodes, origin, step)
     ij -= ij.min(axis=0)
     shape = tuple(ij.max(axis=0) + 1)
     index = -np.ones(shape, dtype=np.int64)

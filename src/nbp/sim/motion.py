@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from nbp.lattice import lattice_coords
 from nbp.pose import Pose
 from nbp.scenes.freespace import FreeSpace
 
@@ -27,7 +28,7 @@ def allowed_moves(free: FreeSpace, pose: Pose, step: float) -> np.ndarray:
 
 def move_between(a_xz: np.ndarray, b_xz: np.ndarray, step: float) -> int:
     """Move index taking lattice point ``a`` to its neighbour ``b`` (or 0 when equal)."""
-    d = np.round((np.asarray(b_xz) - np.asarray(a_xz)) / step).astype(int)
+    d = lattice_coords(b_xz, a_xz, step)[0]
     for i, m in enumerate(MOVES.astype(int)):
         if d[0] == m[0] and d[1] == m[1]:
             return i

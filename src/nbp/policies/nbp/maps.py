@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from nbp.lattice import lattice_coords
 from nbp.mapping.occupancy import FREE, OccupancyGrid
 from nbp.mapping.projection import SubVoxels, encode_state, window_centres
 from nbp.model.planning import clear_segments, freespace_graph, map_graph
@@ -38,7 +39,8 @@ class Knowledge:
     def key(self, xz: np.ndarray) -> tuple[int, int]:
         """Lattice coordinates (move_step units from the start) of world ``xz``."""
         s = self.context.start
-        return (int(np.round((xz[0] - s.x) / self.step)), int(np.round((xz[1] - s.z) / self.step)))
+        i, j = lattice_coords(xz, (s.x, s.z), self.step)[0]
+        return (int(i), int(j))
 
     def observe(self, obs: dict, info: dict, remember_allowed: bool) -> np.ndarray:
         """Integrate a step's frames and where the agent stands; returns the ``(5,)`` bool moves
