@@ -7,7 +7,8 @@ checkpoint ``--family``: ``nbp_cpu``, ``macarons_cpu``, ``scone_cpu``; ``nbp.mod
 meta, the selection note and the compute it took (wall seconds of collection, training and
 selection up to that iteration, from the run's ``state.json`` and ``log.csv``; CPU-hours = wall
 hours x ``--cores``, an upper bound: the run's processes shared that many cores; a run started with
-``--init`` adds the compute in its starting checkpoint's meta), and writes the
+``--init`` adds the compute in its starting checkpoint's meta, or, for an unshipped ``OTHER_RUN/model_iter<K>.pt``,
+that run's up to iteration K, followed the same way), and writes the
 run's settings, log and curve beside it (``.config.json``, ``.log.csv``, ``.steps.csv``,
 ``.training.png``; the config's paths under the repository written relative to it, as in the
 meta's copy). ``--obstacle-threshold T --threshold-source TEXT`` replaces the obstacle
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -44,6 +46,35 @@ def repo_relative(value, root: Path = ROOT):
     return value[len(prefix):] if isinstance(value, str) and value.startswith(prefix) else value
 
 
+def run_wall_hours(run: Path, n: int, seen: frozenset = frozenset()) -> tuple[float, dict]:
+    """Wall hours of run ``run`` up to its iteration ``n`` (collection, training and selection), with those of the
+    weights it started from (``--init``): the ``wall_hours`` of a shipped checkpoint's meta, or, for an iteration
+    ``model_iter<K>.pt`` of another run folder, that run's hours up to ``K``. Also the meta entries that say so."""
+    timing = json.loads((run / "state.json").read_text()).get("timing", {})
+    rows = [r for r in csv.DictReader((run / "log.csv").open()) if int(r["iteration"]) <= n]
+    select = sum(float(r.get("select_seconds") or 0.0) for r in rows)
+    work = sum(v for k, v in timing.items() if int(k.rsplit("_", 1)[1]) <= n)
+    hours = (work + select) / 3600
+    init = json.loads((run / "config.json").read_text()).get("train", {}).get("init_checkpoint")
+    if not init:
+        return hours, {}
+    init = Path(init)
+    start = torch.load(init, map_location="cpu", weights_only=True).get("meta", {})
+    before = {"init_checkpoint": init.name, "init_selection": start.get("selection")}
+    match = re.fullmatch(r"model_iter(\d+)\.pt", init.name)
+    if start.get("wall_hours") is None and match and (init.parent / "state.json").exists():
+        if init.parent.resolve() in seen:
+            sys.exit(f"error: the runs' --init checkpoints go round in a circle at {init.parent}")
+        init_hours, init_before = run_wall_hours(init.parent, int(match.group(1)), seen | {run.resolve()})
+        before.update({"init_checkpoint": f"{init.parent.name}/{init.name}",
+                       "init_selection": f"iteration {match.group(1)} of run {init.parent.name}; that "
+                                         f"run started from {init_before.get('init_checkpoint', 'scratch')}"})
+    else:
+        init_hours = float(start.get("wall_hours") or 0.0)
+    before["init_wall_hours"] = round(init_hours, 2)
+    return hours + init_hours, before
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path)
@@ -64,20 +95,12 @@ def main(argv=None) -> int:
         p.error("--obstacle-threshold is a probability in [0, 1]")
     run, n = args.run, args.iteration
     payload = torch.load(run / f"model_iter{n}.pt", map_location="cpu", weights_only=True)
-    timing = json.loads((run / "state.json").read_text()).get("timing", {})
     rows = list(csv.DictReader((run / "log.csv").open()))
     kept = [r for r in rows if int(r["iteration"]) <= n]
-    select = sum(float(r.get("select_seconds") or 0.0) for r in kept)
-    work = sum(v for k, v in timing.items() if int(k.rsplit("_", 1)[1]) <= n)
-    hours = (work + select) / 3600
     run_config = json.loads((run / "config.json").read_text())
-    init = run_config.get("train", {}).get("init_checkpoint")
-    before = {}
-    if init:  # a fine-tune costs what its starting weights cost too
-        start = torch.load(init, map_location="cpu", weights_only=True).get("meta", {})
-        before = {"init_checkpoint": Path(init).name, "init_wall_hours": start.get("wall_hours", 0.0),
-                  "init_cpu_hours": start.get("cpu_hours", 0.0), "init_selection": start.get("selection")}
-        hours += float(before["init_wall_hours"] or 0.0)
+    hours, before = run_wall_hours(run, n)  # a fine-tune costs what its starting weights cost too
+    if before:
+        before["init_cpu_hours"] = round(before["init_wall_hours"] * args.cores, 2)
     if isinstance(payload["meta"].get("config"), dict):
         payload["meta"]["config"] = repo_relative(payload["meta"]["config"])
     payload["meta"].update({

@@ -41,3 +41,33 @@ def test_shipped_configs_name_no_absolute_path():
     for path in configs:
         absolute = [s for s in _strings(json.loads(path.read_text())) if s.startswith("/")]
         assert not absolute, f"{path.name}: {absolute[:3]}"
+
+
+def _fake_run(folder: Path, timing: dict, select_seconds: list, init: str | None):
+    import torch
+
+    folder.mkdir()
+    (folder / "state.json").write_text(json.dumps({"timing": timing}))
+    lines = ["iteration,select_seconds"] + [f"{i + 1},{s}" for i, s in enumerate(select_seconds)]
+    (folder / "log.csv").write_text("\n".join(lines) + "\n")
+    (folder / "config.json").write_text(json.dumps({"train": {"init_checkpoint": init}}))
+    for i in range(len(select_seconds)):
+        torch.save({"meta": {}}, folder / f"model_iter{i + 1}.pt")
+
+
+def test_compute_follows_an_init_that_is_another_runs_iteration(tmp_path):
+    import torch
+
+    ship = _ship_module()
+    torch.save({"meta": {"wall_hours": 2.0, "selection": "shipped"}}, tmp_path / "shipped.pt")
+    _fake_run(tmp_path / "a", {"collect_1": 1800, "train_1": 1800, "collect_2": 3600, "train_2": 3600}, [0, 0],
+              str(tmp_path / "shipped.pt"))
+    _fake_run(tmp_path / "b", {"collect_1": 3600, "train_1": 0, "collect_2": 7200}, [1800, 0],
+              str(tmp_path / "a" / "model_iter1.pt"))
+    hours, before = ship.run_wall_hours(tmp_path / "b", 1)
+    # b's iteration 1 (1 h + 0.5 h of selection) + a's iteration 1 only (1 h) + the shipped weights a began from (2 h)
+    assert hours == 4.5
+    assert before["init_checkpoint"] == "a/model_iter1.pt" and before["init_wall_hours"] == 3.0
+    assert before["init_selection"] == "iteration 1 of run a; that run started from shipped.pt"
+    hours, before = ship.run_wall_hours(tmp_path / "a", 2)
+    assert hours == 5.0 and before["init_checkpoint"] == "shipped.pt"
