@@ -339,50 +339,46 @@ def _do_brick(b, a, lb_key, lb_mask, nbr_gb, cell_sv, sv_start, sv_box, cell_box
     return n
 
 
+@njit(cache=True)
+def _cover_chunk(ch, chunk_hi, resume, fill, buf, cap, act_list, lb_key, lb_mask, nbr_gb, cell_sv, sv_start,
+                 sv_box, cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim,
+                 hint, nbx, nby, eps2):
+    """Test chunk ``ch``'s bricks from where it stopped, until its buffer is full or its bricks are done."""
+    n = fill[ch]
+    a = resume[ch]
+    hi = chunk_hi[ch]
+    while a < hi:
+        r = _do_brick(act_list[a], a, lb_key, lb_mask, nbr_gb, cell_sv, sv_start, sv_box,
+                      cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc,
+                      brick_base, claim, hint, nbx, nby, eps2, buf, ch * cap, n, cap)
+        if r < 0:
+            n = -r - 1
+            break
+        n = r
+        a += 1
+    resume[ch] = a
+    fill[ch] = n
+
+
 @njit(cache=True, parallel=True)
 def _cover(chunk_hi, resume, fill, buf, cap, act_list, lb_key, lb_mask, nbr_gb, cell_sv, sv_start,
            sv_box, cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim,
            hint, nbx, nby, eps2):
     for ch in prange(chunk_hi.shape[0]):
-        n = fill[ch]
-        a = resume[ch]
-        hi = chunk_hi[ch]
-        while a < hi:
-            r = _do_brick(act_list[a], a, lb_key, lb_mask, nbr_gb, cell_sv, sv_start, sv_box,
-                          cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc,
-                          brick_base, claim, hint, nbx, nby, eps2, buf, ch * cap, n, cap)
-            if r < 0:
-                n = -r - 1
-                break
-            n = r
-            a += 1
-        resume[ch] = a
-        fill[ch] = n
-
+        _cover_chunk(ch, chunk_hi, resume, fill, buf, cap, act_list, lb_key, lb_mask, nbr_gb, cell_sv, sv_start,
+                     sv_box, cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim,
+                     hint, nbx, nby, eps2)
 
 
 @njit(cache=True)
 def _cover_serial(chunk_hi, resume, fill, buf, cap, act_list, lb_key, lb_mask, nbr_gb, cell_sv, sv_start,
-           sv_box, cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim,
-           hint, nbx, nby, eps2):
+                  sv_box, cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim,
+                  hint, nbx, nby, eps2):
     # The same loop without the thread pool: cheaper for small frames or a busy machine.
     for ch in range(chunk_hi.shape[0]):
-        n = fill[ch]
-        a = resume[ch]
-        hi = chunk_hi[ch]
-        while a < hi:
-            r = _do_brick(act_list[a], a, lb_key, lb_mask, nbr_gb, cell_sv, sv_start, sv_box,
-                          cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc,
-                          brick_base, claim, hint, nbx, nby, eps2, buf, ch * cap, n, cap)
-            if r < 0:
-                n = -r - 1
-                break
-            n = r
-            a += 1
-        resume[ch] = a
-        fill[ch] = n
-
-
+        _cover_chunk(ch, chunk_hi, resume, fill, buf, cap, act_list, lb_key, lb_mask, nbr_gb, cell_sv, sv_start,
+                     sv_box, cell_box, fpts, gpts, cell_start, cell_unc, brick_occ, brick_unc, brick_base, claim,
+                     hint, nbx, nby, eps2)
 
 
 @njit(cache=True)
