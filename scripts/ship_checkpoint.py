@@ -34,6 +34,14 @@ ROOT = Path(__file__).resolve().parents[1]
 LIMIT = 20 * 2**20
 
 
+def set_obstacle_threshold(meta: dict, threshold: float, source: str) -> None:
+    """Make ``threshold`` the one a checkpoint's policies plan with, ``source`` saying how it was chosen; the
+    run's calibrated one stays in ``meta["calibrated_obstacle_threshold"]`` (kept from a first replacement)."""
+    meta.setdefault("calibrated_obstacle_threshold", meta.get("obstacle_threshold"))
+    meta["obstacle_threshold"] = threshold
+    meta["obstacle_threshold_source"] = source
+
+
 def repo_relative(value, root: Path = ROOT):
     """``value`` (a JSON-like tree) with every string path under ``root`` made relative to it: a shipped
     config names ``data/aimdoom/simple/train/...``, which means the same in any clone, not the
@@ -113,9 +121,7 @@ def main(argv=None) -> int:
         "run_iterations": len(rows),
     })
     if args.obstacle_threshold is not None:
-        payload["meta"]["calibrated_obstacle_threshold"] = payload["meta"].get("obstacle_threshold")
-        payload["meta"]["obstacle_threshold"] = args.obstacle_threshold
-        payload["meta"]["obstacle_threshold_source"] = args.threshold_source
+        set_obstacle_threshold(payload["meta"], args.obstacle_threshold, args.threshold_source)
     dest = CHECKPOINTS / f"{FAMILIES[args.family][0]}_{args.level}.pt"
     torch.save(payload, dest)
     size = dest.stat().st_size

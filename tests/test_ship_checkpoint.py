@@ -71,3 +71,12 @@ def test_compute_follows_an_init_that_is_another_runs_iteration(tmp_path):
     assert before["init_selection"] == "iteration 1 of run a; that run started from shipped.pt"
     hours, before = ship.run_wall_hours(tmp_path / "a", 2)
     assert hours == 5.0 and before["init_checkpoint"] == "shipped.pt"
+
+
+def test_a_replaced_threshold_keeps_the_calibrated_one():
+    ship = _ship_module()
+    meta = {"obstacle_threshold": 0.6, "obstacle_threshold_source": "best IoU on the run's validation samples"}
+    ship.set_obstacle_threshold(meta, 0.85, "chosen on val14")
+    ship.set_obstacle_threshold(meta, 0.9, "chosen again")
+    assert meta == {"obstacle_threshold": 0.9, "obstacle_threshold_source": "chosen again",
+                    "calibrated_obstacle_threshold": 0.6}
