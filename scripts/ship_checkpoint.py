@@ -77,6 +77,12 @@ def run_wall_hours(run: Path, n: int, seen: frozenset = frozenset()) -> tuple[fl
         before.update({"init_checkpoint": f"{init.parent.name}/{init.name}",
                        "init_selection": f"iteration {match.group(1)} of run {init.parent.name}; that "
                                          f"run started from {init_before.get('init_checkpoint', 'scratch')}"})
+    elif start.get("run") == run.resolve().name and start.get("init_wall_hours") is not None:
+        # the init file was overwritten by an earlier iteration of this very run (shipped under the name it
+        # started from): its compute before the run is that iteration's init, not its total
+        init_hours = float(start["init_wall_hours"])
+        before.update({"init_checkpoint": start.get("init_checkpoint", init.name),
+                       "init_selection": start.get("init_selection")})
     else:
         init_hours = float(start.get("wall_hours") or 0.0)
     before["init_wall_hours"] = round(init_hours, 2)
@@ -119,6 +125,7 @@ def main(argv=None) -> int:
         "gpu_hours": 0.0,
         "machine": args.machine or f"{args.cores} CPU cores",
         "run_iterations": len(rows),
+        "run": run.resolve().name,
     })
     if args.obstacle_threshold is not None:
         set_obstacle_threshold(payload["meta"], args.obstacle_threshold, args.threshold_source)

@@ -80,3 +80,16 @@ def test_a_replaced_threshold_keeps_the_calibrated_one():
     ship.set_obstacle_threshold(meta, 0.9, "chosen again")
     assert meta == {"obstacle_threshold": 0.9, "obstacle_threshold_source": "chosen again",
                     "calibrated_obstacle_threshold": 0.6}
+
+
+def test_compute_of_a_run_whose_init_file_it_overwrote(tmp_path):
+    import torch
+
+    ship = _ship_module()
+    # run a started from shipped.pt (2 h), then its iteration 1 was shipped under that same name
+    torch.save({"meta": {"wall_hours": 3.0, "init_wall_hours": 2.0, "init_checkpoint": "shipped.pt",
+                         "init_selection": "the first one", "run": "a"}}, tmp_path / "shipped.pt")
+    _fake_run(tmp_path / "a", {"collect_1": 1800, "train_1": 1800, "collect_2": 3600}, [0, 0],
+              str(tmp_path / "shipped.pt"))
+    hours, before = ship.run_wall_hours(tmp_path / "a", 2)
+    assert hours == 4.0 and before["init_wall_hours"] == 2.0 and before["init_selection"] == "the first one"
