@@ -7,7 +7,7 @@ checkpoint ``--family``: ``nbp_cpu``, ``macarons_cpu``, ``scone_cpu``; ``nbp.mod
 meta, the selection note and the compute it took (wall seconds of collection, training and
 selection up to that iteration, from the run's ``state.json`` and ``log.csv``; CPU-hours = wall
 hours x ``--cores``, an upper bound: the run's processes shared that many cores; a run started with
-``--init`` adds the compute in its starting checkpoint's meta, or, for an unshipped ``OTHER_RUN/model_iter<K>.pt``,
+``--init`` adds the compute in its starting checkpoint's meta (as ``state.json`` recorded it when the run began), or, for an unshipped ``OTHER_RUN/model_iter<K>.pt``,
 that run's up to iteration K, followed the same way), and writes the
 run's settings, log and curve beside it (``.config.json``, ``.log.csv``, ``.steps.csv``,
 ``.training.png``; the config's paths under the repository written relative to it, as in the
@@ -58,7 +58,8 @@ def run_wall_hours(run: Path, n: int, seen: frozenset = frozenset()) -> tuple[fl
     """Wall hours of run ``run`` up to its iteration ``n`` (collection, training and selection), with those of the
     weights it started from (``--init``): the ``wall_hours`` of a shipped checkpoint's meta, or, for an iteration
     ``model_iter<K>.pt`` of another run folder, that run's hours up to ``K``. Also the meta entries that say so."""
-    timing = json.loads((run / "state.json").read_text()).get("timing", {})
+    state = json.loads((run / "state.json").read_text())
+    timing = state.get("timing", {})
     rows = [r for r in csv.DictReader((run / "log.csv").open()) if int(r["iteration"]) <= n]
     select = sum(float(r.get("select_seconds") or 0.0) for r in rows)
     work = sum(v for k, v in timing.items() if int(k.rsplit("_", 1)[1]) <= n)
@@ -67,7 +68,8 @@ def run_wall_hours(run: Path, n: int, seen: frozenset = frozenset()) -> tuple[fl
     if not init:
         return hours, {}
     init = Path(init)
-    start = torch.load(init, map_location="cpu", weights_only=True).get("meta", {})
+    # what the init file's meta said when the run began (state.json; runs begun before that record read the file)
+    start = state.get("init") or torch.load(init, map_location="cpu", weights_only=True).get("meta", {})
     before = {"init_checkpoint": init.name, "init_selection": start.get("selection")}
     match = re.fullmatch(r"model_iter(\d+)\.pt", init.name)
     if start.get("wall_hours") is None and match and (init.parent / "state.json").exists():
@@ -77,12 +79,6 @@ def run_wall_hours(run: Path, n: int, seen: frozenset = frozenset()) -> tuple[fl
         before.update({"init_checkpoint": f"{init.parent.name}/{init.name}",
                        "init_selection": f"iteration {match.group(1)} of run {init.parent.name}; that "
                                          f"run started from {init_before.get('init_checkpoint', 'scratch')}"})
-    elif start.get("run") == run.resolve().name and start.get("init_wall_hours") is not None:
-        # the init file was overwritten by an earlier iteration of this very run (shipped under the name it
-        # started from): its compute before the run is that iteration's init, not its total
-        init_hours = float(start["init_wall_hours"])
-        before.update({"init_checkpoint": start.get("init_checkpoint", init.name),
-                       "init_selection": start.get("init_selection")})
     else:
         init_hours = float(start.get("wall_hours") or 0.0)
     before["init_wall_hours"] = round(init_hours, 2)
@@ -125,7 +121,6 @@ def main(argv=None) -> int:
         "gpu_hours": 0.0,
         "machine": args.machine or f"{args.cores} CPU cores",
         "run_iterations": len(rows),
-        "run": run.resolve().name,
     })
     if args.obstacle_threshold is not None:
         set_obstacle_threshold(payload["meta"], args.obstacle_threshold, args.threshold_source)

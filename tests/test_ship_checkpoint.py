@@ -43,11 +43,11 @@ def test_shipped_configs_name_no_absolute_path():
         assert not absolute, f"{path.name}: {absolute[:3]}"
 
 
-def _fake_run(folder: Path, timing: dict, select_seconds: list, init: str | None):
+def _fake_run(folder: Path, timing: dict, select_seconds: list, init: str | None, init_record: dict | None = None):
     import torch
 
     folder.mkdir()
-    (folder / "state.json").write_text(json.dumps({"timing": timing}))
+    (folder / "state.json").write_text(json.dumps({"timing": timing, **({"init": init_record} if init_record else {})}))
     lines = ["iteration,select_seconds"] + [f"{i + 1},{s}" for i, s in enumerate(select_seconds)]
     (folder / "log.csv").write_text("\n".join(lines) + "\n")
     (folder / "config.json").write_text(json.dumps({"train": {"init_checkpoint": init}}))
@@ -86,10 +86,10 @@ def test_compute_of_a_run_whose_init_file_it_overwrote(tmp_path):
     import torch
 
     ship = _ship_module()
-    # run a started from shipped.pt (2 h), then its iteration 1 was shipped under that same name
-    torch.save({"meta": {"wall_hours": 3.0, "init_wall_hours": 2.0, "init_checkpoint": "shipped.pt",
-                         "init_selection": "the first one", "run": "a"}}, tmp_path / "shipped.pt")
+    # run a started from shipped.pt (2 h, recorded when it began), then its iteration 1 was shipped under that name
+    torch.save({"meta": {"wall_hours": 3.0, "selection": "a's iteration 1"}}, tmp_path / "shipped.pt")
     _fake_run(tmp_path / "a", {"collect_1": 1800, "train_1": 1800, "collect_2": 3600}, [0, 0],
-              str(tmp_path / "shipped.pt"))
+              str(tmp_path / "shipped.pt"),
+              {"checkpoint": "shipped.pt", "wall_hours": 2.0, "selection": "the first one"})
     hours, before = ship.run_wall_hours(tmp_path / "a", 2)
     assert hours == 4.0 and before["init_wall_hours"] == 2.0 and before["init_selection"] == "the first one"

@@ -192,6 +192,8 @@ def test_training_can_start_from_a_checkpoint(tmp_path, tiny_scenes):
     for a, b in zip(start.state_dict().values(), init.state_dict().values()):
         assert torch.equal(a, b)
     assert float(payload["loss_state"]["log_sigma1"]) == pytest.approx(0.5)
+    # what the init cost is recorded when the run begins (the file may be replaced later)
+    assert json.loads((run / "state.json").read_text())["init"]["checkpoint"] == "init.pt"
 
 
 def test_tiny_training_run_loss_goes_down_and_resume_is_exact(tmp_path, tiny_scenes, monkeypatch):

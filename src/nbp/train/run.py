@@ -46,15 +46,19 @@ def _model_dict(saved: dict) -> dict:
         return saved
 
 
-def read_init_checkpoint(path: str | Path, mcfg: ModelConfig) -> tuple[dict, dict]:
-    """``(model state, loss state)`` of checkpoint ``path`` (``TrainConfig.init_checkpoint``); its
-    trained settings must be those of ``mcfg``, or a one-line error."""
+def read_init_checkpoint(path: str | Path, mcfg: ModelConfig) -> tuple[tuple[dict, dict], dict]:
+    """``((model state, loss state), compute)`` of checkpoint ``path`` (``TrainConfig.init_checkpoint``): its
+    trained settings must be those of ``mcfg``, or a one-line error. ``compute`` is what its meta says it
+    cost (``wall_hours``, ``selection``), recorded in the run's ``state.json`` when the run begins, so that
+    the run's compute stays right if the file is replaced later (by a shipment of this very run)."""
     from nbp.model.checkpoint import load_checkpoint
 
     init, payload = load_checkpoint(path, preset=mcfg.preset, device="cpu")
     if _trained_settings(init.cfg.to_dict()) != _trained_settings(mcfg.to_dict()):
         raise NbpError(f"init checkpoint {path} was trained with another model config than this run's")
-    return init.state_dict(), payload.get("loss_state") or {}
+    meta = payload.get("meta") or {}
+    compute = {"checkpoint": Path(path).name, "wall_hours": meta.get("wall_hours"), "selection": meta.get("selection")}
+    return (init.state_dict(), payload.get("loss_state") or {}), compute
 
 
 def _write_json(path: Path, obj) -> None:
@@ -172,11 +176,11 @@ def open_run(out: str | Path, scenes: list[str], mcfg: ModelConfig, tcfg: TrainC
         raise NbpError(f"{out} already holds a training run: pass --resume to continue it or choose another --out")
     if resume and not state_path.exists():
         raise NbpError(f"nothing to resume in {out} (no state.json)")
-    init_state = None  # read before anything is written: a bad path leaves no half-made run
+    init_state = init_compute = None  # read before anything is written: a bad path leaves no half-made run
     if not (out / "train_state.pt").exists():
         init_cfg = tcfg if not resume else TrainConfig.from_dict(_read_json(out / "config.json")["train"])
         if init_cfg.init_checkpoint:
-            init_state = read_init_checkpoint(init_cfg.init_checkpoint, mcfg)
+            init_state, init_compute = read_init_checkpoint(init_cfg.init_checkpoint, mcfg)
     out.mkdir(parents=True, exist_ok=True)
     if resume:
         saved = _read_json(out / "config.json")
@@ -221,6 +225,8 @@ def open_run(out: str | Path, scenes: list[str], mcfg: ModelConfig, tcfg: TrainC
         _write_json(out / "config.json", config)
         state = {"iteration": 1, "phase": "collect", "epoch": 0, "opt_step": 0, "best_val": None,
                  "bad_iterations": 0, "done": False}
+        if init_compute:
+            state["init"] = init_compute
         _write_json(state_path, state)
     return Run(out, config, tcfg, sim, select_sim, scenes, state, init_state)
 
